@@ -1,0 +1,21 @@
+"""The BSDF: three lobes (diffuse, microfacet reflection, microfacet transmission)."""
+
+from .bsdf import (
+    DIFFUSE,
+    REFLECT,
+    TRANSMIT,
+    BsdfConfig,
+    Sample,
+    SurfaceMaterial,
+    eval_and_pdf,
+    evaluate,
+    lobe_weights,
+    pdf,
+    sample,
+)
+from .eta import compute_eta
+
+__all__ = [
+    "DIFFUSE", "REFLECT", "TRANSMIT", "BsdfConfig", "Sample", "SurfaceMaterial",
+    "compute_eta", "eval_and_pdf", "evaluate", "lobe_weights", "pdf", "sample",
+]

@@ -1,0 +1,225 @@
+"""The three-lobe BSDF: Lambert diffuse, microfacet reflection, microfacet transmission.
+
+One interface for every material: :func:`sample`, :func:`pdf` and :func:`evaluate`, each for a
+single pair of unit directions (vmap them for batches). Conventions:
+
+- ``v`` points from the surface back toward the previous vertex (the camera side), ``l`` away
+  from the surface toward the next vertex (the light side). Both unit length.
+- ``ng`` is the outward geometric normal, ``ns`` the outward shading normal. The side of the
+  surface (and so the indices on either side) comes from ``ng`` through
+  :func:`glasspt.bsdf.eta.compute_eta`; the lobes live in the frame of ``ns`` flipped to V's side.
+- :func:`evaluate` returns f(v, l) in 1/sr *without* the cosine factor |l.ns|. Transmission is
+  in radiance mode: the BTDF carries eta_v^2 in its numerator, so radiance entering a denser
+  medium is scaled up by (eta_l/eta_v)^2 and generalised reciprocity
+  f(v->l)/eta_v^2 = f(l->v)/eta_l^2 holds.
+- A material is a dielectric when any channel of ``Kt`` is positive. Then its Fresnel term is a
+  scalar that depends on ``ior`` and is shared by reflection (Ks * F) and transmission (1 - F);
+  otherwise reflection uses Schlick with F0 = Ks and there is no transmission.
+  ``Kt`` itself does not scale the BTDF: it is Beer's absorption per unit length, applied by the
+  integrator along segments inside the medium.
+- The lobe is picked with probabilities proportional to the magnitudes of the lobes:
+  mean(Kd), mean(Ks) (times F for a dielectric) and (1 - F) for a dielectric's transmission.
+  Those probabilities are stop-gradient values (a discrete choice carries no derivative);
+  :func:`pdf` is the matching mixture, :func:`evaluate` the sum of the lobes.
+- Total internal reflection: when the Snell radicand 1 - eta^2 (1 - (v.m)^2) is negative the
+  transmission lobe reflects about m. The sampler, pdf and eval make that same test.
+- Sampled directions are *attached*: they are differentiable functions of ``alpha`` and ``ior``
+  (reparameterised sampling), so derivatives of f/pdf include the motion of the direction.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from ..mathutil import dot, normalize, reflect, safe_div, safe_sqrt, to_world
+from . import fresnel as fr
+from . import ndf
+from .eta import compute_eta
+
+DIFFUSE, REFLECT, TRANSMIT = 0, 1, 2
+
+
+class BsdfConfig(NamedTuple):
+    """Static (compile-time) choices of models."""
+
+    ndf: str = "phong"
+    fresnel: str = "schlick"
+
+
+class SurfaceMaterial(NamedTuple):
+    """The material at one hit. Colours (3,), scalars ()."""
+
+    Kd: Array
+    Ks: Array
+    alpha: Array
+    Kt: Array
+    ior: Array
+
+
+class Sample(NamedTuple):
+    direction: Array  # (3,) unit, the sampled l
+    f: Array  # (3,) BSDF value at (v, l), no cosine
+    pdf: Array  # () mixture pdf in 1/sr; 0 marks an invalid sample
+    lobe: Array  # () int32: DIFFUSE, REFLECT or TRANSMIT
+
+
+class _Frame(NamedTuple):
+    n: Array  # shading normal on V's side
+    side: Array  # +1 if V is outside (V.ng > 0), else -1
+    eta_v: Array
+    eta_l: Array
+    dielectric: Array  # bool
+
+
+def _frame(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial) -> _Frame:
+    ns = jnp.where(dot(ns, ng) < 0.0, -ns, ns)
+    side = jnp.where(dot(v, ng) > 0.0, 1.0, -1.0)
+    eta_v, eta_l = compute_eta(v, ng, mat.ior)
+    return _Frame(ns * side, side, eta_v, eta_l, jnp.max(mat.Kt) > 0.0)
+
+
+def _dielectric_f(cos_v: Array, fr_: _Frame, cfg: BsdfConfig) -> Array:
+    return fr.dielectric(cos_v, fr_.eta_v, fr_.eta_l, cfg.fresnel)
+
+
+def lobe_weights(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial, cfg: BsdfConfig) -> Array:
+    """Selection probabilities (3,) of (diffuse, reflect, transmit); all zero if nothing scatters."""
+    fm = _frame(v, ng, ns, mat)
+    f = _dielectric_f(dot(v, fm.n), fm, cfg)
+    w_d = jnp.mean(mat.Kd)
+    w_s = jnp.mean(mat.Ks) * jnp.where(fm.dielectric, f, 1.0)
+    w_t = jnp.where(fm.dielectric, 1.0 - f, 0.0)
+    w = jax.lax.stop_gradient(jnp.stack([w_d, w_s, w_t]))
+    total = jnp.sum(w)
+    return safe_div(w, total)
+
+
+class _Geometry(NamedTuple):
+    cos_v: Array
+    cos_l: Array
+    reflect_ok: Array  # l on V's side of both normals
+    h: Array  # reflection half vector
+    transmit_ok: Array  # l on the far side, dielectric, valid generalised half vector
+    ht: Array  # transmission half vector, on V's side
+    vh_t: Array
+    lh_t: Array
+    denom_t: Array  # (eta_l l.ht + eta_v v.ht)^2
+
+
+def _geometry(v: Array, l: Array, ng: Array, fm: _Frame) -> _Geometry:
+    cos_v = dot(v, fm.n)
+    cos_l = dot(l, fm.n)
+    same_side = dot(l, ng) * fm.side > 0.0
+    reflect_ok = same_side & (cos_v > 0.0) & (cos_l > 0.0)
+    h = normalize(v + l)
+    ht = normalize(fm.eta_v * v + fm.eta_l * l)
+    ht = jnp.where(dot(ht, fm.n) < 0.0, -ht, ht)
+    vh = dot(v, ht)
+    lh = dot(l, ht)
+    not_tir = fr.cos_transmitted_sq(vh, fm.eta_v, fm.eta_l) >= 0.0
+    transmit_ok = (
+        (~same_side) & fm.dielectric & (cos_v > 0.0) & (cos_l < 0.0) & (vh > 0.0) & (lh < 0.0) & not_tir
+    )
+    denom = (fm.eta_l * lh + fm.eta_v * vh) ** 2
+    return _Geometry(cos_v, cos_l, reflect_ok, h, transmit_ok, ht, vh, lh, denom)
+
+
+def _tir_at(vh: Array, fm: _Frame) -> Array:
+    return fr.cos_transmitted_sq(vh, fm.eta_v, fm.eta_l) < 0.0
+
+
+def _evaluate(v, l, ng, fm: _Frame, mat: SurfaceMaterial, cfg: BsdfConfig, g: _Geometry) -> Array:
+    cos_v = jnp.where(g.cos_v > 1e-7, g.cos_v, 1e-7)
+    abs_cos_l = jnp.maximum(jnp.abs(g.cos_l), 1e-7)
+
+    diffuse = mat.Kd / math.pi
+
+    vh = dot(v, g.h)
+    d_r = ndf.distribution(dot(g.h, fm.n), mat.alpha, cfg.ndf)
+    g_r = ndf.smith_g1(g.cos_v, vh, mat.alpha, cfg.ndf) * ndf.smith_g1(g.cos_l, dot(l, g.h), mat.alpha, cfg.ndf)
+    f_colour = jnp.where(
+        fm.dielectric, mat.Ks * _dielectric_f(vh, fm, cfg), fr.schlick_colour(vh, mat.Ks)
+    )
+    specular = f_colour * (d_r * g_r / (4.0 * cos_v * abs_cos_l))
+    f_reflect = jnp.where(g.reflect_ok, diffuse + specular, 0.0)
+
+    d_t = ndf.distribution(dot(g.ht, fm.n), mat.alpha, cfg.ndf)
+    g_t = ndf.smith_g1(g.cos_v, g.vh_t, mat.alpha, cfg.ndf) * ndf.smith_g1(g.cos_l, g.lh_t, mat.alpha, cfg.ndf)
+    one_minus_f = 1.0 - _dielectric_f(g.vh_t, fm, cfg)
+    bt = one_minus_f * d_t * g_t * jnp.abs(g.lh_t) * g.vh_t * fm.eta_v**2
+    bt = safe_div(bt, g.denom_t * abs_cos_l * cos_v)
+    f_transmit = jnp.where(g.transmit_ok, bt, 0.0)
+    return f_reflect + f_transmit
+
+
+def _pdf(v, l, fm: _Frame, mat: SurfaceMaterial, cfg: BsdfConfig, g: _Geometry, w: Array) -> Array:
+    p_d = jnp.where(g.reflect_ok, g.cos_l / math.pi, 0.0)
+    hn = dot(g.h, fm.n)
+    vh = dot(v, g.h)
+    p_half = ndf.distribution(hn, mat.alpha, cfg.ndf) * hn
+    p_r = jnp.where(g.reflect_ok, safe_div(p_half, 4.0 * vh), 0.0)
+    # The transmission lobe reflects about m under TIR: the same test at m = h.
+    p_t_tir = jnp.where(g.reflect_ok & fm.dielectric & _tir_at(vh, fm), p_r, 0.0)
+    htn = dot(g.ht, fm.n)
+    jac = safe_div(fm.eta_l**2 * jnp.abs(g.lh_t), g.denom_t)
+    p_t_refract = jnp.where(g.transmit_ok, ndf.distribution(htn, mat.alpha, cfg.ndf) * htn * jac, 0.0)
+    return w[0] * p_d + w[1] * p_r + w[2] * (p_t_tir + p_t_refract)
+
+
+def evaluate(v: Array, l: Array, ng: Array, ns: Array, mat: SurfaceMaterial, cfg: BsdfConfig) -> Array:
+    """f(v, l), RGB (3,) in 1/sr, without the cosine; radiance-mode transmission."""
+    fm = _frame(v, ng, ns, mat)
+    return _evaluate(v, l, ng, fm, mat, cfg, _geometry(v, l, ng, fm))
+
+
+def pdf(v: Array, l: Array, ng: Array, ns: Array, mat: SurfaceMaterial, cfg: BsdfConfig) -> Array:
+    """Solid-angle density of :func:`sample` producing ``l`` (the lobe mixture), scalar."""
+    fm = _frame(v, ng, ns, mat)
+    w = lobe_weights(v, ng, ns, mat, cfg)
+    return _pdf(v, l, fm, mat, cfg, _geometry(v, l, ng, fm), w)
+
+
+def eval_and_pdf(v, l, ng, ns, mat: SurfaceMaterial, cfg: BsdfConfig) -> tuple[Array, Array]:
+    """Both f(v, l) and pdf(v, l), sharing the geometry (what next-event estimation needs)."""
+    fm = _frame(v, ng, ns, mat)
+    g = _geometry(v, l, ng, fm)
+    w = lobe_weights(v, ng, ns, mat, cfg)
+    return _evaluate(v, l, ng, fm, mat, cfg, g), _pdf(v, l, fm, mat, cfg, g, w)
+
+
+def sample(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial, u: Array, cfg: BsdfConfig) -> Sample:
+    """Draw l from the lobe mixture using three uniforms ``u`` (3,) in [0, 1).
+
+    u[0] picks the lobe, u[1:] the direction. Returns l with f(v, l) and the mixture pdf, so that
+    f |l.ns| / pdf is the path throughput weight. pdf == 0 marks a sample to discard (l under the
+    surface, a back-facing microfacet, or a material that scatters nothing).
+    """
+    fm = _frame(v, ng, ns, mat)
+    w = lobe_weights(v, ng, ns, mat, cfg)
+    lobe = jnp.where(u[0] < w[0], DIFFUSE, jnp.where(u[0] < w[0] + w[1], REFLECT, TRANSMIT))
+    phi = 2.0 * math.pi * u[2]
+
+    r = jnp.sqrt(u[1])
+    l_diffuse = to_world(jnp.stack([r * jnp.cos(phi), r * jnp.sin(phi), safe_sqrt(1.0 - u[1])]), fm.n)
+
+    cos_m, sin_m = ndf.sample_cos_theta(u[1], mat.alpha, cfg.ndf)
+    m = to_world(jnp.stack([sin_m * jnp.cos(phi), sin_m * jnp.sin(phi), cos_m]), fm.n)
+    vm = dot(v, m)
+    l_reflect = reflect(v, m)
+    eta = fm.eta_v / fm.eta_l
+    radicand = fr.cos_transmitted_sq(vm, fm.eta_v, fm.eta_l)
+    l_refract = (eta * vm - safe_sqrt(radicand)) * m - eta * v
+    l_transmit = jnp.where(radicand < 0.0, l_reflect, l_refract)
+
+    l = jnp.where(lobe == DIFFUSE, l_diffuse, jnp.where(lobe == REFLECT, l_reflect, l_transmit))
+    l = normalize(l)
+    g = _geometry(v, l, ng, fm)
+    f = _evaluate(v, l, ng, fm, mat, cfg, g)
+    p = _pdf(v, l, fm, mat, cfg, g, w)
+    valid = (jnp.sum(w) > 0.0) & ((lobe == DIFFUSE) | (vm > 0.0)) & (p > 0.0)
+    return Sample(l, jnp.where(valid, f, 0.0), jnp.where(valid, p, 0.0), lobe.astype(jnp.int32))

@@ -1,0 +1,100 @@
+"""Microfacet normal distributions: Phong (default), Beckmann and GGX (Walter et al. 2007).
+
+Every material stores one roughness number, the Phong exponent ``alpha`` (0 = rough, 1e4 and
+more = near-smooth). Beckmann and GGX use the width ``a = sqrt(2 / (alpha + 2))``, the mapping
+under which Beckmann matches Phong; that is how glasspt's scenes are compared with renderers that
+only offer Beckmann or GGX.
+
+All functions take ``cos_m`` = cos(theta_m), the cosine between the microfacet normal m and the
+macro normal n (m and n on the same side, cos_m > 0 where D is non-zero). The microfacet pdf is
+``D(m) cos_m`` in solid angle around n, so sampling and density agree by construction.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+from jax import Array
+
+from ..mathutil import safe_div, safe_log, safe_sqrt
+
+NDF_KINDS = ("phong", "beckmann", "ggx")
+
+
+def width(alpha: Array) -> Array:
+    """Beckmann/GGX width equivalent to the Phong exponent ``alpha``."""
+    return jnp.sqrt(2.0 / (alpha + 2.0))
+
+
+def _tan2(cos_m: Array) -> Array:
+    c = jnp.clip(cos_m, 1e-12, 1.0)
+    return safe_div((1.0 - c) * (1.0 + c), c * c)
+
+
+def distribution(cos_m: Array, alpha: Array, kind: str) -> Array:
+    """D(m) in 1/sr, zero for cos_m <= 0. Normalised: integral of D(m) cos_m dm = 1."""
+    up = cos_m > 0.0
+    c = jnp.where(up, cos_m, 1.0)
+    if kind == "phong":
+        d = (alpha + 2.0) / (2.0 * math.pi) * jnp.exp(alpha * safe_log(c))
+    elif kind == "beckmann":
+        a2 = width(alpha) ** 2
+        d = jnp.exp(-_tan2(c) / a2) / (math.pi * a2 * c**4)
+    elif kind == "ggx":
+        a2 = width(alpha) ** 2
+        d = a2 / (math.pi * c**4 * (a2 + _tan2(c)) ** 2)
+    else:
+        raise ValueError(f"unknown NDF {kind!r}")
+    return jnp.where(up, d, 0.0)
+
+
+def sample_cos_theta(u: Array, alpha: Array, kind: str) -> tuple[Array, Array]:
+    """Sample theta_m with density D(m) cos_m; returns (cos, sin) computed without cancellation.
+
+    ``u`` in [0, 1). For large Phong exponents ``1 - cos`` is formed with expm1 so that a
+    near-smooth lobe (alpha = 1e6) still gives a usable sin(theta).
+    """
+    u = jnp.clip(u, 0.0, 1.0 - 1e-7)
+    if kind == "phong":
+        # cos = (1-u)^(1/(alpha+2)); 1 - cos = -expm1(log(1-u)/(alpha+2))
+        one_minus_c = -jnp.expm1(jnp.log1p(-u) / (alpha + 2.0))
+    else:
+        a2 = width(alpha) ** 2
+        if kind == "beckmann":
+            tan2 = -a2 * jnp.log1p(-u)
+        elif kind == "ggx":
+            tan2 = a2 * u / (1.0 - u)
+        else:
+            raise ValueError(f"unknown NDF {kind!r}")
+        # cos = 1/sqrt(1+tan2); 1 - cos = tan2 / (sqrt(1+tan2) (1 + sqrt(1+tan2)))
+        s = jnp.sqrt(1.0 + tan2)
+        one_minus_c = tan2 / (s * (1.0 + s))
+    cos = 1.0 - one_minus_c
+    sin = safe_sqrt(one_minus_c * (2.0 - one_minus_c))
+    return cos, sin
+
+
+def smith_g1(cos_v: Array, cos_vm: Array, alpha: Array, kind: str) -> Array:
+    """Smith masking G1(v, m) with Walter's rational approximation (Phong, Beckmann), exact for GGX.
+
+    ``cos_v`` = v.n, ``cos_vm`` = v.m. Zero when v sees the back of m relative to n (chi+).
+    """
+    chi = (cos_vm * cos_v) > 0.0
+    c = jnp.clip(jnp.abs(cos_v), 1e-12, 1.0)
+    tan_v = safe_sqrt(_tan2(c))
+    if kind == "ggx":
+        a2 = width(alpha) ** 2
+        g = 2.0 / (1.0 + jnp.sqrt(1.0 + a2 * tan_v * tan_v))
+    else:
+        if kind == "phong":
+            k = jnp.sqrt(0.5 * alpha + 1.0)
+        elif kind == "beckmann":
+            k = 1.0 / width(alpha)
+        else:
+            raise ValueError(f"unknown NDF {kind!r}")
+        a = safe_div(k, tan_v, eps=1e-30)
+        a = jnp.where(tan_v > 1e-30, a, 1e30)
+        rational = (3.535 * a + 2.181 * a * a) / (1.0 + 2.276 * a + 2.577 * a * a)
+        g = jnp.where(a < 1.6, rational, 1.0)
+    return jnp.where(chi, g, 0.0)

@@ -1,0 +1,94 @@
+"""Closest hit of one ray against every primitive of the scene.
+
+Spheres and quads are few and tested exhaustively in JAX. Mesh triangles go through a
+:class:`glasspt.geometry.backend.MeshBackend`, which only returns the id of the closest triangle
+(computed on stop-gradient rays); the hit itself is then recomputed in JAX from that triangle so
+that derivatives flow through the hit point, distance and normals.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from ..geometry.quad import intersect_quads
+from ..geometry.sphere import intersect_spheres
+from ..geometry.triangle import triangle_hit_details
+from ..mathutil import cross, normalize
+from .device_scene import DeviceGeometry
+
+NONE, SPHERE, QUAD, TRIANGLE = 0, 1, 2, 3
+
+
+class Hit(NamedTuple):
+    t: Array  # () distance along the unit ray direction, inf on a miss
+    p: Array  # (3,) hit point
+    ng: Array  # (3,) outward geometric normal (not flipped toward the ray)
+    ns: Array  # (3,) outward shading normal
+    material: Array  # () int32 material index (0 on a miss)
+    kind: Array  # () int32: NONE, SPHERE, QUAD or TRIANGLE
+    index: Array  # () int32 primitive index within its kind (-1 on a miss)
+
+    @property
+    def found(self) -> Array:
+        return self.kind != NONE
+
+
+def closest_hit(geo: DeviceGeometry, backend, o: Array, d: Array) -> Hit:
+    """Closest hit with t > 0 of the ray o + t d (d unit). ``backend`` may be None if no triangles."""
+    t_s, i_s = intersect_spheres(o, d, geo.sphere_center, geo.sphere_radius)
+    t_q, i_q = intersect_quads(o, d, geo.quad_corner, geo.quad_edge1, geo.quad_edge2)
+    inf = jnp.asarray(jnp.inf, jnp.float32)
+    zero3 = jnp.zeros(3, jnp.float32)
+
+    best_t, kind, index = t_s, jnp.where(i_s >= 0, SPHERE, NONE), i_s
+    take_q = t_q < best_t
+    best_t = jnp.where(take_q, t_q, best_t)
+    kind = jnp.where(take_q, QUAD, kind)
+    index = jnp.where(take_q, i_q, index)
+
+    if geo.sphere_center.shape[0] > 0:
+        js = jnp.maximum(i_s, 0)
+        c = geo.sphere_center[js]
+        p_s = o + t_s * d
+        n_s = normalize(p_s - c)
+        m_s = geo.sphere_material[js]
+    else:
+        p_s, n_s, m_s = zero3, zero3, jnp.int32(0)
+
+    if geo.quad_corner.shape[0] > 0:
+        jq = jnp.maximum(i_q, 0)
+        n_q = normalize(cross(geo.quad_edge1[jq], geo.quad_edge2[jq]))
+        m_q = geo.quad_material[jq]
+    else:
+        n_q, m_q = zero3, jnp.int32(0)
+
+    p = jnp.where(take_q, o + t_q * d, p_s)
+    ng = jnp.where(take_q, n_q, n_s)
+    ns = ng
+    material = jnp.where(take_q, m_q, m_s)
+
+    if geo.tri_vertices.shape[0] > 0:
+        prim = backend.closest_prim(jax.lax.stop_gradient(o), jax.lax.stop_gradient(d))
+        jt = jnp.maximum(prim, 0)
+        t_t, p_t, ng_t, ns_t = triangle_hit_details(
+            o, d, geo.tri_vertices[jt], geo.tri_normals[jt], geo.tri_smooth[jt]
+        )
+        t_t = jnp.where(prim >= 0, t_t, inf)
+        take_t = t_t < best_t
+        best_t = jnp.where(take_t, t_t, best_t)
+        kind = jnp.where(take_t, TRIANGLE, kind)
+        index = jnp.where(take_t, prim, index)
+        p = jnp.where(take_t, p_t, p)
+        ng = jnp.where(take_t, ng_t, ng)
+        ns = jnp.where(take_t, ns_t, ns)
+        material = jnp.where(take_t, geo.tri_material[jt], material)
+
+    found = kind != NONE
+    return Hit(
+        jnp.where(found, best_t, inf), p, ng, ns, jnp.where(found, material, 0).astype(jnp.int32),
+        kind.astype(jnp.int32), jnp.where(found, index, -1).astype(jnp.int32),
+    )

@@ -1,0 +1,175 @@
+"""The path tracer for one camera path: next-event estimation + BSDF sampling, combined by MIS.
+
+Per vertex: Beer's law on the segment that reached it (when that segment ran inside a
+dielectric), emission seen by the BSDF-sampled ray (MIS-weighted against light sampling), a
+light sample (next-event estimation, MIS-weighted against BSDF sampling), then a BSDF sample for
+the next segment and Russian roulette.
+
+- ``max_depth`` counts scattering events: a path has at most ``max_depth + 1`` segments, and
+  light sampling is done at every vertex that may still scatter (as in pbrt), so every light
+  path length is reached by both strategies and MIS stays unbiased.
+- Shadow rays are blocked by everything, glass included; light through glass (caustics) is
+  found by BSDF sampling.
+- Media: a segment that ends on the *back* of a dielectric surface (the ray travels along the
+  outward normal, so it was inside that object) is attenuated by ``exp(t log Kt)`` of that
+  object's material. This makes every closed object its own medium; objects must not overlap.
+- Derivatives: lobe choice, light choice and Russian roulette use stop-gradient values; sampled
+  directions are attached (see :mod:`glasspt.bsdf.bsdf`). The loop is a rolled ``fori_loop``
+  with an alive mask, which has a reverse-mode derivative.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from .. import bsdf
+from ..lights import cone_pdf, sample_cone
+from ..mathutil import dot, luminance, safe_div, safe_log
+from .device_scene import DeviceGeometry, DeviceMaterials
+from .intersect import SPHERE, closest_hit
+from .rng import uniforms
+
+
+class TraceConfig(NamedTuple):
+    """Static settings of the integrator (hashable: part of the jit cache key)."""
+
+    max_depth: int = 8
+    rr_depth: int = 3
+    mis: str = "power"  # power | balance | nee | bsdf
+    ndf: str = "phong"
+    fresnel: str = "schlick"
+
+    @property
+    def bsdf(self) -> bsdf.BsdfConfig:
+        return bsdf.BsdfConfig(self.ndf, self.fresnel)
+
+
+class LightTable(NamedTuple):
+    """Emissive spheres and their selection probabilities (stop-gradient, proportional to power)."""
+
+    sphere: Array  # (NL,) int32 sphere index of each light
+    prob: Array  # (NL,) selection probability
+    cdf: Array  # (NL,) cumulative of prob
+    sphere_prob: Array  # (S,) selection probability of each sphere (0 if not a light)
+
+
+def light_table(mats: DeviceMaterials, geo: DeviceGeometry, light_spheres: Array) -> LightTable:
+    em = mats.emission[geo.sphere_material[light_spheres]]
+    r = geo.sphere_radius[light_spheres]
+    power = jax.lax.stop_gradient(jnp.maximum(luminance(em), 0.0) * r * r)
+    prob = safe_div(power, jnp.sum(power))
+    cdf = jnp.cumsum(prob)
+    sphere_prob = jnp.zeros(geo.sphere_radius.shape[0], jnp.float32).at[light_spheres].set(prob)
+    return LightTable(light_spheres, prob, cdf, sphere_prob)
+
+
+def mis_weight(p_this: Array, p_other: Array, mode: str) -> Array:
+    """Weight of the strategy with pdf ``p_this`` against the one with ``p_other``."""
+    if mode == "balance":
+        return safe_div(p_this, p_this + p_other)
+    if mode == "power":
+        a, b = p_this * p_this, p_other * p_other
+        return safe_div(a, a + b)
+    return jnp.ones_like(p_this)
+
+
+def _material(mats: DeviceMaterials, i: Array) -> bsdf.SurfaceMaterial:
+    return bsdf.SurfaceMaterial(mats.Kd[i], mats.Ks[i], mats.alpha[i], mats.Kt[i], mats.ior[i])
+
+
+def offset_origin(p: Array, ng: Array, direction: Array) -> Array:
+    """Move ``p`` off the surface along the geometric normal, to the side ``direction`` leaves on."""
+    eps = 1e-4 * (1.0 + jnp.max(jnp.abs(p)))
+    side = jnp.where(dot(direction, ng) >= 0.0, 1.0, -1.0)
+    return p + (eps * side) * ng
+
+
+class _State(NamedTuple):
+    o: Array
+    d: Array
+    beta: Array
+    radiance: Array
+    alive: Array
+    prev_p: Array
+    prev_pdf: Array
+
+
+def trace(
+    mats: DeviceMaterials,
+    geo: DeviceGeometry,
+    lights: LightTable,
+    backend,
+    cfg: TraceConfig,
+    key: Array,
+    o: Array,
+    d: Array,
+) -> Array:
+    """Radiance (3,) arriving at ``o`` from direction ``-d`` along one random path named ``key``."""
+    use_nee = cfg.mis != "bsdf" and lights.sphere.shape[0] > 0
+    bcfg = cfg.bsdf
+
+    def body(i, s: _State) -> _State:
+        hit = closest_hit(geo, backend, s.o, s.d)
+        alive = s.alive & hit.found
+        mat = _material(mats, hit.material)
+        v = -s.d
+
+        inside = dot(s.d, hit.ng) > 0.0
+        dielectric = jnp.max(mat.Kt) > 0.0
+        beer = jnp.exp(hit.t * safe_log(mat.Kt))
+        beta = jnp.where(inside & dielectric & alive, s.beta * beer, s.beta)
+
+        # Emission found by the previous BSDF sample (or the camera ray).
+        sphere_i = jnp.maximum(hit.index, 0)
+        is_light = (hit.kind == SPHERE) & (lights.sphere_prob[sphere_i] > 0.0)
+        p_light = lights.sphere_prob[sphere_i] * cone_pdf(
+            s.prev_p, geo.sphere_center[sphere_i], geo.sphere_radius[sphere_i]
+        ) if geo.sphere_center.shape[0] > 0 else jnp.float32(0.0)
+        if cfg.mis == "nee":
+            w_emit = jnp.where(is_light, 0.0, 1.0)
+        elif cfg.mis == "bsdf":
+            w_emit = jnp.float32(1.0)
+        else:
+            w_emit = jnp.where(is_light, mis_weight(s.prev_pdf, p_light, cfg.mis), 1.0)
+        w_emit = jnp.where(i == 0, 1.0, w_emit)
+        emitted = mats.emission[hit.material]
+        radiance = s.radiance + jnp.where(alive, beta * emitted * w_emit, 0.0)
+
+        scatter = alive & (i < cfg.max_depth)
+        u = uniforms(key, 8 + 8 * i, 7)
+
+        if use_nee:
+            j = jnp.minimum(jnp.searchsorted(lights.cdf, u[0], side="right"), lights.sphere.shape[0] - 1)
+            li = lights.sphere[j]
+            c, r = geo.sphere_center[li], geo.sphere_radius[li]
+            wl, p_cone = sample_cone(hit.p, c, r, u[1:3])
+            shadow = closest_hit(geo, backend, offset_origin(hit.p, hit.ng, wl), wl)
+            visible = (shadow.kind == SPHERE) & (shadow.index == li)
+            f, p_bsdf = bsdf.eval_and_pdf(v, wl, hit.ng, hit.ns, mat, bcfg)
+            p_l = lights.prob[j] * p_cone
+            w = mis_weight(p_l, p_bsdf, cfg.mis)
+            le = mats.emission[geo.sphere_material[li]]
+            contrib = beta * f * jnp.abs(dot(wl, hit.ns)) * le * safe_div(w, p_l)
+            radiance = radiance + jnp.where(scatter & visible & (p_l > 0.0), contrib, 0.0)
+
+        smp = bsdf.sample(v, hit.ng, hit.ns, mat, u[3:6], bcfg)
+        weight = smp.f * safe_div(jnp.abs(dot(smp.direction, hit.ns)), smp.pdf)
+        beta = beta * weight
+        alive = scatter & (smp.pdf > 0.0)
+
+        # Russian roulette on the stop-gradient throughput.
+        q = jnp.clip(jnp.max(jax.lax.stop_gradient(beta)), 0.05, 1.0)
+        roulette = i >= cfg.rr_depth
+        alive = alive & jnp.where(roulette, u[6] < q, True)
+        beta = jnp.where(roulette, beta / q, beta)
+
+        o = offset_origin(hit.p, hit.ng, smp.direction)
+        return _State(o, smp.direction, beta, radiance, alive, hit.p, smp.pdf)
+
+    zero3 = jnp.zeros(3, jnp.float32)
+    s0 = _State(o, d, jnp.ones(3, jnp.float32), zero3, jnp.asarray(True), o, jnp.float32(0.0))
+    return jax.lax.fori_loop(0, cfg.max_depth + 1, body, s0).radiance

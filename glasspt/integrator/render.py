@@ -1,0 +1,195 @@
+"""Whole-image rendering: batches of samples accumulated into a linear RGB image.
+
+One flat ``vmap`` over (pixel, sample) pairs traces a batch of whole passes (every pixel once per
+pass); batches are accumulated on the host side of a Python loop, so memory does not grow with
+spp. A :class:`Renderer` holds the jit-compiled pass function for one scene and one static
+configuration, so repeated renders (other seeds, other materials, gradients) reuse it.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from functools import partial
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from ..geometry.backend import make_backend
+from ..scene.types import Scene
+from .camera import CameraFrame, camera_frame, primary_ray
+from .device_scene import DeviceGeometry, DeviceMaterials, device_geometry, device_materials
+from .path import TraceConfig, light_table, trace
+from .rng import path_key, uniforms
+
+DEFAULT_BATCH_PATHS = 1 << 17
+
+
+def enable_compilation_cache(path: str | None = None) -> None:
+    """Turn on JAX's persistent compilation cache (default ``~/.cache/glasspt/jax``)."""
+    path = path or os.environ.get("GLASSPT_JAX_CACHE", os.path.expanduser("~/.cache/glasspt/jax"))
+    try:
+        os.makedirs(path, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    except (OSError, AttributeError):  # a read-only home or an old jax: run without the cache
+        pass
+
+
+@dataclass
+class RenderStats:
+    """What a render cost: wall times in seconds and throughput in samples (camera paths) / s."""
+
+    spp: int
+    paths: int
+    compile_s: float
+    render_s: float
+    batches: int
+
+    @property
+    def samples_per_s(self) -> float:
+        return self.paths / self.render_s if self.render_s > 0 else float("nan")
+
+
+def _pass_function(cfg: TraceConfig, frame: CameraFrame, width: int, height: int, passes: int, backend):
+    """Build fn(mats, geo, light_spheres, seed, first_sample) -> (H*W, 3) sum of ``passes`` samples."""
+    npix = width * height
+
+    def one(mats, geo, lights, seed, first_sample, flat):
+        pixel = flat % npix
+        sample = first_sample + flat // npix
+        key = path_key(seed, pixel, sample)
+        jitter = uniforms(key, 0, 2)
+        o, d = primary_ray(frame, pixel % width, pixel // width, jitter, width, height)
+        return trace(mats, geo, lights, backend, cfg, key, o, d)
+
+    def fn(mats: DeviceMaterials, geo: DeviceGeometry, light_spheres: Array, seed, first_sample):
+        lights = light_table(mats, geo, light_spheres)
+        flat = jnp.arange(passes * npix, dtype=jnp.int32)
+        rad = jax.vmap(one, in_axes=(None, None, None, None, None, 0))(
+            mats, geo, lights, seed, first_sample, flat
+        )
+        return rad.reshape(passes, npix, 3).sum(axis=0)
+
+    return fn
+
+
+@dataclass
+class Renderer:
+    """A scene prepared for rendering: device arrays, mesh backend and compiled pass functions.
+
+    ``width``/``height`` override the scene's film. ``backend`` overrides the scene's
+    ``render.mesh_backend``. ``batch_paths`` bounds the number of paths traced per jit call.
+    """
+
+    scene: Scene
+    width: int | None = None
+    height: int | None = None
+    max_depth: int | None = None
+    mis: str | None = None
+    backend: str | None = None
+    batch_paths: int = DEFAULT_BATCH_PATHS
+    _fns: dict = field(default_factory=dict, repr=False)
+    _compiled: dict = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        st = self.scene.settings
+        self.width = int(self.width or self.scene.film.width)
+        self.height = int(self.height or self.scene.film.height)
+        self.cfg = TraceConfig(
+            max_depth=int(self.max_depth if self.max_depth is not None else st.max_depth),
+            rr_depth=st.rr_depth,
+            mis=self.mis or st.mis,
+            ndf=st.ndf,
+            fresnel=st.fresnel,
+        )
+        self.frame = camera_frame(self.scene.camera, self.width, self.height)
+        self.geometry = device_geometry(self.scene)
+        self.materials = device_materials(self.scene.materials)
+        mats = self.scene.materials
+        emissive = np.max(mats.emission, axis=1) > 0 if len(mats.names) else np.zeros(0, bool)
+        sph_mat = self.scene.spheres.material
+        self.light_spheres = jnp.asarray(np.nonzero(emissive[sph_mat])[0] if len(sph_mat) else [], jnp.int32)
+        tris = self.scene.triangles.vertices
+        kind = self.backend or st.mesh_backend
+        self.mesh_backend = make_backend(kind, np.asarray(tris, np.float32)) if len(tris) else None
+        self.backend_name = self.mesh_backend.name if self.mesh_backend is not None else "none"
+
+    @property
+    def npix(self) -> int:
+        return self.width * self.height
+
+    def passes_per_batch(self, spp: int) -> int:
+        return int(max(1, min(spp, self.batch_paths // self.npix)))
+
+    def pass_fn(self, passes: int) -> Callable:
+        """The jitted function tracing ``passes`` samples per pixel (compiled once per value)."""
+        if passes not in self._fns:
+            fn = _pass_function(self.cfg, self.frame, self.width, self.height, passes, self.mesh_backend)
+            self._fns[passes] = jax.jit(fn)
+        return self._fns[passes]
+
+    def batches(self, spp: int) -> list[tuple[int, int]]:
+        """(first_sample, passes) of each batch; every batch but the last is full."""
+        k = self.passes_per_batch(spp)
+        out, s = [], 0
+        while s < spp:
+            n = min(k, spp - s)
+            out.append((s, n))
+            s += n
+        return out
+
+    def render(
+        self,
+        spp: int,
+        seed: int = 0,
+        materials: DeviceMaterials | None = None,
+        progress: Callable[[int, int], None] | None = None,
+    ) -> tuple[np.ndarray, RenderStats]:
+        """Render ``spp`` samples per pixel; returns the (H, W, 3) float32 mean and the stats.
+
+        ``progress(done_spp, spp)`` is called after each batch. The compile time of the first
+        batch (and of a shorter last batch) is reported separately from the render time.
+        """
+        mats = self.materials if materials is None else materials
+        acc = np.zeros((self.npix, 3), np.float64)
+        compile_s = render_s = 0.0
+        timed_paths = 0
+        done = 0
+        for first, n in self.batches(spp):
+            args = (mats, self.geometry, self.light_spheres, jnp.uint32(seed), jnp.int32(first))
+            if n not in self._compiled:
+                t0 = time.perf_counter()
+                self._compiled[n] = self.pass_fn(n).lower(*args).compile()
+                compile_s += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            out = np.asarray(jax.block_until_ready(self._compiled[n](*args)))
+            render_s += time.perf_counter() - t0
+            timed_paths += n * self.npix
+            acc += out
+            done += n
+            if progress is not None:
+                progress(done, spp)
+        img = (acc / spp).astype(np.float32).reshape(self.height, self.width, 3)
+        stats = RenderStats(spp, timed_paths, compile_s, render_s, len(self.batches(spp)))
+        return img, stats
+
+    def render_jax(self, materials: DeviceMaterials, spp: int, seed: int | Array = 0) -> Array:
+        """Differentiable render: (H, W, 3) mean of ``spp`` samples as a JAX array."""
+        total = jnp.zeros((self.npix, 3), jnp.float32)
+        for first, n in self.batches(spp):
+            fn = self.pass_fn(n)
+            total = total + fn(materials, self.geometry, self.light_spheres, jnp.uint32(seed), jnp.int32(first))
+        return (total / spp).reshape(self.height, self.width, 3)
+
+
+def render(scene: Scene, spp: int | None = None, seed: int | None = None, **kwargs) -> np.ndarray:
+    """Render ``scene`` to a linear RGB (H, W, 3) float32 array (spp/seed default to the scene's)."""
+    r = Renderer(scene, **kwargs)
+    img, _ = r.render(spp or scene.settings.spp, scene.settings.seed if seed is None else seed)
+    return img

@@ -1,0 +1,124 @@
+"""Plain data classes describing a loaded scene, in host (numpy) arrays.
+
+Units and conventions:
+- lengths are in scene units (whatever the file uses), angles in degrees in files;
+- colours are linear RGB; ``Kt`` is the fraction of light left after one scene unit inside the
+  medium (Beer's law), ``emission`` is radiance (W sr^-1 m^-2 per channel, unbounded);
+- every normal stored here points out of its object; a triangle's geometric normal follows its
+  winding, ``(v1 - v0) x (v2 - v0)``.
+
+These arrays are turned into device arrays by :mod:`glasspt.integrator.device_scene`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+MATERIAL_FIELDS: tuple[str, ...] = ("Kd", "Ks", "alpha", "Kt", "ior", "emission")
+"""The fields of a material, in the order of :class:`Materials`."""
+
+COLOUR_FIELDS: tuple[str, ...] = ("Kd", "Ks", "Kt", "emission")
+SCALAR_FIELDS: tuple[str, ...] = ("alpha", "ior")
+
+MIS_MODES: tuple[str, ...] = ("power", "balance", "nee", "bsdf")
+NDFS: tuple[str, ...] = ("phong", "beckmann", "ggx")
+FRESNELS: tuple[str, ...] = ("schlick", "exact")
+MESH_BACKENDS: tuple[str, ...] = ("auto", "brute", "embree", "bvh")
+
+
+@dataclass(frozen=True)
+class Film:
+    width: int
+    height: int
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Pinhole camera. ``fov`` is the full vertical field of view in degrees, in (0, 180)."""
+
+    eye: np.ndarray  # (3,)
+    target: np.ndarray  # (3,)
+    up: np.ndarray  # (3,)
+    fov: float
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    spp: int = 16
+    max_depth: int = 8
+    seed: int = 0
+    mis: str = "power"  # one of MIS_MODES
+    rr_depth: int = 3  # Russian roulette starts after this many bounces
+    ndf: str = "phong"  # one of NDFS
+    fresnel: str = "schlick"  # one of FRESNELS
+    mesh_backend: str = "auto"  # one of MESH_BACKENDS
+
+
+@dataclass
+class Materials:
+    """Material table; row ``i`` is the material named ``names[i]``. float32 arrays."""
+
+    names: list[str]
+    Kd: np.ndarray  # (M, 3)
+    Ks: np.ndarray  # (M, 3)
+    alpha: np.ndarray  # (M,) Phong exponent of the microfacet NDF
+    Kt: np.ndarray  # (M, 3)
+    ior: np.ndarray  # (M,)
+    emission: np.ndarray  # (M, 3)
+
+    def index(self, name: str) -> int:
+        return self.names.index(name)
+
+
+@dataclass
+class Spheres:
+    center: np.ndarray  # (S, 3) float32
+    radius: np.ndarray  # (S,) float32
+    material: np.ndarray  # (S,) int32
+
+
+@dataclass
+class Quads:
+    """Parallelograms ``corner + a*edge1 + b*edge2`` for a, b in [0, 1]; normal edge1 x edge2."""
+
+    corner: np.ndarray  # (Q, 3) float32
+    edge1: np.ndarray  # (Q, 3) float32
+    edge2: np.ndarray  # (Q, 3) float32
+    material: np.ndarray  # (Q,) int32
+
+
+@dataclass
+class Triangles:
+    """All mesh triangles of the scene, in world space."""
+
+    vertices: np.ndarray  # (T, 3, 3) float32: triangle, corner, xyz
+    normals: np.ndarray  # (T, 3, 3) float32: per-corner shading normals (unit, outward)
+    material: np.ndarray  # (T,) int32
+    smooth: np.ndarray  # (T,) bool: interpolate ``normals`` (True) or use the face normal
+
+
+@dataclass
+class MeshInfo:
+    """What loading (and repairing) one mesh did, for reports and tests."""
+
+    file: str
+    triangles: int
+    watertight: bool
+    holes_filled: int
+    had_vertex_normals: bool
+
+
+@dataclass
+class Scene:
+    path: Path | None
+    film: Film
+    camera: Camera
+    settings: RenderSettings
+    materials: Materials
+    spheres: Spheres
+    quads: Quads
+    triangles: Triangles
+    meshes: list[MeshInfo] = field(default_factory=list)
