@@ -1,0 +1,14 @@
+"""Image files: linear float EXR (:mod:`.exr`) and tonemapped sRGB PNG previews (:mod:`.png`)."""
+
+from .exr import read_exr, read_exr_channels, read_exr_rgb, write_exr
+from .png import encode_png, linear_to_srgb8, write_png
+
+__all__ = [
+    "encode_png",
+    "linear_to_srgb8",
+    "read_exr",
+    "read_exr_channels",
+    "read_exr_rgb",
+    "write_exr",
+    "write_png",
+]

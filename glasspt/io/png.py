@@ -1,0 +1,85 @@
+"""8-bit sRGB PNG previews of linear renders, with a tiny numpy + zlib encoder (no Pillow).
+
+Tonemapping: ``x * 2**exposure``, clipped to [0, 1], sRGB OETF (IEC 61966-2-1), rounded to
+8 bits. NaN pixels become black, +Inf white. Writes are atomic (temporary file in the target
+folder, then ``os.replace``).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import struct
+import tempfile
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+from glasspt.errors import ImageError
+
+__all__ = ["encode_png", "linear_to_srgb8", "write_png"]
+
+_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def linear_to_srgb8(rgb_linear: np.ndarray, exposure: float = 0.0) -> np.ndarray:
+    """Tonemap linear RGB to uint8 sRGB: scale by ``2**exposure`` (stops), clip to [0, 1],
+    apply the sRGB OETF, round. Same shape as the input."""
+    x = np.asarray(rgb_linear, dtype=np.float64) * (2.0 ** float(exposure))
+    x = np.nan_to_num(x, nan=0.0, posinf=1.0, neginf=0.0)
+    x = np.clip(x, 0.0, 1.0)
+    s = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
+    return np.clip(np.round(s * 255.0), 0, 255).astype(np.uint8)
+
+
+def _chunk(kind: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+
+def encode_png(rgb8: np.ndarray) -> bytes:
+    """Encode a ``(H, W, 3)`` uint8 image as PNG bytes (8-bit RGB, no filtering, zlib level 6)."""
+    a = np.asarray(rgb8)
+    if a.ndim != 3 or a.shape[2] != 3 or a.dtype != np.uint8 or a.shape[0] < 1 or a.shape[1] < 1:
+        raise ValueError(f"encode_png needs a (H, W, 3) uint8 array (got {a.shape} {a.dtype})")
+    h, w, _ = a.shape
+    rows = np.concatenate([np.zeros((h, 1), np.uint8), np.ascontiguousarray(a).reshape(h, w * 3)], axis=1)
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)  # 8-bit, colour type 2 (RGB)
+    return (
+        _SIGNATURE
+        + _chunk(b"IHDR", ihdr)
+        + _chunk(b"IDAT", zlib.compress(rows.tobytes(), 6))
+        + _chunk(b"IEND", b"")
+    )
+
+
+def write_png(path: str | Path, rgb_linear: np.ndarray, exposure: float = 0.0) -> None:
+    """Write a tonemapped sRGB preview of a linear ``(H, W, 3)`` image (see module docstring).
+
+    ``exposure`` is in stops (+1 doubles the brightness). Raises :class:`ImageError` for a bad
+    shape, a non-finite exposure or an unwritable file.
+    """
+    p = Path(path)
+    a = np.asarray(rgb_linear)
+    if a.ndim != 3 or a.shape[2] != 3 or a.shape[0] < 1 or a.shape[1] < 1:
+        raise ImageError(str(p), f"image to write must have shape (H, W, 3) (got {a.shape})")
+    if isinstance(exposure, bool) or not math.isfinite(float(exposure)):
+        raise ImageError(str(p), f"exposure must be a finite number (got {exposure!r})")
+    data = encode_png(linear_to_srgb8(a, exposure))
+
+    folder = p.parent if str(p.parent) else Path(".")
+    if not folder.is_dir():
+        raise ImageError(str(p), f"cannot write: folder {folder} does not exist")
+    tmp = None
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp.png", dir=folder)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, p)
+    except OSError as e:
+        if tmp is not None:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+        raise ImageError(str(p), f"cannot write PNG: {e.strerror or e}") from None

@@ -1,0 +1,46 @@
+"""Scene description: data classes (:mod:`.types`), the TOML loader (:mod:`.loader`) and mesh
+loading / repair (:mod:`.meshes`)."""
+
+from .loader import load_scene, parse_scene
+from .meshes import load_mesh, rotation_matrix
+from .types import (
+    COLOUR_FIELDS,
+    FRESNELS,
+    MATERIAL_FIELDS,
+    MESH_BACKENDS,
+    MIS_MODES,
+    NDFS,
+    SCALAR_FIELDS,
+    Camera,
+    Film,
+    Materials,
+    MeshInfo,
+    Quads,
+    RenderSettings,
+    Scene,
+    Spheres,
+    Triangles,
+)
+
+__all__ = [
+    "COLOUR_FIELDS",
+    "FRESNELS",
+    "MATERIAL_FIELDS",
+    "MESH_BACKENDS",
+    "MIS_MODES",
+    "NDFS",
+    "SCALAR_FIELDS",
+    "Camera",
+    "Film",
+    "Materials",
+    "MeshInfo",
+    "Quads",
+    "RenderSettings",
+    "Scene",
+    "Spheres",
+    "Triangles",
+    "load_mesh",
+    "load_scene",
+    "parse_scene",
+    "rotation_matrix",
+]

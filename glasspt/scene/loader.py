@@ -1,0 +1,540 @@
+"""Reading and validating TOML scene files into :class:`~glasspt.scene.types.Scene`.
+
+File format (every key listed; any other key, anywhere, is an error)::
+
+    [film]                       # required
+    width = 256                  # positive integers (pixels)
+    height = 256
+
+    [camera]                     # required
+    eye = [0, 1, 3.4]            # position, scene units
+    target = [0, 1, 0]           # a point looked at (not equal to eye)
+    up = [0, 1, 0]               # optional, default [0, 1, 0]; not parallel to target - eye
+    fov = 40.0                   # full vertical field of view, degrees, in (0, 180)
+
+    [render]                     # optional, as is every key in it (defaults: RenderSettings)
+    spp = 16                     # samples per pixel, >= 1
+    max_depth = 8                # >= 1
+    seed = 0                     # 0 <= seed < 2**32
+    mis = "power"                # "power" | "balance" | "nee" | "bsdf"
+    rr_depth = 3                 # >= 0
+    ndf = "phong"                # "phong" | "beckmann" | "ggx"
+    fresnel = "schlick"          # "schlick" | "exact"
+    mesh_backend = "auto"        # "auto" | "brute" | "embree" | "bvh"
+
+    [materials.NAME]             # every key optional
+    Kd = [r, g, b]               # diffuse albedo, each channel in [0, 1], default 0
+    Ks = [r, g, b]               # specular albedo, in [0, 1], default 0
+    alpha = 50.0                 # Phong exponent of the NDF, >= 0, default 1
+    Kt = [r, g, b]               # transmittance per scene unit of path inside, [0, 1], default 0
+    ior = 1.5                    # index of refraction, > 0, default 1
+    emission = [r, g, b]         # emitted radiance, >= 0 (unbounded), default 0
+    # a colour may also be one number, meaning grey: Kd = 0.5
+
+    [[shapes]]                   # at least one; each may have name = "..." (informational)
+    type = "sphere"              # center = [x, y, z], radius > 0
+    type = "quad"                # corner, edge1, edge2: normal = edge1 x edge2 (non-degenerate)
+    type = "box"                 # min, max (max > min per axis), optional rotate = [rx, ry, rz]
+                                 # degrees about the box centre; becomes 6 outward quads
+    type = "mesh"                # file (relative to the scene file's folder), optional
+                                 # scale = s or [sx, sy, sz] (non-zero), rotate = [rx, ry, rz]
+                                 # degrees (X then Y then Z, about the origin, after scale),
+                                 # translate = [x, y, z], normals = "vertex" | "face"
+    material = "NAME"            # every shape: a name from [materials]
+
+Numbers: integers are accepted where floats are expected, booleans never; NaN and Inf are
+errors. Vectors have exactly 3 components. Every problem raises
+:class:`~glasspt.errors.SceneError` naming the file and the dotted field, e.g.
+``shapes[2].radius`` or ``materials.glass.ior``.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from glasspt.errors import SceneError
+
+from .meshes import load_mesh, rotation_matrix
+from .types import (
+    COLOUR_FIELDS,
+    FRESNELS,
+    MATERIAL_FIELDS,
+    MESH_BACKENDS,
+    MIS_MODES,
+    NDFS,
+    Camera,
+    Film,
+    Materials,
+    MeshInfo,
+    Quads,
+    RenderSettings,
+    Scene,
+    Spheres,
+    Triangles,
+)
+
+__all__ = ["load_scene", "parse_scene"]
+
+_TOP_KEYS = ("film", "camera", "render", "materials", "shapes")
+_FILM_KEYS = ("width", "height")
+_CAMERA_KEYS = ("eye", "target", "up", "fov")
+_RENDER_KEYS = ("spp", "max_depth", "seed", "mis", "rr_depth", "ndf", "fresnel", "mesh_backend")
+_SHAPE_KEYS = {
+    "sphere": ("center", "radius"),
+    "quad": ("corner", "edge1", "edge2"),
+    "box": ("min", "max", "rotate"),
+    "mesh": ("file", "scale", "rotate", "translate", "normals"),
+}
+_SHAPE_COMMON = ("type", "material", "name")
+_REQUIRED = {
+    "sphere": ("center", "radius"),
+    "quad": ("corner", "edge1", "edge2"),
+    "box": ("min", "max"),
+    "mesh": ("file",),
+}
+_MATERIAL_DEFAULTS = {
+    "Kd": 0.0,
+    "Ks": 0.0,
+    "alpha": 1.0,
+    "Kt": 0.0,
+    "ior": 1.0,
+    "emission": 0.0,
+}
+
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+_PARALLEL_EPS = 1e-6  # |a x b| <= eps |a| |b| counts as parallel / degenerate
+
+
+def _describe(value: Any) -> str:
+    """A short description of a TOML value for error messages."""
+    if isinstance(value, bool):
+        return f"boolean {str(value).lower()}"
+    if isinstance(value, str):
+        return f"string {value!r}"
+    if isinstance(value, dict):
+        return "a table"
+    if isinstance(value, list):
+        return f"an array of length {len(value)}"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    return type(value).__name__
+
+
+class _Checker:
+    """Validation helpers that raise :class:`SceneError` for one scene file."""
+
+    def __init__(self, file: str):
+        self.file = file
+
+    def fail(self, field: str, message: str) -> SceneError:
+        return SceneError(self.file, field, message)
+
+    # --- containers -------------------------------------------------------------------------
+
+    def table(self, value: Any, field: str, allowed: tuple[str, ...]) -> dict[str, Any]:
+        if not isinstance(value, dict):
+            raise self.fail(field, f"must be a table (got {_describe(value)})")
+        for key in value:
+            if key not in allowed:
+                where = f"{field}.{key}" if field else key
+                raise self.fail(where, f"unknown key (expected one of: {', '.join(allowed)})")
+        return value
+
+    def require(self, table: dict[str, Any], field: str, keys: tuple[str, ...]) -> None:
+        for key in keys:
+            if key not in table:
+                where = f"{field}.{key}" if field else key
+                raise self.fail(where, "missing (required)")
+
+    # --- scalars ----------------------------------------------------------------------------
+
+    def number(self, value: Any, field: str) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise self.fail(field, f"must be a number (got {_describe(value)})")
+        x = float(value) if not isinstance(value, int) or abs(value) < 2**1023 else math.inf
+        if not math.isfinite(x):
+            raise self.fail(field, f"must be finite (got {value!r})")
+        if abs(x) > _FLOAT32_MAX:
+            raise self.fail(field, f"is too large for float32 (got {x:g})")
+        return x
+
+    def real(
+        self,
+        value: Any,
+        field: str,
+        *,
+        gt: float | None = None,
+        ge: float | None = None,
+        lt: float | None = None,
+        le: float | None = None,
+    ) -> float:
+        x = self.number(value, field)
+        if gt is not None and not x > gt:
+            raise self.fail(field, f"must be > {gt:g} (got {x:g})")
+        if ge is not None and not x >= ge:
+            raise self.fail(field, f"must be >= {ge:g} (got {x:g})")
+        if lt is not None and not x < lt:
+            raise self.fail(field, f"must be < {lt:g} (got {x:g})")
+        if le is not None and not x <= le:
+            raise self.fail(field, f"must be <= {le:g} (got {x:g})")
+        return x
+
+    def integer(self, value: Any, field: str, *, ge: int | None = None, lt: int | None = None) -> int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.fail(field, f"must be an integer (got {_describe(value)})")
+        if ge is not None and value < ge:
+            raise self.fail(field, f"must be >= {ge} (got {value})")
+        if lt is not None and value >= lt:
+            raise self.fail(field, f"must be < {lt} (got {value})")
+        return int(value)
+
+    def string(self, value: Any, field: str) -> str:
+        if not isinstance(value, str):
+            raise self.fail(field, f"must be a string (got {_describe(value)})")
+        return value
+
+    def choice(self, value: Any, field: str, options: tuple[str, ...]) -> str:
+        s = self.string(value, field)
+        if s not in options:
+            opts = ", ".join(f'"{o}"' for o in options)
+            raise self.fail(field, f"must be one of {opts} (got {s!r})")
+        return s
+
+    # --- vectors ----------------------------------------------------------------------------
+
+    def vec3(self, value: Any, field: str) -> np.ndarray:
+        if not isinstance(value, list):
+            raise self.fail(field, f"must be an array of 3 numbers (got {_describe(value)})")
+        if len(value) != 3:
+            raise self.fail(field, f"must have 3 components (got {len(value)})")
+        return np.array([self.number(x, f"{field}[{i}]") for i, x in enumerate(value)], dtype=np.float64)
+
+    def colour(self, value: Any, field: str, *, upper: float | None) -> np.ndarray:
+        """A colour: 3 numbers, or one number meaning grey; each in [0, upper] (no upper if None)."""
+        if isinstance(value, list):
+            c = self.vec3(value, field)
+        elif isinstance(value, (int, float)) and not isinstance(value, bool):
+            c = np.full(3, self.number(value, field))
+        else:
+            raise self.fail(field, f"must be a colour: a number or an array of 3 numbers (got {_describe(value)})")
+        rng = f"[0, {upper:g}]" if upper is not None else ">= 0"
+        for i, x in enumerate(c):
+            if x < 0 or (upper is not None and x > upper):
+                where = f"{field}[{i}]" if isinstance(value, list) else field
+                raise self.fail(where, f"must be in {rng} (got {x:g})")
+        return c
+
+    def nonzero_vec(self, value: Any, field: str) -> np.ndarray:
+        v = self.vec3(value, field)
+        if not np.any(v != 0):
+            raise self.fail(field, "must not be the zero vector")
+        return v
+
+
+def _parallel(a: np.ndarray, b: np.ndarray) -> bool:
+    na, nb = np.linalg.norm(a), np.linalg.norm(b)
+    if na == 0 or nb == 0:
+        return True
+    return bool(np.linalg.norm(np.cross(a, b)) <= _PARALLEL_EPS * na * nb)
+
+
+# --------------------------------------------------------------------------------------------
+# sections
+
+
+def _parse_film(ck: _Checker, data: dict[str, Any]) -> Film:
+    if "film" not in data:
+        raise ck.fail("film", "missing (required table with width and height)")
+    t = ck.table(data["film"], "film", _FILM_KEYS)
+    ck.require(t, "film", _FILM_KEYS)
+    return Film(
+        width=ck.integer(t["width"], "film.width", ge=1),
+        height=ck.integer(t["height"], "film.height", ge=1),
+    )
+
+
+def _parse_camera(ck: _Checker, data: dict[str, Any]) -> Camera:
+    if "camera" not in data:
+        raise ck.fail("camera", "missing (required table with eye, target, fov)")
+    t = ck.table(data["camera"], "camera", _CAMERA_KEYS)
+    ck.require(t, "camera", ("eye", "target", "fov"))
+    eye = ck.vec3(t["eye"], "camera.eye")
+    target = ck.vec3(t["target"], "camera.target")
+    up = ck.nonzero_vec(t["up"], "camera.up") if "up" in t else np.array([0.0, 1.0, 0.0])
+    fov = ck.real(t["fov"], "camera.fov", gt=0.0, lt=180.0)
+    view = target - eye
+    if not np.any(view != 0):
+        raise ck.fail("camera.target", "must differ from camera.eye")
+    if _parallel(up, view):
+        raise ck.fail("camera.up", "must not be parallel to target - eye")
+    if not np.all(np.isfinite(view)):
+        raise ck.fail("camera.target", "target - eye overflows")
+    return Camera(
+        eye=eye.astype(np.float32),
+        target=target.astype(np.float32),
+        up=up.astype(np.float32),
+        fov=float(fov),
+    )
+
+
+def _parse_render(ck: _Checker, data: dict[str, Any]) -> RenderSettings:
+    if "render" not in data:
+        return RenderSettings()
+    t = ck.table(data["render"], "render", _RENDER_KEYS)
+    kw: dict[str, Any] = {}
+    if "spp" in t:
+        kw["spp"] = ck.integer(t["spp"], "render.spp", ge=1)
+    if "max_depth" in t:
+        kw["max_depth"] = ck.integer(t["max_depth"], "render.max_depth", ge=1)
+    if "seed" in t:
+        kw["seed"] = ck.integer(t["seed"], "render.seed", ge=0, lt=2**32)
+    if "rr_depth" in t:
+        kw["rr_depth"] = ck.integer(t["rr_depth"], "render.rr_depth", ge=0)
+    for key, options in (("mis", MIS_MODES), ("ndf", NDFS), ("fresnel", FRESNELS), ("mesh_backend", MESH_BACKENDS)):
+        if key in t:
+            kw[key] = ck.choice(t[key], f"render.{key}", options)
+    return RenderSettings(**kw)
+
+
+def _parse_materials(ck: _Checker, data: dict[str, Any]) -> Materials:
+    raw = data.get("materials", {})
+    if not isinstance(raw, dict):
+        raise ck.fail("materials", f"must be a table of materials (got {_describe(raw)})")
+    rows: dict[str, dict[str, Any]] = {}
+    for name, value in raw.items():
+        field = f"materials.{name}"
+        if not name:
+            raise ck.fail(field, "material name must not be empty")
+        t = ck.table(value, field, MATERIAL_FIELDS)
+        row: dict[str, Any] = {}
+        for key in MATERIAL_FIELDS:
+            v = t.get(key, _MATERIAL_DEFAULTS[key])
+            f = f"{field}.{key}"
+            if key in COLOUR_FIELDS:
+                row[key] = ck.colour(v, f, upper=None if key == "emission" else 1.0)
+            elif key == "alpha":
+                row[key] = ck.real(v, f, ge=0.0)
+            elif key == "ior":
+                row[key] = ck.real(v, f, gt=0.0)
+            else:  # pragma: no cover - MATERIAL_FIELDS and this function disagree
+                raise AssertionError(key)
+        rows[name] = row
+    names = list(rows)
+
+    def col(key: str) -> np.ndarray:
+        return np.array([rows[n][key] for n in names], dtype=np.float32).reshape(len(names), 3)
+
+    def scal(key: str) -> np.ndarray:
+        return np.array([rows[n][key] for n in names], dtype=np.float32).reshape(len(names))
+
+    return Materials(
+        names=names,
+        Kd=col("Kd"),
+        Ks=col("Ks"),
+        alpha=scal("alpha"),
+        Kt=col("Kt"),
+        ior=scal("ior"),
+        emission=col("emission"),
+    )
+
+
+def _box_quads(lo: np.ndarray, hi: np.ndarray, rotate: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """The 6 faces of a box as (corner, edge1, edge2), ``edge1 x edge2`` pointing out of the box.
+
+    The box ``[lo, hi]`` is rotated by ``rotate`` (degrees, X then Y then Z) about its centre.
+    """
+    c = 0.5 * (lo + hi)
+    h = 0.5 * (hi - lo)
+    ex, ey, ez = np.diag(2.0 * h)
+    m = -h  # local min corner
+    local = [
+        (np.array([h[0], -h[1], -h[2]]), ey, ez),  # +x: y x z = +x
+        (m, ez, ey),  # -x: z x y = -x
+        (np.array([-h[0], h[1], -h[2]]), ez, ex),  # +y: z x x = +y
+        (m, ex, ez),  # -y: x x z = -y
+        (np.array([-h[0], -h[1], h[2]]), ex, ey),  # +z: x x y = +z
+        (m, ey, ex),  # -z: y x x = -z
+    ]
+    r = rotation_matrix(rotate)
+    return [(r @ p + c, r @ e1, r @ e2) for p, e1, e2 in local]
+
+
+def _parse_shapes(ck: _Checker, data: dict[str, Any], materials: Materials, base: Path) -> tuple[Spheres, Quads, Triangles, list[MeshInfo]]:
+    if "shapes" not in data:
+        raise ck.fail("shapes", "missing: a scene needs at least one [[shapes]] entry")
+    shapes = data["shapes"]
+    if not isinstance(shapes, list):
+        raise ck.fail("shapes", f"must be an array of tables ([[shapes]]) (got {_describe(shapes)})")
+    if not shapes:
+        raise ck.fail("shapes", "a scene needs at least one shape")
+
+    sph_c, sph_r, sph_m = [], [], []
+    q_c, q_e1, q_e2, q_m = [], [], [], []
+    t_v, t_n, t_m, t_s = [], [], [], []
+    infos: list[MeshInfo] = []
+
+    for i, shape in enumerate(shapes):
+        field = f"shapes[{i}]"
+        if not isinstance(shape, dict):
+            raise ck.fail(field, f"must be a table (got {_describe(shape)})")
+        if "type" not in shape:
+            raise ck.fail(f"{field}.type", f"missing (one of: {', '.join(_SHAPE_KEYS)})")
+        kind = ck.choice(shape["type"], f"{field}.type", tuple(_SHAPE_KEYS))
+        t = ck.table(shape, field, _SHAPE_COMMON + _SHAPE_KEYS[kind])
+        ck.require(t, field, _REQUIRED[kind] + ("material",))
+        if "name" in t:
+            ck.string(t["name"], f"{field}.name")
+        mname = ck.string(t["material"], f"{field}.material")
+        if mname not in materials.names:
+            known = ", ".join(materials.names) if materials.names else "none defined"
+            raise ck.fail(f"{field}.material", f"unknown material {mname!r} (known: {known})")
+        mat = materials.index(mname)
+
+        if kind == "sphere":
+            sph_c.append(ck.vec3(t["center"], f"{field}.center"))
+            sph_r.append(ck.real(t["radius"], f"{field}.radius", gt=0.0))
+            sph_m.append(mat)
+        elif kind == "quad":
+            corner = ck.vec3(t["corner"], f"{field}.corner")
+            e1 = ck.vec3(t["edge1"], f"{field}.edge1")
+            e2 = ck.vec3(t["edge2"], f"{field}.edge2")
+            if _parallel(e1, e2):
+                raise ck.fail(f"{field}.edge2", "edge1 and edge2 are zero or parallel: the quad is degenerate")
+            q_c.append(corner)
+            q_e1.append(e1)
+            q_e2.append(e2)
+            q_m.append(mat)
+        elif kind == "box":
+            lo = ck.vec3(t["min"], f"{field}.min")
+            hi = ck.vec3(t["max"], f"{field}.max")
+            for axis in range(3):
+                if not hi[axis] > lo[axis]:
+                    raise ck.fail(f"{field}.max", f"must exceed min on every axis (axis {'xyz'[axis]}: {hi[axis]:g} <= {lo[axis]:g})")
+            rot = ck.vec3(t["rotate"], f"{field}.rotate") if "rotate" in t else np.zeros(3)
+            for corner, e1, e2 in _box_quads(lo, hi, rot):
+                q_c.append(corner)
+                q_e1.append(e1)
+                q_e2.append(e2)
+                q_m.append(mat)
+        else:  # mesh
+            fname = ck.string(t["file"], f"{field}.file")
+            if not fname:
+                raise ck.fail(f"{field}.file", "must not be empty")
+            if "scale" in t:
+                s = t["scale"]
+                if isinstance(s, list):
+                    scale = ck.vec3(s, f"{field}.scale")
+                else:
+                    scale = np.full(3, ck.number(s, f"{field}.scale"))
+                if np.any(scale == 0):
+                    raise ck.fail(f"{field}.scale", "scale factors must be non-zero")
+            else:
+                scale = np.ones(3)
+            rot = ck.vec3(t["rotate"], f"{field}.rotate") if "rotate" in t else np.zeros(3)
+            trans = ck.vec3(t["translate"], f"{field}.translate") if "translate" in t else np.zeros(3)
+            normals = ck.choice(t["normals"], f"{field}.normals", ("vertex", "face")) if "normals" in t else "vertex"
+            path = Path(fname)
+            if not path.is_absolute():
+                path = base / path
+            placed = load_mesh(path, ck.file, f"{field}.file", scale=scale, rotate=rot, translate=trans, normals=normals)
+            t_v.append(placed.vertices)
+            t_n.append(placed.normals)
+            t_m.append(np.full(len(placed.vertices), mat, dtype=np.int32))
+            t_s.append(np.full(len(placed.vertices), placed.smooth, dtype=bool))
+            infos.append(placed.info)
+
+    def vecs(rows: list[np.ndarray]) -> np.ndarray:
+        return np.array(rows, dtype=np.float32).reshape(len(rows), 3)
+
+    spheres = Spheres(
+        center=vecs(sph_c),
+        radius=np.array(sph_r, dtype=np.float32).reshape(len(sph_r)),
+        material=np.array(sph_m, dtype=np.int32).reshape(len(sph_m)),
+    )
+    quads = Quads(
+        corner=vecs(q_c),
+        edge1=vecs(q_e1),
+        edge2=vecs(q_e2),
+        material=np.array(q_m, dtype=np.int32).reshape(len(q_m)),
+    )
+    if t_v:
+        triangles = Triangles(
+            vertices=np.concatenate(t_v).astype(np.float32),
+            normals=np.concatenate(t_n).astype(np.float32),
+            material=np.concatenate(t_m).astype(np.int32),
+            smooth=np.concatenate(t_s).astype(bool),
+        )
+    else:
+        triangles = Triangles(
+            vertices=np.zeros((0, 3, 3), np.float32),
+            normals=np.zeros((0, 3, 3), np.float32),
+            material=np.zeros((0,), np.int32),
+            smooth=np.zeros((0,), bool),
+        )
+    for name, arr in (("center", spheres.center), ("radius", spheres.radius), ("corner", quads.corner), ("edge1", quads.edge1), ("edge2", quads.edge2)):
+        if not np.all(np.isfinite(arr)):
+            raise ck.fail("shapes", f"a {name} overflows float32")
+    return spheres, quads, triangles, infos
+
+
+# --------------------------------------------------------------------------------------------
+# entry points
+
+
+def parse_scene(data: dict[str, Any], path: str | Path | None = None) -> Scene:
+    """Validate an already-parsed TOML document and build a :class:`Scene`.
+
+    ``path`` is the scene file: it names the file in errors and mesh ``file`` entries are
+    relative to its folder (to the working directory when ``path`` is None).
+    """
+    file = str(path) if path is not None else "<scene>"
+    ck = _Checker(file)
+    ck.table(data, "", _TOP_KEYS)
+    film = _parse_film(ck, data)
+    camera = _parse_camera(ck, data)
+    settings = _parse_render(ck, data)
+    materials = _parse_materials(ck, data)
+    base = Path(path).parent if path is not None else Path(".")
+    spheres, quads, triangles, infos = _parse_shapes(ck, data, materials, base)
+    return Scene(
+        path=Path(path) if path is not None else None,
+        film=film,
+        camera=camera,
+        settings=settings,
+        materials=materials,
+        spheres=spheres,
+        quads=quads,
+        triangles=triangles,
+        meshes=infos,
+    )
+
+
+def load_scene(path: str | Path) -> Scene:
+    """Read a TOML scene file (format in the module docstring) into a :class:`Scene`.
+
+    Raises :class:`SceneError` for a missing or unreadable file, invalid TOML or any invalid
+    field.
+    """
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except FileNotFoundError:
+        raise SceneError(str(p), "", "scene file not found") from None
+    except IsADirectoryError:
+        raise SceneError(str(p), "", "is a directory, not a scene file") from None
+    except OSError as e:
+        raise SceneError(str(p), "", f"cannot read scene file: {e.strerror or e}") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise SceneError(str(p), "", f"invalid TOML: not UTF-8 text ({e.reason} at byte {e.start})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise SceneError(str(p), "", f"invalid TOML: {' '.join(str(e).split())}") from None
+    return parse_scene(data, p)
