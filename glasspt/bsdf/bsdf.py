@@ -221,5 +221,9 @@ def sample(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial, u: Array, cfg: 
     g = _geometry(v, l, ng, fm)
     f = _evaluate(v, l, ng, fm, mat, cfg, g)
     p = _pdf(v, l, fm, mat, cfg, g, w)
-    valid = (jnp.sum(w) > 0.0) & ((lobe == DIFFUSE) | (vm > 0.0)) & (p > 0.0)
+    # A refraction must land on the far side and a reflection on V's side; a direction that
+    # crossed over (possible through steep microfacets) is discarded, never re-labelled.
+    refracted = (lobe == TRANSMIT) & (radicand >= 0.0)
+    side_ok = jnp.where(refracted, g.transmit_ok, g.reflect_ok)
+    valid = (jnp.sum(w) > 0.0) & ((lobe == DIFFUSE) | (vm > 0.0)) & side_ok & (p > 0.0)
     return Sample(l, jnp.where(valid, f, 0.0), jnp.where(valid, p, 0.0), lobe.astype(jnp.int32))

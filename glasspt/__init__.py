@@ -1,0 +1,23 @@
+"""glasspt: a differentiable path tracer in JAX that renders glass and recovers its ior and Kt.
+
+Public API::
+
+    scene = glasspt.load_scene("scenes/scene1.toml")
+    img = glasspt.render(scene, spp=64, seed=0)        # (H, W, 3) float32 linear RGB
+    glasspt.write_exr("out/scene1.exr", img)
+    glasspt.write_png("out/scene1.png", img)
+
+:class:`glasspt.Renderer` keeps the compiled renderer of one scene for repeated renders.
+"""
+
+from .api import load_scene, render
+from .errors import GlassptError, ImageError, SceneError, UsageError
+from .integrator.render import Renderer, RenderStats
+from .io import read_exr, read_exr_rgb, write_exr, write_png
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "GlassptError", "ImageError", "Renderer", "RenderStats", "SceneError", "UsageError",
+    "load_scene", "read_exr", "read_exr_rgb", "render", "write_exr", "write_png",
+]
