@@ -1,0 +1,98 @@
+"""Embree mesh backend: closest-hit queries on the host via ``embreex``, called from JAX.
+
+``closest_prim`` is a ``jax.pure_callback`` with ``vmap_method="broadcast_all"``: under
+``jax.vmap`` (also inside ``lax`` loops) the whole batch of rays reaches the host in one call,
+is converted to C-contiguous float32 (N, 3) arrays, traced by Embree (``tnear = 0``: origins
+are pre-offset by the caller, ``tfar = 1e37``), and only the primitive ids come back
+(``-1`` where Embree reports no geometry). The caller recomputes the hit in JAX.
+
+Thread safety: the Embree scene is committed once when the backend is built (embreex commits
+lazily on the first ``run``, which would otherwise race between XLA's CPU threads), and each
+host call holds a lock around ``EmbreeScene.run``; after commit, tracing is read-only.
+
+Note: Embree's triangle test is watertight and differs from the Möller–Trumbore test of the
+other backends; on shared edges/vertices the two may pick different (equally close) triangles,
+and for a ray grazing an edge one may report a hit where the other misses.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+from jaxtyping import Array, Float, Int
+
+__all__ = ["EmbreeBackend"]
+
+
+class _EmbreeScene:
+    """Host-side Embree scene (hashed by identity so it can be pytree aux data)."""
+
+    def __init__(self, vertices: np.ndarray):
+        from embreex import mesh_construction, rtcore_scene
+
+        self.vertices = np.ascontiguousarray(vertices, dtype=np.float32)
+        self.num_triangles = int(self.vertices.shape[0])
+        self._lock = threading.Lock()
+        self.scene = None
+        self.mesh = None
+        if self.num_triangles:
+            self.scene = rtcore_scene.EmbreeScene()
+            # Keep a reference to the mesh object: the scene does not own the Python wrapper.
+            self.mesh = mesh_construction.TriangleMesh(self.scene, self.vertices)
+            # Commit now (embreex commits lazily inside run()).
+            z = np.zeros((1, 3), np.float32)
+            self.scene.run(z, np.array([[0.0, 0.0, 1.0]], np.float32), query="INTERSECT", output=1)
+
+    def trace(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """o, d: (..., 3) host arrays -> (...) int32 prim ids (-1 on miss)."""
+        o, d = np.broadcast_arrays(np.asarray(o), np.asarray(d))
+        batch = o.shape[:-1]
+        n = int(np.prod(batch, dtype=np.int64))
+        if n == 0 or self.scene is None:
+            return np.full(batch, -1, np.int32)
+        oo = np.ascontiguousarray(o.reshape(n, 3), dtype=np.float32)
+        dd = np.ascontiguousarray(d.reshape(n, 3), dtype=np.float32)
+        with self._lock:
+            res = self.scene.run(oo, dd, query="INTERSECT", output=1)
+        prim = np.where(np.asarray(res["geomID"]) == -1, -1, np.asarray(res["primID"]))
+        return prim.astype(np.int32).reshape(batch)
+
+
+@jax.tree_util.register_pytree_node_class
+class EmbreeBackend:
+    """:class:`~glasspt.geometry.backend.MeshBackend` backed by Embree (host CPU)."""
+
+    name = "embree"
+
+    def __init__(self, host: _EmbreeScene):
+        self._host = host
+        self.num_triangles = host.num_triangles
+
+    @classmethod
+    def from_vertices(cls, vertices: Float[np.ndarray, "T 3 3"]) -> "EmbreeBackend":
+        """Build the Embree scene from a (T, 3, 3) triangle soup (converted to float32)."""
+        return cls(_EmbreeScene(vertices))
+
+    def tree_flatten(self):
+        return (), self._host
+
+    @classmethod
+    def tree_unflatten(cls, host, children):
+        return cls(host)
+
+    def trace_host(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Host (numpy) query: o, d (..., 3) -> (...) int32 prim ids, -1 on miss."""
+        return self._host.trace(o, d)
+
+    def closest_prim(self, o: Float[Array, "3"], d: Float[Array, "3"]) -> Int[Array, ""]:
+        """Index of the closest triangle hit (``t > 0``) or -1; per ray, vmappable, jittable."""
+        o = lax.stop_gradient(jnp.asarray(o, jnp.float32))
+        d = lax.stop_gradient(jnp.asarray(d, jnp.float32))
+        if self.num_triangles == 0:
+            return jnp.asarray(-1, jnp.int32)
+        out = jax.ShapeDtypeStruct(o.shape[:-1], jnp.int32)
+        return jax.pure_callback(self._host.trace, out, o, d, vmap_method="broadcast_all")
