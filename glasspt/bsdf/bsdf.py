@@ -14,7 +14,8 @@ single pair of unit directions (vmap them for batches). Conventions:
   f(v->l)/eta_v^2 = f(l->v)/eta_l^2 holds.
 - A material is a dielectric when any channel of ``Kt`` is positive. Then its Fresnel term is a
   scalar that depends on ``ior`` and is shared by reflection (Ks * F) and transmission (1 - F);
-  otherwise reflection uses Schlick with F0 = Ks and there is no transmission.
+  otherwise reflection uses Schlick with F0 = Ks (none at all when Ks = 0) and there is no
+  transmission.
   ``Kt`` itself does not scale the BTDF: it is Beer's absorption per unit length, applied by the
   integrator along segments inside the medium.
 - The lobe is picked with probabilities proportional to the magnitudes of the lobes:
@@ -142,9 +143,9 @@ def _evaluate(v, l, ng, fm: _Frame, mat: SurfaceMaterial, cfg: BsdfConfig, g: _G
     vh = dot(v, g.h)
     d_r = ndf.distribution(dot(g.h, fm.n), mat.alpha, cfg.ndf)
     g_r = ndf.smith_g1(g.cos_v, vh, mat.alpha, cfg.ndf) * ndf.smith_g1(g.cos_l, dot(l, g.h), mat.alpha, cfg.ndf)
-    f_colour = jnp.where(
-        fm.dielectric, mat.Ks * _dielectric_f(vh, fm, cfg), fr.schlick_colour(vh, mat.Ks)
-    )
+    # Ks = 0 means no specular layer at all (Schlick alone would still reflect at grazing).
+    opaque_f = jnp.where(jnp.max(mat.Ks) > 0.0, fr.schlick_colour(vh, mat.Ks), 0.0)
+    f_colour = jnp.where(fm.dielectric, mat.Ks * _dielectric_f(vh, fm, cfg), opaque_f)
     specular = f_colour * (d_r * g_r / (4.0 * cos_v * abs_cos_l))
     f_reflect = jnp.where(g.reflect_ok, diffuse + specular, 0.0)
 

@@ -1,0 +1,188 @@
+"""Whole-renderer tests: furnaces, radiance compression into glass, Beer's law, MIS agreement,
+determinism, and the bundled scenes rendering without NaN.
+
+Tolerances come from the estimator's own spread: a pixel of an S-spp render is a mean of S
+independent path samples, so the image mean over P pixels has standard error std(pixels)/sqrt(P)
+(pixels are independent estimates of the same value in a furnace). "Within noise" means within
+4.5 standard errors (two-sided p < 7e-6 per comparison), plus, where stated, a bound on a known
+deterministic bias (Smith shadowing of a near-smooth microfacet lobe).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from glasspt.integrator.render import Renderer
+from glasspt.scene import load_scene, parse_scene
+
+SCENES = Path(__file__).resolve().parent.parent / "scenes"
+Z = 4.5
+
+
+def furnace_scene(inner: dict, camera_eye=(0.0, 0.0, 2.5), fov=40.0, size=16, max_depth=8, mis="power"):
+    return parse_scene({
+        "film": {"width": size, "height": size},
+        "camera": {"eye": list(camera_eye), "target": [0.0, 0.0, 0.0] if camera_eye != (0.0, 0.0, 0.0) else [0.0, 0.0, -1.0], "up": [0, 1, 0], "fov": fov},
+        "render": {"spp": 16, "max_depth": max_depth, "seed": 0, "mis": mis},
+        "materials": {"inner": inner, "furnace": {"emission": 1.0}},
+        "shapes": [
+            {"type": "sphere", "center": [0, 0, 0], "radius": 1.0, "material": "inner"},
+            {"type": "sphere", "center": [0, 0, 0], "radius": 8.0, "material": "furnace"},
+        ],
+    })
+
+
+def mean_and_se(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    px = img.reshape(-1, 3).astype(np.float64)
+    return px.mean(0), px.std(0, ddof=1) / math.sqrt(len(px))
+
+
+@pytest.mark.parametrize("mis", ["power", "nee", "bsdf"])
+def test_white_furnace_diffuse(mis):
+    """A Kd = 1 sphere inside a uniform emitter of radiance 1 renders as 1 (it reflects all)."""
+    img, _ = Renderer(furnace_scene({"Kd": 1.0}, mis=mis)).render(64, seed=1)
+    mean, se = mean_and_se(img)
+    assert np.all(np.abs(mean - 1.0) < Z * se + 1e-5), (mean, se)
+    assert np.all(np.isfinite(img))
+
+
+def test_furnace_smooth_glass_vanishes():
+    """Non-absorbing near-smooth glass (Kt = 1, alpha = 1e5) inside a uniform emitter renders as
+    the emitter. Known bias: Smith G of the alpha = 1e5 lobe loses < 1e-3 (only rays within
+    ~0.4 deg of grazing see G1 < 1), added to the tolerance."""
+    scene = furnace_scene({"Ks": 1.0, "Kt": 1.0, "ior": 1.5, "alpha": 1e5}, max_depth=24)
+    img, _ = Renderer(scene).render(128, seed=2)
+    mean, se = mean_and_se(img)
+    assert np.all(np.abs(mean - 1.0) < Z * se + 1e-3), (mean, se)
+
+
+@pytest.mark.parametrize("ior", [1.25, 1.5])
+def test_radiance_compresses_into_denser_medium(ior):
+    """Camera at the centre of a smooth glass sphere (index n) looking out along the normal at a
+    uniform emitter L = 1: with one scattering event it sees n^2 (1 - F0) L (radiance-mode BTDF).
+
+    max_depth = 1 keeps only the direct transmission (the F0 reflection would come back through
+    the centre and need a second event). Tolerance: 4.5 standard errors of the pixel values
+    (the only randomness is the reflect/transmit choice and the lobe's width) plus 1e-3 for
+    the alpha = 1e5 lobe's spread about the normal."""
+    scene = furnace_scene({"Ks": 1.0, "Kt": 1.0, "ior": ior, "alpha": 1e5}, camera_eye=(0.0, 0.0, 0.0),
+                          fov=20.0, max_depth=1)
+    img, _ = Renderer(scene).render(256, seed=3)
+    f0 = ((ior - 1) / (ior + 1)) ** 2
+    expected = ior**2 * (1 - f0)
+    mean, se = mean_and_se(img)
+    assert np.all(np.abs(mean - expected) < Z * se + 1e-3 * expected), (mean, se, expected)
+
+
+def test_beer_attenuation_along_a_diameter():
+    """A ray along the diameter of a smooth absorbing glass sphere (radius 1, index 1.5) in a
+    uniform emitter: with two scattering events the pixel is F0 (reflected at entry, then the
+    emitter) + (1 - F0)^2 exp(2 log Kt) (refracted in and out along the chord of length 2; the
+    n^2 of entering cancels the 1/n^2 of leaving). A 1x1 film with a 0.01 deg field of view
+    keeps the ray on the diameter; tolerance as in the compression test."""
+    kt = np.array([0.9, 0.5, 0.1])
+    scene = parse_scene({
+        "film": {"width": 1, "height": 1},
+        "camera": {"eye": [0, 0, 4.0], "target": [0, 0, 0], "up": [0, 1, 0], "fov": 0.01},
+        "render": {"spp": 16, "max_depth": 2, "seed": 0},
+        "materials": {"glass": {"Ks": 1.0, "Kt": kt.tolist(), "ior": 1.5, "alpha": 1e5},
+                      "furnace": {"emission": 1.0}},
+        "shapes": [
+            {"type": "sphere", "center": [0, 0, 0], "radius": 1.0, "material": "glass"},
+            {"type": "sphere", "center": [0, 0, 0], "radius": 8.0, "material": "furnace"},
+        ],
+    })
+    r = Renderer(scene)
+    spp = 8192
+    img, _ = r.render(spp, seed=4)
+    f0 = 0.04
+    expected = f0 + (1 - f0) ** 2 * np.exp(2.0 * np.log(kt))
+    # Per-path values are F0-branch (1) or chord-branch (Kt^2 (1-F0)/(1-F0) ...): Bernoulli-like,
+    # so the variance is at most p(1-p)(1 - Kt^2)^2 <= 1/4 per sample.
+    se = 0.5 / math.sqrt(spp)
+    np.testing.assert_array_less(np.abs(img[0, 0] - expected), Z * se + 1e-3)
+
+
+def test_kt_zero_channel_absorbs_without_nan():
+    kt = [1.0, 0.0, 0.5]
+    scene = furnace_scene({"Ks": 1.0, "Kt": kt, "ior": 1.5, "alpha": 1e4}, max_depth=8)
+    img, _ = Renderer(scene).render(16, seed=0)
+    assert np.all(np.isfinite(img))
+
+
+def _mis_scene(mis: str):
+    """A small room with diffuse walls, a glossy sphere and a rough glass sphere: every MIS
+    strategy converges here with modest variance."""
+    return parse_scene({
+        "film": {"width": 24, "height": 24},
+        "camera": {"eye": [0, 1, 3.4], "target": [0, 1, 0], "up": [0, 1, 0], "fov": 40},
+        "render": {"spp": 16, "max_depth": 4, "seed": 0, "mis": mis},
+        "materials": {
+            "white": {"Kd": 0.7}, "red": {"Kd": [0.7, 0.1, 0.1]}, "glossy": {"Kd": 0.2, "Ks": 0.5, "alpha": 30},
+            "glass": {"Ks": 1.0, "Kt": 0.9, "ior": 1.4, "alpha": 40}, "light": {"emission": 6.0},
+        },
+        "shapes": [
+            {"type": "quad", "corner": [-1, 0, -1], "edge1": [0, 0, 2], "edge2": [2, 0, 0], "material": "white"},
+            {"type": "quad", "corner": [-1, 0, -1], "edge1": [2, 0, 0], "edge2": [0, 2, 0], "material": "white"},
+            {"type": "quad", "corner": [-1, 0, -1], "edge1": [0, 2, 0], "edge2": [0, 0, 2], "material": "red"},
+            {"type": "quad", "corner": [-1, 2, -1], "edge1": [2, 0, 0], "edge2": [0, 0, 2], "material": "white"},
+            {"type": "sphere", "center": [0, 1.6, 0], "radius": 0.3, "material": "light"},
+            {"type": "sphere", "center": [-0.4, 0.35, 0], "radius": 0.35, "material": "glossy"},
+            {"type": "sphere", "center": [0.45, 0.3, 0.2], "radius": 0.3, "material": "glass"},
+        ],
+    })
+
+
+def test_mis_strategies_converge_to_the_same_image():
+    """Power, balance, NEE-only and BSDF-only estimate the same integral. Each is rendered as R
+    independent replicates (different seeds); 6x6-pixel tile means are compared pairwise with
+    the power heuristic by a z-score whose variance comes from the replicates' spread."""
+    from scipy import stats
+
+    reps, spp = 8, 8
+    tiles = {}
+    for mis in ("power", "balance", "nee", "bsdf"):
+        r = Renderer(_mis_scene(mis))
+        imgs = np.stack([r.render(spp, seed=100 + k)[0] for k in range(reps)])
+        t = imgs.reshape(reps, 4, 6, 4, 6, 3).mean(axis=(2, 4))  # (reps, 4, 4, 3)
+        tiles[mis] = (t.mean(0), t.std(0, ddof=1) / math.sqrt(reps))
+        assert np.all(np.isfinite(imgs))
+    m0, s0 = tiles["power"]
+    n_tests = 3 * 4 * 4 * 3
+    # The variances come from 8 replicates each, so z follows (about) Student's t with
+    # 2 (reps - 1) = 14 dof; the bound is its two-sided 1e-4 quantile over all comparisons.
+    bound = stats.t.ppf(1.0 - 1e-4 / (2 * n_tests), df=2 * (reps - 1))
+    for mis in ("balance", "nee", "bsdf"):
+        m, s = tiles[mis]
+        z = np.abs(m - m0) / np.sqrt(s * s + s0 * s0 + 1e-12)
+        assert z.max() < bound, (mis, float(z.max()), bound)
+
+
+def test_determinism():
+    r = Renderer(_mis_scene("power"))
+    a, _ = r.render(4, seed=7)
+    b, _ = Renderer(_mis_scene("power")).render(4, seed=7)
+    c, _ = r.render(4, seed=8)
+    assert a.tobytes() == b.tobytes()
+    assert a.tobytes() != c.tobytes()
+
+
+def test_batch_size_does_not_change_the_image():
+    scene = _mis_scene("power")
+    a, _ = Renderer(scene, batch_paths=576).render(6, seed=3)  # one pass per batch
+    b, _ = Renderer(scene).render(6, seed=3)  # all six passes in one batch
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["room", "bunny_room", "scene1", "scene2", "scene3"])
+def test_bundled_scenes_render_finite(name):
+    scene = load_scene(SCENES / f"{name}.toml")
+    img, _ = Renderer(scene, width=64, height=64).render(2, seed=0)
+    assert img.shape == (64, 64, 3)
+    assert np.all(np.isfinite(img))
+    assert img.mean() > 0.01
