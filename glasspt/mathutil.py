@@ -1,8 +1,14 @@
-"""Small vector helpers that stay NaN-free in values and in derivatives.
+"""Small vector helpers shared by every module, NaN-free in values and in derivatives.
 
-Every function works on the last axis and is safe to vmap. The "double where" pattern is used
-wherever a square root, division or logarithm can meet zero: the unsafe branch is fed a harmless
-value so that its (discarded) derivative is finite too.
+All act on the last axis (length 3) and are safe to vmap. Where a value is undefined (sqrt of a
+negative, normalising a zero vector, dividing by zero) the forward value is a documented fallback
+and the derivative is finite: the "double where" trick feeds the unsafe operation a harmless
+input, so no ``0 * inf`` appears in the backward pass.
+
+Reductions over the three components are written out (``a[..., 0] * b[..., 0] + ...``) rather
+than ``jnp.sum(a * b, -1)``: XLA:CPU in jaxlib 0.10.2 silently miscomputes some
+broadcast-multiply-then-sum fusions (seen on batched ray-triangle tests), and the written-out
+form also compiles to fewer ops.
 """
 
 from __future__ import annotations
@@ -10,46 +16,65 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jax import Array
 
-TINY = 1e-12
-
 
 def dot(a: Array, b: Array) -> Array:
-    """Dot product over the last axis."""
-    return jnp.sum(a * b, axis=-1)
+    """Dot product over the last axis: (..., 3), (..., 3) -> (...)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def cross(a: Array, b: Array) -> Array:
+    """Cross product over the last axis: (..., 3), (..., 3) -> (..., 3)."""
+    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
+    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
+    return jnp.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
+
+
+def max3(v: Array) -> Array:
+    """Largest of the three components: (..., 3) -> (...)."""
+    return jnp.maximum(jnp.maximum(v[..., 0], v[..., 1]), v[..., 2])
+
+
+def min3(v: Array) -> Array:
+    """Smallest of the three components: (..., 3) -> (...)."""
+    return jnp.minimum(jnp.minimum(v[..., 0], v[..., 1]), v[..., 2])
+
+
+def mean3(v: Array) -> Array:
+    """Mean of the three components: (..., 3) -> (...)."""
+    return (v[..., 0] + v[..., 1] + v[..., 2]) * (1.0 / 3.0)
 
 
 def safe_sqrt(x: Array) -> Array:
-    """sqrt(max(x, 0)) with a finite derivative at and below zero (the derivative there is 0)."""
-    ok = x > TINY
-    return jnp.where(ok, jnp.sqrt(jnp.where(ok, x, 1.0)), 0.0)
+    """sqrt(x) for x > 0, else 0; the derivative at x <= 0 is 0 (not inf or NaN)."""
+    pos = x > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
 
 
-def safe_norm(v: Array) -> Array:
-    return safe_sqrt(dot(v, v))
+def safe_div(num: Array, den: Array, fallback: float = 0.0, eps: float = 0.0) -> Array:
+    """num / den where |den| > eps, else ``fallback``; finite derivatives everywhere."""
+    ok = jnp.abs(den) > eps
+    return jnp.where(ok, num / jnp.where(ok, den, 1.0), fallback)
 
 
 def normalize(v: Array) -> Array:
-    """v / |v|; a zero vector stays zero (and has zero derivative) instead of becoming NaN."""
+    """v / |v| over the last axis; a zero vector stays zero (with zero derivative)."""
     n2 = dot(v, v)
-    ok = n2 > TINY * TINY
+    ok = n2 > 0
     inv = jnp.where(ok, 1.0 / jnp.sqrt(jnp.where(ok, n2, 1.0)), 0.0)
     return v * inv[..., None]
 
 
-def safe_div(a: Array, b: Array, eps: float = 1e-20) -> Array:
-    """a / b where |b| > eps, else 0 (finite derivative everywhere)."""
-    ok = jnp.abs(b) > eps
-    return jnp.where(ok, a / jnp.where(ok, b, 1.0), 0.0)
+safe_normalize = normalize
 
 
 def safe_log(x: Array, floor: float = 1e-30) -> Array:
-    """log(x) for x > floor, log(floor) below (so exp(t * safe_log(0)) underflows to 0, no NaN)."""
+    """log(x) for x > floor, log(floor) below, so exp(t * safe_log(0)) underflows to 0, no NaN."""
     ok = x > floor
     return jnp.where(ok, jnp.log(jnp.where(ok, x, 1.0)), jnp.log(floor))
 
 
 def reflect(v: Array, n: Array) -> Array:
-    """Mirror ``v`` about ``n``; both point away from the surface, so is the result."""
+    """Mirror ``v`` about ``n``; both point away from the surface, and so does the result."""
     return 2.0 * dot(v, n)[..., None] * n - v
 
 
@@ -72,8 +97,3 @@ def to_world(local: Array, n: Array) -> Array:
     """Map a direction from the frame whose +z is ``n`` to world space."""
     t, b = orthonormal_basis(n)
     return local[..., 0:1] * t + local[..., 1:2] * b + local[..., 2:3] * n
-
-
-def cross(a: Array, b: Array) -> Array:
-    """Cross product over the last axis."""
-    return jnp.cross(a, b)

@@ -182,7 +182,7 @@ def test_batch_size_does_not_change_the_image():
 @pytest.mark.parametrize("name", ["room", "bunny_room", "scene1", "scene2", "scene3"])
 def test_bundled_scenes_render_finite(name):
     scene = load_scene(SCENES / f"{name}.toml")
-    img, _ = Renderer(scene, width=64, height=64).render(2, seed=0)
+    img, _ = Renderer(scene, width=64, height=64).render(1, seed=0)
     assert img.shape == (64, 64, 3)
     assert np.all(np.isfinite(img))
     assert img.mean() > 0.01

@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from ..mathutil import dot, normalize, reflect, safe_div, safe_sqrt, to_world
+from ..mathutil import dot, max3, mean3, normalize, reflect, safe_div, safe_sqrt, to_world
 from . import fresnel as fr
 from . import ndf
 from .eta import compute_eta
@@ -81,7 +81,7 @@ def _frame(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial) -> _Frame:
     ns = jnp.where(dot(ns, ng) < 0.0, -ns, ns)
     side = jnp.where(dot(v, ng) > 0.0, 1.0, -1.0)
     eta_v, eta_l = compute_eta(v, ng, mat.ior)
-    return _Frame(ns * side, side, eta_v, eta_l, jnp.max(mat.Kt) > 0.0)
+    return _Frame(ns * side, side, eta_v, eta_l, max3(mat.Kt) > 0.0)
 
 
 def _dielectric_f(cos_v: Array, fr_: _Frame, cfg: BsdfConfig) -> Array:
@@ -92,11 +92,11 @@ def lobe_weights(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial, cfg: Bsdf
     """Selection probabilities (3,) of (diffuse, reflect, transmit); all zero if nothing scatters."""
     fm = _frame(v, ng, ns, mat)
     f = _dielectric_f(dot(v, fm.n), fm, cfg)
-    w_d = jnp.mean(mat.Kd)
-    w_s = jnp.mean(mat.Ks) * jnp.where(fm.dielectric, f, 1.0)
+    w_d = mean3(mat.Kd)
+    w_s = mean3(mat.Ks) * jnp.where(fm.dielectric, f, 1.0)
     w_t = jnp.where(fm.dielectric, 1.0 - f, 0.0)
     w = jax.lax.stop_gradient(jnp.stack([w_d, w_s, w_t]))
-    total = jnp.sum(w)
+    total = w[0] + w[1] + w[2]
     return safe_div(w, total)
 
 
@@ -144,7 +144,7 @@ def _evaluate(v, l, ng, fm: _Frame, mat: SurfaceMaterial, cfg: BsdfConfig, g: _G
     d_r = ndf.distribution(dot(g.h, fm.n), mat.alpha, cfg.ndf)
     g_r = ndf.smith_g1(g.cos_v, vh, mat.alpha, cfg.ndf) * ndf.smith_g1(g.cos_l, dot(l, g.h), mat.alpha, cfg.ndf)
     # Ks = 0 means no specular layer at all (Schlick alone would still reflect at grazing).
-    opaque_f = jnp.where(jnp.max(mat.Ks) > 0.0, fr.schlick_colour(vh, mat.Ks), 0.0)
+    opaque_f = jnp.where(max3(mat.Ks) > 0.0, fr.schlick_colour(vh, mat.Ks), 0.0)
     f_colour = jnp.where(fm.dielectric, mat.Ks * _dielectric_f(vh, fm, cfg), opaque_f)
     specular = f_colour * (d_r * g_r / (4.0 * cos_v * abs_cos_l))
     f_reflect = jnp.where(g.reflect_ok, diffuse + specular, 0.0)
@@ -226,5 +226,5 @@ def sample(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial, u: Array, cfg: 
     # crossed over (possible through steep microfacets) is discarded, never re-labelled.
     refracted = (lobe == TRANSMIT) & (radicand >= 0.0)
     side_ok = jnp.where(refracted, g.transmit_ok, g.reflect_ok)
-    valid = (jnp.sum(w) > 0.0) & ((lobe == DIFFUSE) | (vm > 0.0)) & side_ok & (p > 0.0)
+    valid = (w[0] + w[1] + w[2] > 0.0) & ((lobe == DIFFUSE) | (vm > 0.0)) & side_ok & (p > 0.0)
     return Sample(l, jnp.where(valid, f, 0.0), jnp.where(valid, p, 0.0), lobe.astype(jnp.int32))

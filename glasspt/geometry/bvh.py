@@ -42,7 +42,7 @@ from jax import lax
 from jax.custom_batching import custom_vmap
 from jaxtyping import Array, Float, Int
 
-from ._math import max3, min3
+from ..mathutil import max3, min3
 from .triangle import _triangle_t
 
 __all__ = ["BVH", "BVHBackend", "STACK_SIZE", "build_bvh"]

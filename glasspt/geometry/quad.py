@@ -15,7 +15,7 @@ import jax.numpy as jnp
 from jax import Array
 from jaxtyping import ArrayLike, Float, Int
 
-from ._math import cross, safe_normalize
+from ..mathutil import cross, safe_normalize
 from .triangle import _mt
 
 __all__ = ["intersect_quad", "intersect_quads", "quad_normal"]

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from jax import Array
 from jaxtyping import ArrayLike, Float, Int
 
-from ._math import dot, safe_div, safe_normalize, safe_sqrt
+from ..mathutil import dot, safe_div, safe_normalize, safe_sqrt
 
 __all__ = ["intersect_sphere", "intersect_spheres", "sphere_normal"]
 

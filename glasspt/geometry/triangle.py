@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from jax import Array
 from jaxtyping import ArrayLike, Bool, Float
 
-from ._math import cross, dot, safe_div, safe_normalize
+from ..mathutil import cross, dot, safe_div, safe_normalize
 
 __all__ = ["PARALLEL_EPS", "intersect_triangle", "triangle_hit_details"]
 

@@ -28,7 +28,7 @@ from jax import Array
 
 from .. import bsdf
 from ..lights import cone_pdf, sample_cone
-from ..mathutil import dot, luminance, safe_div, safe_log
+from ..mathutil import dot, luminance, max3, safe_div, safe_log
 from .device_scene import DeviceGeometry, DeviceMaterials
 from .intersect import SPHERE, closest_hit
 from .rng import uniforms
@@ -83,7 +83,7 @@ def _material(mats: DeviceMaterials, i: Array) -> bsdf.SurfaceMaterial:
 
 def offset_origin(p: Array, ng: Array, direction: Array) -> Array:
     """Move ``p`` off the surface along the geometric normal, to the side ``direction`` leaves on."""
-    eps = 1e-4 * (1.0 + jnp.max(jnp.abs(p)))
+    eps = 1e-4 * (1.0 + max3(jnp.abs(p)))
     side = jnp.where(dot(direction, ng) >= 0.0, 1.0, -1.0)
     return p + (eps * side) * ng
 
@@ -119,7 +119,7 @@ def trace(
         v = -s.d
 
         inside = dot(s.d, hit.ng) > 0.0
-        dielectric = jnp.max(mat.Kt) > 0.0
+        dielectric = max3(mat.Kt) > 0.0
         beer = jnp.exp(hit.t * safe_log(mat.Kt))
         beta = jnp.where(inside & dielectric & alive, s.beta * beer, s.beta)
 
@@ -153,16 +153,16 @@ def trace(
             p_l = lights.prob[j] * p_cone
             w = mis_weight(p_l, p_bsdf, cfg.mis)
             le = mats.emission[geo.sphere_material[li]]
-            contrib = beta * f * jnp.abs(dot(wl, hit.ns)) * le * safe_div(w, p_l)
+            contrib = beta * f * jnp.abs(dot(wl, hit.ns)) * le * safe_div(w, p_l, eps=1e-30)
             radiance = radiance + jnp.where(scatter & visible & (p_l > 0.0), contrib, 0.0)
 
         smp = bsdf.sample(v, hit.ng, hit.ns, mat, u[3:6], bcfg)
-        weight = smp.f * safe_div(jnp.abs(dot(smp.direction, hit.ns)), smp.pdf)
+        weight = smp.f * safe_div(jnp.abs(dot(smp.direction, hit.ns)), smp.pdf, eps=1e-30)
         beta = beta * weight
         alive = scatter & (smp.pdf > 0.0)
 
         # Russian roulette on the stop-gradient throughput.
-        q = jnp.clip(jnp.max(jax.lax.stop_gradient(beta)), 0.05, 1.0)
+        q = jnp.clip(max3(jax.lax.stop_gradient(beta)), 0.05, 1.0)
         roulette = i >= cfg.rr_depth
         alive = alive & jnp.where(roulette, u[6] < q, True)
         beta = jnp.where(roulette, beta / q, beta)
