@@ -1,7 +1,8 @@
 """Render the README's pictures: the room, the bunny room and the seed's three glass scenes, plus
 scene1 under the balance and the power heuristic at equal spp with a number for the difference.
 
-    python experiments/render_seed_scenes.py [--size 256] [--spp 256] [--out docs/img]
+    python experiments/render_seed_scenes.py [--size 256] [--spp 256] [--mesh-size 96]
+        [--mesh-spp 16] [--out docs/img]
 
 The MIS comparison renders scene1 with both heuristics at the same spp and seeds, R times each
 (independent seeds), and reports, per heuristic: the mean per-pixel variance across the
@@ -62,6 +63,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--spp", type=int, default=256)
+    ap.add_argument("--mesh-size", type=int, default=96, help="film size for scenes with meshes")
+    ap.add_argument("--mesh-spp", type=int, default=16, help="spp for scenes with meshes")
     ap.add_argument("--mis-spp", type=int, default=32)
     ap.add_argument("--mis-reps", type=int, default=4)
     ap.add_argument("--scenes", default="room,bunny_room,scene1,scene2,scene3")
@@ -70,7 +73,11 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    rows = [render_one(n, args.size, args.spp, out) for n in args.scenes.split(",") if n]
+    rows = []
+    for n in (n for n in args.scenes.split(",") if n):
+        has_mesh = len(glasspt.load_scene(ROOT / "scenes" / f"{n}.toml").triangles.material) > 0
+        size, spp = (args.mesh_size, args.mesh_spp) if has_mesh else (args.size, args.spp)
+        rows.append(render_one(n, size, spp, out))
     mis = mis_comparison(args.size // 2, args.mis_spp, args.mis_reps, out)
     (out / "results.json").write_text(json.dumps({"renders": rows, "mis": mis}, indent=2))
     print(f"done in {time.time() - t0:.0f} s")

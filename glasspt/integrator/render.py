@@ -11,8 +11,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from dataclasses import dataclass, field
-from functools import partial
+from dataclasses import dataclass
 from typing import Callable
 
 import jax
@@ -56,11 +55,23 @@ class RenderStats:
         return self.paths / self.render_s if self.render_s > 0 else float("nan")
 
 
-def _pass_function(cfg: TraceConfig, frame: CameraFrame, width: int, height: int, passes: int, backend):
-    """Build fn(mats, geo, light_spheres, seed, first_sample) -> (H*W, 3) sum of ``passes`` samples."""
+_PASS_FUNCTIONS: dict = {}
+_COMPILED: dict = {}  # executables by (pass function, argument shapes): compile time is measured
+
+
+def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backend) -> Callable:
+    """fn(frame, mats, geo, light_spheres, seed, first_sample) -> (H*W, 3) sum of ``passes`` samples.
+
+    Jitted functions are shared by every :class:`Renderer` with the same static settings (and
+    the same mesh backend object), so scenes that differ only in their arrays (other
+    materials, positions, camera) reuse one compilation.
+    """
+    key = (cfg, width, height, passes, id(backend) if backend is not None else None)
+    if key in _PASS_FUNCTIONS:
+        return _PASS_FUNCTIONS[key][0]
     npix = width * height
 
-    def one(mats, geo, lights, seed, first_sample, flat):
+    def one(frame, mats, geo, lights, seed, first_sample, flat):
         pixel = flat % npix
         sample = first_sample + flat // npix
         key = path_key(seed, pixel, sample)
@@ -68,15 +79,17 @@ def _pass_function(cfg: TraceConfig, frame: CameraFrame, width: int, height: int
         o, d = primary_ray(frame, pixel % width, pixel // width, jitter, width, height)
         return trace(mats, geo, lights, backend, cfg, key, o, d)
 
-    def fn(mats: DeviceMaterials, geo: DeviceGeometry, light_spheres: Array, seed, first_sample):
+    def fn(frame: CameraFrame, mats: DeviceMaterials, geo: DeviceGeometry, light_spheres: Array, seed, first_sample):
         lights = light_table(mats, geo, light_spheres)
         flat = jnp.arange(passes * npix, dtype=jnp.int32)
-        rad = jax.vmap(one, in_axes=(None, None, None, None, None, 0))(
-            mats, geo, lights, seed, first_sample, flat
+        rad = jax.vmap(one, in_axes=(None, None, None, None, None, None, 0))(
+            frame, mats, geo, lights, seed, first_sample, flat
         )
         return rad.reshape(passes, npix, 3).sum(axis=0)
 
-    return fn
+    jitted = jax.jit(fn)
+    _PASS_FUNCTIONS[key] = (jitted, backend)  # keeps the backend alive, so its id stays unique
+    return jitted
 
 
 @dataclass
@@ -94,8 +107,6 @@ class Renderer:
     mis: str | None = None
     backend: str | None = None
     batch_paths: int = DEFAULT_BATCH_PATHS
-    _fns: dict = field(default_factory=dict, repr=False)
-    _compiled: dict = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
         st = self.scene.settings
@@ -128,11 +139,8 @@ class Renderer:
         return int(max(1, min(spp, self.batch_paths // self.npix)))
 
     def pass_fn(self, passes: int) -> Callable:
-        """The jitted function tracing ``passes`` samples per pixel (compiled once per value)."""
-        if passes not in self._fns:
-            fn = _pass_function(self.cfg, self.frame, self.width, self.height, passes, self.mesh_backend)
-            self._fns[passes] = jax.jit(fn)
-        return self._fns[passes]
+        """The jitted function tracing ``passes`` samples per pixel (shared, see _pass_function)."""
+        return _pass_function(self.cfg, self.width, self.height, passes, self.mesh_backend)
 
     def batches(self, spp: int) -> list[tuple[int, int]]:
         """(first_sample, passes) of each batch; every batch but the last is full."""
@@ -162,13 +170,16 @@ class Renderer:
         timed_paths = 0
         done = 0
         for first, n in self.batches(spp):
-            args = (mats, self.geometry, self.light_spheres, jnp.uint32(seed), jnp.int32(first))
-            if n not in self._compiled:
+            args = (self.frame, mats, self.geometry, self.light_spheres, jnp.uint32(seed), jnp.int32(first))
+            fn = self.pass_fn(n)
+            leaves, tree = jax.tree_util.tree_flatten(args)
+            sig = (id(fn), tree, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves))
+            if sig not in _COMPILED:
                 t0 = time.perf_counter()
-                self._compiled[n] = self.pass_fn(n).lower(*args).compile()
+                _COMPILED[sig] = fn.lower(*args).compile()
                 compile_s += time.perf_counter() - t0
             t0 = time.perf_counter()
-            out = np.asarray(jax.block_until_ready(self._compiled[n](*args)))
+            out = np.asarray(jax.block_until_ready(_COMPILED[sig](*args)))
             render_s += time.perf_counter() - t0
             timed_paths += n * self.npix
             acc += out
@@ -184,7 +195,8 @@ class Renderer:
         total = jnp.zeros((self.npix, 3), jnp.float32)
         for first, n in self.batches(spp):
             fn = self.pass_fn(n)
-            total = total + fn(materials, self.geometry, self.light_spheres, jnp.uint32(seed), jnp.int32(first))
+            total = total + fn(self.frame, materials, self.geometry, self.light_spheres, jnp.uint32(seed),
+                               jnp.int32(first))
         return (total / spp).reshape(self.height, self.width, 3)
 
 
