@@ -23,28 +23,15 @@ import numpy as np
 import trimesh
 
 from glasspt.geometry import make_backend
+from glasspt.geometry.rays import rays_toward_box
 
 ROOT = Path(__file__).resolve().parents[1]
-MESH_CANDIDATES = (ROOT / "scenes/stanford-bunny.obj", Path("/work/shared/meshes/stanford-bunny.obj"))
+BUNNY = ROOT / "scenes" / "stanford-bunny.obj"
 
 
 def load_bunny() -> np.ndarray:
-    path = next(p for p in MESH_CANDIDATES if p.exists())
-    m = trimesh.load(path, force="mesh", process=False)
+    m = trimesh.load(BUNNY, force="mesh", process=False)
     return np.ascontiguousarray(np.asarray(m.vertices)[np.asarray(m.faces)], dtype=np.float32)
-
-
-def random_rays(tris: np.ndarray, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    pts = tris.reshape(-1, 3)
-    lo, hi = pts.min(0), pts.max(0)
-    c, r = 0.5 * (lo + hi), 0.5 * np.linalg.norm(hi - lo)
-    rng = np.random.default_rng(seed)
-    u = rng.normal(size=(n, 3))
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    o = c + 1.5 * r * u
-    d = lo + rng.random((n, 3)) * (hi - lo) - o
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    return o.astype(np.float32), d.astype(np.float32)
 
 
 def bench(name: str, tris: np.ndarray, o: np.ndarray, d: np.ndarray, repeats: int) -> None:
@@ -85,7 +72,7 @@ def main() -> None:
     args = ap.parse_args()
     tris = load_bunny()
     print(f"bunny: {tris.shape[0]} triangles; jax {jax.__version__} on {jax.default_backend()}")
-    o, d = random_rays(tris, args.rays)
+    o, d = rays_toward_box(tris, args.rays)
     for name in args.backends.split(","):
         n = {"brute": args.brute_rays, "bvh-plain": args.plain_rays}.get(name, args.rays)
         bench(name, tris, o[:n], d[:n], args.repeats)

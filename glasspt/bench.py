@@ -18,13 +18,7 @@ from .errors import UsageError
 def _worker(scene_path: str, opts: dict, backend: str, queue) -> None:
     import os
 
-    os.environ["GLASSPT_JAX_CACHE"] = os.devnull + "-nocache"  # an unusable dir: no persistent cache
-    try:
-        import jax
-
-        jax.config.update("jax_enable_compilation_cache", False)
-    except Exception:  # noqa: BLE001 - older jax without the flag
-        pass
+    os.environ["GLASSPT_JAX_CACHE"] = "off"  # real compile times: no persistent cache
     try:
         from .api import load_scene
         from .integrator.render import Renderer

@@ -64,7 +64,7 @@ def normalize(v: Array) -> Array:
     return v * inv[..., None]
 
 
-safe_normalize = normalize
+normalize = normalize
 
 
 def safe_log(x: Array, floor: float = 1e-30) -> Array:

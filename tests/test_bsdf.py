@@ -34,10 +34,9 @@ def direction(theta_deg: float, inside: bool = False, phi_deg: float = 0.0) -> j
     return -v if inside else v
 
 
-@jax.jit
-def _sample_batch(v, mat, u, cfg_id):
-    del cfg_id
-    s = jax.vmap(lambda uu: bsdf.sample(v, N_UP, N_UP, mat, uu, CFG))(u)
+@partial(jax.jit, static_argnums=3)
+def _sample_batch(v, mat, u, cfg=CFG):
+    s = jax.vmap(lambda uu: bsdf.sample(v, N_UP, N_UP, mat, uu, cfg))(u)
     return s.direction, s.pdf, s.f
 
 
@@ -75,7 +74,7 @@ def test_chi2_three_lobe_sampling_matches_pdf(case):
     v = direction(th, inside)
     mat = material(kd, ks, alpha, kt, ior)
     pval, integral, stat, dof = run_chi2(
-        lambda u: _sample_batch(v, mat, u, 0)[:2], lambda d: _pdf_batch(v, mat, d), n=400_000
+        lambda u: _sample_batch(v, mat, u)[:2], lambda d: _pdf_batch(v, mat, d), n=400_000
     )
     assert integral <= 1.0 + 5e-3, f"pdf integrates to {integral}"
     assert pval > ALPHA_FAMILY, f"chi2={stat:.1f} dof={dof} p={pval:.2e}"
@@ -85,7 +84,7 @@ def test_sampled_pdf_equals_pdf_function():
     v = direction(35.0, True)
     mat = material(0.2, 1.0, 30.0, 1.0, 1.5)
     u = jax.random.uniform(jax.random.PRNGKey(3), (20000, 3))
-    d, p, _ = _sample_batch(v, mat, u, 0)
+    d, p, _ = _sample_batch(v, mat, u)
     p2 = _pdf_batch(v, mat, d)
     ok = np.asarray(p) > 0
     np.testing.assert_allclose(np.asarray(p)[ok], np.asarray(p2)[ok], rtol=1e-5)
@@ -119,16 +118,10 @@ def test_ndf_normalised_and_sampling_matches(kind, alpha):
     assert res.pvalue > 1e-3, res
 
 
-@partial(jax.jit, static_argnums=3)
-def _sample_batch_cfg(v, mat, u, cfg):
-    s = jax.vmap(lambda uu: bsdf.sample(v, N_UP, N_UP, mat, uu, cfg))(u)
-    return s.direction, s.pdf, s.f
-
-
 def _albedo(v, mat, n=400_000, divide_eta=True, cfg=CFG):
     """Monte Carlo albedo (red channel) and its standard error, from BSDF samples."""
     u = jax.random.uniform(jax.random.PRNGKey(7), (n, 3))
-    d, p, f = _sample_batch_cfg(v, mat, u, cfg)
+    d, p, f = _sample_batch(v, mat, u, cfg)
     d, p, f = np.asarray(d), np.asarray(p), np.asarray(f)
     w = np.where(p > 0, f[:, 0] * np.abs(d[:, 0]) / np.maximum(p, 1e-30), 0.0)
     if divide_eta:
@@ -278,7 +271,7 @@ def test_smooth_limit_finite(alpha, inside):
     mat = material(0.0, 1.0, alpha, 1.0, 1.5)
     v = direction(40.0, inside)
     u = jax.random.uniform(jax.random.PRNGKey(5), (2000, 3))
-    d, p, f = _sample_batch(v, mat, u, 0)
+    d, p, f = _sample_batch(v, mat, u)
     for x in (d, p, f, _pdf_batch(v, mat, d), _eval_batch(v, mat, d)):
         assert np.all(np.isfinite(np.asarray(x)))
     assert float(jnp.mean(p > 0)) > 0.99

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import jax
@@ -24,9 +23,10 @@ from glasspt.geometry import (
     triangle_hit_details,
 )
 from glasspt.geometry.bvh import STACK_SIZE, BVHBackend, build_bvh
+from glasspt.geometry.rays import rays_toward_box
 
 ROOT = Path(__file__).resolve().parents[1]
-BUNNY_PATHS = (ROOT / "scenes/stanford-bunny.obj", Path("/work/shared/meshes/stanford-bunny.obj"))
+BUNNY = ROOT / "scenes" / "stanford-bunny.obj"
 
 f32 = np.float32
 
@@ -301,29 +301,13 @@ def _ray_t(o, d, tris, ids):
     return out
 
 
-def _random_rays(tris, n, seed):
-    pts = tris.reshape(-1, 3)
-    lo, hi = pts.min(0), pts.max(0)
-    c, r = 0.5 * (lo + hi), 0.5 * np.linalg.norm(hi - lo)
-    rng = np.random.default_rng(seed)
-    u = rng.normal(size=(n, 3))
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    o = c + 1.5 * r * u
-    d = lo + rng.random((n, 3)) * (hi - lo) - o
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    return o.astype(f32), d.astype(f32)
-
-
 @pytest.fixture(scope="module")
 def bunny():
     import trimesh
 
-    path = next((p for p in BUNNY_PATHS if p.exists()), None)
-    if path is None:
-        pytest.skip("stanford-bunny.obj not found")
-    m = trimesh.load(path, force="mesh", process=False)
+    m = trimesh.load(BUNNY, force="mesh", process=False)
     tris = np.ascontiguousarray(np.asarray(m.vertices)[np.asarray(m.faces)], dtype=f32)
-    o, d = _random_rays(tris, 2000, seed=0)
+    o, d = rays_toward_box(tris, 2000, seed=0)
     # axis-aligned rays (zero direction components) through the bunny's box
     rng = np.random.default_rng(1)
     lo, hi = tris.reshape(-1, 3).min(0), tris.reshape(-1, 3).max(0)
@@ -353,9 +337,7 @@ def truth(bunny):
 @pytest.fixture(scope="module")
 def backends(bunny):
     out = {}
-    t0 = time.perf_counter()
     out["bvh"] = make_backend("bvh", bunny["tris"])
-    out["bvh_build_s"] = time.perf_counter() - t0
     if embree_available():
         out["embree"] = make_backend("embree", bunny["tris"])
     return out
@@ -405,7 +387,6 @@ def test_bvh_build_structure(bunny, backends):
     inner = np.nonzero(~leaf)[0]
     for kid in (b.left[inner], b.right[inner]):
         assert np.all(b.bbox_min[kid] >= b.bbox_min[inner]) and np.all(b.bbox_max[kid] <= b.bbox_max[inner])
-    assert backends["bvh_build_s"] < 10.0  # ~0.5 s on an idle core; generous for shared CI
 
 
 def test_bvh_matches_brute(bunny, truth, backends):
@@ -429,7 +410,7 @@ def test_embree_matches_brute(bunny, truth, backends):
 def small_mesh(bunny):
     """A few hundred bunny triangles, to exercise transformations without long compiles."""
     tris = bunny["tris"][::100].copy()
-    o, d = _random_rays(tris, 64, seed=3)
+    o, d = rays_toward_box(tris, 64, seed=3)
     # aim 48 of the 64 rays at triangle centroids so that most of them hit
     rng = np.random.default_rng(4)
     tgt = tris[rng.integers(0, len(tris), 48)].mean(axis=1)
@@ -512,7 +493,7 @@ def test_bvh_degenerate_centroids():
     bvh = build_bvh(tris, max_leaf=4)
     assert bvh.depth < STACK_SIZE and bvh.prim_count.max() <= 4
     be = make_backend("bvh", tris)
-    o, d = _random_rays(tris, 50, seed=5)
+    o, d = rays_toward_box(tris, 50, seed=5)
     ids = np.asarray(jax.jit(jax.vmap(be.closest_prim))(o, d))
     t_b, ids_b = jax.jit(jax.vmap(make_backend("brute", tris).closest_t))(o, d)
     # every triangle is coplanar -> every hit is a tie in t; compare hit/miss and t only

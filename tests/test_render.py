@@ -101,8 +101,8 @@ def test_beer_attenuation_along_a_diameter():
     img, _ = r.render(spp, seed=4)
     f0 = 0.04
     expected = f0 + (1 - f0) ** 2 * np.exp(2.0 * np.log(kt))
-    # Per-path values are F0-branch (1) or chord-branch (Kt^2 (1-F0)/(1-F0) ...): Bernoulli-like,
-    # so the variance is at most p(1-p)(1 - Kt^2)^2 <= 1/4 per sample.
+    # Each path's value lies in [0, 1] (the reflected branch gives 1, the refracted one Kt^2 or,
+    # reflected inside, 0), so its standard deviation is at most 1/2.
     se = 0.5 / math.sqrt(spp)
     np.testing.assert_array_less(np.abs(img[0, 0] - expected), Z * se + 1e-3)
 

@@ -90,7 +90,10 @@ def _dielectric_f(cos_v: Array, fr_: _Frame, cfg: BsdfConfig) -> Array:
 
 def lobe_weights(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial, cfg: BsdfConfig) -> Array:
     """Selection probabilities (3,) of (diffuse, reflect, transmit); all zero if nothing scatters."""
-    fm = _frame(v, ng, ns, mat)
+    return _lobe_weights(v, _frame(v, ng, ns, mat), mat, cfg)
+
+
+def _lobe_weights(v: Array, fm: _Frame, mat: SurfaceMaterial, cfg: BsdfConfig) -> Array:
     f = _dielectric_f(dot(v, fm.n), fm, cfg)
     w_d = mean3(mat.Kd)
     w_s = mean3(mat.Ks) * jnp.where(fm.dielectric, f, 1.0)
@@ -181,7 +184,7 @@ def evaluate(v: Array, l: Array, ng: Array, ns: Array, mat: SurfaceMaterial, cfg
 def pdf(v: Array, l: Array, ng: Array, ns: Array, mat: SurfaceMaterial, cfg: BsdfConfig) -> Array:
     """Solid-angle density of :func:`sample` producing ``l`` (the lobe mixture), scalar."""
     fm = _frame(v, ng, ns, mat)
-    w = lobe_weights(v, ng, ns, mat, cfg)
+    w = _lobe_weights(v, fm, mat, cfg)
     return _pdf(v, l, fm, mat, cfg, _geometry(v, l, ng, fm), w)
 
 
@@ -189,7 +192,7 @@ def eval_and_pdf(v, l, ng, ns, mat: SurfaceMaterial, cfg: BsdfConfig) -> tuple[A
     """Both f(v, l) and pdf(v, l), sharing the geometry (what next-event estimation needs)."""
     fm = _frame(v, ng, ns, mat)
     g = _geometry(v, l, ng, fm)
-    w = lobe_weights(v, ng, ns, mat, cfg)
+    w = _lobe_weights(v, fm, mat, cfg)
     return _evaluate(v, l, ng, fm, mat, cfg, g), _pdf(v, l, fm, mat, cfg, g, w)
 
 
@@ -201,7 +204,7 @@ def sample(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial, u: Array, cfg: 
     surface, a back-facing microfacet, or a material that scatters nothing).
     """
     fm = _frame(v, ng, ns, mat)
-    w = lobe_weights(v, ng, ns, mat, cfg)
+    w = _lobe_weights(v, fm, mat, cfg)
     lobe = jnp.where(u[0] < w[0], DIFFUSE, jnp.where(u[0] < w[0] + w[1], REFLECT, TRANSMIT))
     phi = 2.0 * math.pi * u[2]
 

@@ -15,7 +15,8 @@ import jax.numpy as jnp
 from jax import Array
 from jaxtyping import ArrayLike, Float, Int
 
-from ..mathutil import cross, safe_normalize
+from ..mathutil import cross, normalize
+from .closest import closest_of
 from .triangle import _mt
 
 __all__ = ["intersect_quad", "intersect_quads", "quad_normal"]
@@ -46,7 +47,7 @@ def intersect_quad(
 
 def quad_normal(e1: Float[ArrayLike, "3"], e2: Float[ArrayLike, "3"]) -> Float[Array, "3"]:
     """Unit normal ``normalize(e1 x e2)`` (3,) of a quad (zero vector if degenerate)."""
-    return safe_normalize(cross(jnp.asarray(e1), jnp.asarray(e2)))
+    return normalize(cross(jnp.asarray(e1), jnp.asarray(e2)))
 
 
 def intersect_quads(
@@ -61,13 +62,8 @@ def intersect_quads(
     Returns ``(t, index)``: () float ``t`` (``+inf`` on a miss) and () int32 quad index (``-1`` on
     a miss). Ties go to the lowest index.
     """
-    corners = jnp.asarray(corners)
     o = jnp.asarray(o)
-    if corners.shape[0] == 0:
-        return jnp.asarray(jnp.inf, dtype=jnp.result_type(o, float)), jnp.asarray(-1, jnp.int32)
     ts, _, _ = jax.vmap(intersect_quad, in_axes=(None, None, 0, 0, 0))(
-        o, d, corners, jnp.asarray(e1), jnp.asarray(e2)
+        o, d, jnp.asarray(corners), jnp.asarray(e1), jnp.asarray(e2)
     )
-    i = jnp.argmin(ts)
-    t = ts[i]
-    return t, jnp.where(jnp.isfinite(t), i.astype(jnp.int32), -1)
+    return closest_of(ts, o)

@@ -23,7 +23,8 @@ import jax.numpy as jnp
 from jax import Array
 from jaxtyping import ArrayLike, Float, Int
 
-from ..mathutil import dot, safe_div, safe_normalize, safe_sqrt
+from ..mathutil import dot, normalize, safe_div, safe_sqrt
+from .closest import closest_of
 
 __all__ = ["intersect_sphere", "intersect_spheres", "sphere_normal"]
 
@@ -81,7 +82,7 @@ def sphere_normal(
     vector. Returns (3,); ``p == center`` gives the zero vector (finite gradient).
     """
     del radius
-    return safe_normalize(jnp.asarray(p) - jnp.asarray(center))
+    return normalize(jnp.asarray(p) - jnp.asarray(center))
 
 
 def intersect_spheres(
@@ -103,9 +104,5 @@ def intersect_spheres(
     centers = jnp.asarray(centers)
     radii = jnp.asarray(radii)
     o = jnp.asarray(o)
-    if centers.shape[0] == 0:
-        return jnp.asarray(jnp.inf, dtype=jnp.result_type(o, float)), jnp.asarray(-1, jnp.int32)
     ts = jax.vmap(intersect_sphere, in_axes=(None, None, 0, 0))(o, d, centers, radii)
-    i = jnp.argmin(ts)
-    t = ts[i]
-    return t, jnp.where(jnp.isfinite(t), i.astype(jnp.int32), -1)
+    return closest_of(ts, o)

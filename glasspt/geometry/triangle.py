@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from jax import Array
 from jaxtyping import ArrayLike, Bool, Float
 
-from ..mathutil import cross, dot, safe_div, safe_normalize
+from ..mathutil import cross, dot, safe_div, normalize
 
 __all__ = ["PARALLEL_EPS", "intersect_triangle", "triangle_hit_details"]
 
@@ -120,12 +120,12 @@ def triangle_hit_details(
     t, b1, b2, ok = _mt(o, d, v0, e1, e2)
     p = o + jnp.where(ok, t, 0.0) * d
     t = jnp.where(ok, t, jnp.inf)
-    ng = safe_normalize(cross(e1, e2))
+    ng = normalize(cross(e1, e2))
 
     def interp() -> Array:
         n = jnp.asarray(tri_normals)
         ns = (1.0 - b1 - b2) * n[0] + b1 * n[1] + b2 * n[2]
-        ns = safe_normalize(ns)
+        ns = normalize(ns)
         # A degenerate interpolated normal (e.g. zeros passed) falls back to the face normal.
         return jnp.where(dot(ns, ns) > 0, ns, ng)
 

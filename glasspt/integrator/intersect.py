@@ -14,10 +14,9 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from ..geometry.quad import intersect_quads
-from ..geometry.sphere import intersect_spheres
+from ..geometry.quad import intersect_quads, quad_normal
+from ..geometry.sphere import intersect_spheres, sphere_normal
 from ..geometry.triangle import triangle_hit_details
-from ..mathutil import cross, normalize
 from .device_scene import DeviceGeometry
 
 NONE, SPHERE, QUAD, TRIANGLE = 0, 1, 2, 3
@@ -54,14 +53,14 @@ def closest_hit(geo: DeviceGeometry, backend, o: Array, d: Array) -> Hit:
         js = jnp.maximum(i_s, 0)
         c = geo.sphere_center[js]
         p_s = o + t_s * d
-        n_s = normalize(p_s - c)
+        n_s = sphere_normal(p_s, c, geo.sphere_radius[js])
         m_s = geo.sphere_material[js]
     else:
         p_s, n_s, m_s = zero3, zero3, jnp.int32(0)
 
     if geo.quad_corner.shape[0] > 0:
         jq = jnp.maximum(i_q, 0)
-        n_q = normalize(cross(geo.quad_edge1[jq], geo.quad_edge2[jq]))
+        n_q = quad_normal(geo.quad_edge1[jq], geo.quad_edge2[jq])
         m_q = geo.quad_material[jq]
     else:
         n_q, m_q = zero3, jnp.int32(0)

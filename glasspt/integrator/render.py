@@ -8,7 +8,6 @@ configuration, so repeated renders (other seeds, other materials, gradients) reu
 
 from __future__ import annotations
 
-import math
 import os
 import time
 from dataclasses import dataclass
@@ -30,8 +29,14 @@ DEFAULT_BATCH_PATHS = 1 << 17
 
 
 def enable_compilation_cache(path: str | None = None) -> None:
-    """Turn on JAX's persistent compilation cache (default ``~/.cache/glasspt/jax``)."""
+    """Turn on JAX's persistent compilation cache (default ``~/.cache/glasspt/jax``).
+
+    ``GLASSPT_JAX_CACHE`` names another folder; ``GLASSPT_JAX_CACHE=off`` leaves it off (the
+    benchmark does that so that compile times are real).
+    """
     path = path or os.environ.get("GLASSPT_JAX_CACHE", os.path.expanduser("~/.cache/glasspt/jax"))
+    if path == "off":
+        return
     try:
         os.makedirs(path, exist_ok=True)
         jax.config.update("jax_compilation_cache_dir", path)
@@ -169,7 +174,8 @@ class Renderer:
         compile_s = render_s = 0.0
         timed_paths = 0
         done = 0
-        for first, n in self.batches(spp):
+        batches = self.batches(spp)
+        for first, n in batches:
             args = (self.frame, mats, self.geometry, self.light_spheres, jnp.uint32(seed), jnp.int32(first))
             fn = self.pass_fn(n)
             leaves, tree = jax.tree_util.tree_flatten(args)
@@ -187,7 +193,7 @@ class Renderer:
             if progress is not None:
                 progress(done, spp)
         img = (acc / spp).astype(np.float32).reshape(self.height, self.width, 3)
-        stats = RenderStats(spp, timed_paths, compile_s, render_s, len(self.batches(spp)))
+        stats = RenderStats(spp, timed_paths, compile_s, render_s, len(batches))
         return img, stats
 
     def render_jax(self, materials: DeviceMaterials, spp: int, seed: int | Array = 0) -> Array:
@@ -199,9 +205,3 @@ class Renderer:
                                jnp.int32(first))
         return (total / spp).reshape(self.height, self.width, 3)
 
-
-def render(scene: Scene, spp: int | None = None, seed: int | None = None, **kwargs) -> np.ndarray:
-    """Render ``scene`` to a linear RGB (H, W, 3) float32 array (spp/seed default to the scene's)."""
-    r = Renderer(scene, **kwargs)
-    img, _ = r.render(spp or scene.settings.spp, scene.settings.seed if seed is None else seed)
-    return img
