@@ -10,10 +10,14 @@ Public API::
 :class:`glasspt.Renderer` keeps the compiled renderer of one scene for repeated renders.
 """
 
-from .api import load_scene, render
-from .errors import GlassptError, ImageError, SceneError, UsageError
-from .integrator.render import Renderer, RenderStats
-from .io import read_exr, read_exr_rgb, write_exr, write_png
+from ._xla import apply_xla_flags
+
+apply_xla_flags()
+
+from .api import load_scene, render  # noqa: E402 - after the XLA flags
+from .errors import GlassptError  # noqa: E402, ImageError, SceneError, UsageError
+from .integrator.render import Renderer, RenderStats  # noqa: E402
+from .io import read_exr, read_exr_rgb, write_exr, write_png  # noqa: E402
 
 __version__ = "0.1.0"
 

@@ -5,10 +5,10 @@ negative, normalising a zero vector, dividing by zero) the forward value is a do
 and the derivative is finite: the "double where" trick feeds the unsafe operation a harmless
 input, so no ``0 * inf`` appears in the backward pass.
 
-Reductions over the three components are written out (``a[..., 0] * b[..., 0] + ...``) rather
-than ``jnp.sum(a * b, -1)``: XLA:CPU in jaxlib 0.10.2 silently miscomputes some
-broadcast-multiply-then-sum fusions (seen on batched ray-triangle tests), and the written-out
-form also compiles to fewer ops.
+Two dot products, chosen by measurement on XLA:CPU (with the YNN fusions off, see
+:mod:`glasspt._xla`): :func:`dot` (``sum(a * b, -1)``) for per-path vectors, and
+:func:`dot_components` (written out) for the intersection routines, whose batches over rays x
+primitives ran about twice as fast with it; the other way round halves the renderer's speed.
 """
 
 from __future__ import annotations
@@ -19,29 +19,32 @@ from jax import Array
 
 def dot(a: Array, b: Array) -> Array:
     """Dot product over the last axis: (..., 3), (..., 3) -> (...)."""
+    return jnp.sum(a * b, axis=-1)
+
+
+def dot_components(a: Array, b: Array) -> Array:
+    """Dot product over the last axis, written out component by component (see the module doc)."""
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
 def cross(a: Array, b: Array) -> Array:
     """Cross product over the last axis: (..., 3), (..., 3) -> (..., 3)."""
-    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
-    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
-    return jnp.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
+    return jnp.cross(a, b)
 
 
 def max3(v: Array) -> Array:
     """Largest of the three components: (..., 3) -> (...)."""
-    return jnp.maximum(jnp.maximum(v[..., 0], v[..., 1]), v[..., 2])
+    return jnp.max(v, axis=-1)
 
 
 def min3(v: Array) -> Array:
     """Smallest of the three components: (..., 3) -> (...)."""
-    return jnp.minimum(jnp.minimum(v[..., 0], v[..., 1]), v[..., 2])
+    return jnp.min(v, axis=-1)
 
 
 def mean3(v: Array) -> Array:
     """Mean of the three components: (..., 3) -> (...)."""
-    return (v[..., 0] + v[..., 1] + v[..., 2]) * (1.0 / 3.0)
+    return jnp.mean(v, axis=-1)
 
 
 def safe_sqrt(x: Array) -> Array:

@@ -56,10 +56,17 @@ class _EmbreeScene:
             return np.full(batch, -1, np.int32)
         oo = np.ascontiguousarray(o.reshape(n, 3), dtype=np.float32)
         dd = np.ascontiguousarray(d.reshape(n, 3), dtype=np.float32)
-        with self._lock:
-            res = self.scene.run(oo, dd, query="INTERSECT", output=1)
-        prim = np.where(np.asarray(res["geomID"]) == -1, -1, np.asarray(res["primID"]))
-        return prim.astype(np.int32).reshape(batch)
+        # Inactive rays (zero direction) and non-finite ones miss without reaching Embree, whose
+        # traversal of a NaN ray is slow (about 100 us each) and meaningless.
+        active = np.isfinite(oo).all(1) & np.isfinite(dd).all(1) & (np.abs(dd).max(1) > 0)
+        prim = np.full(n, -1, np.int32)
+        if active.any():
+            idx = np.nonzero(active)[0]
+            with self._lock:
+                res = self.scene.run(np.ascontiguousarray(oo[idx]), np.ascontiguousarray(dd[idx]),
+                                     query="INTERSECT", output=1)
+            prim[idx] = np.where(np.asarray(res["geomID"]) == -1, -1, np.asarray(res["primID"]))
+        return prim.reshape(batch)
 
 
 @jax.tree_util.register_pytree_node_class

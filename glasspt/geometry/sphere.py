@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from jax import Array
 from jaxtyping import ArrayLike, Float, Int
 
-from ..mathutil import dot, normalize, safe_div, safe_sqrt
+from ..mathutil import dot_components as dot, normalize, safe_div, safe_sqrt
 from .closest import closest_of
 
 __all__ = ["intersect_sphere", "intersect_spheres", "sphere_normal"]

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from jax import Array
 from jaxtyping import ArrayLike, Bool, Float
 
-from ..mathutil import cross, dot, safe_div, normalize
+from ..mathutil import cross, dot_components as dot, safe_div, normalize
 
 __all__ = ["PARALLEL_EPS", "intersect_triangle", "triangle_hit_details"]
 

@@ -88,6 +88,6 @@ def closest_hit(geo: DeviceGeometry, backend, o: Array, d: Array) -> Hit:
 
     found = kind != NONE
     return Hit(
-        jnp.where(found, best_t, inf), p, ng, ns, jnp.where(found, material, 0).astype(jnp.int32),
+        jnp.where(found, best_t, inf), jnp.where(found, p, o), ng, ns, jnp.where(found, material, 0).astype(jnp.int32),
         kind.astype(jnp.int32), jnp.where(found, index, -1).astype(jnp.int32),
     )

@@ -167,8 +167,11 @@ def trace(
         alive = alive & jnp.where(roulette, u[6] < q, True)
         beta = jnp.where(roulette, beta / q, beta)
 
-        o = offset_origin(hit.p, hit.ng, smp.direction)
-        return _State(o, smp.direction, beta, radiance, alive, hit.p, smp.pdf)
+        # A finished path carries the inactive ray (o = 0, d = 0) from here on: mesh backends
+        # skip it at no cost, and no inf/NaN from a miss reaches later bounces or derivatives.
+        o = jnp.where(alive, offset_origin(hit.p, hit.ng, smp.direction), 0.0)
+        d = jnp.where(alive, smp.direction, 0.0)
+        return _State(o, d, beta, radiance, alive, hit.p, smp.pdf)
 
     zero3 = jnp.zeros(3, jnp.float32)
     s0 = _State(o, d, jnp.ones(3, jnp.float32), zero3, jnp.asarray(True), o, jnp.float32(0.0))
