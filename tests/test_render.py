@@ -171,10 +171,22 @@ def test_determinism():
     assert a.tobytes() != c.tobytes()
 
 
+def test_lane_refill_matches_the_fixed_loop():
+    """Lane refill traces the same paths as the fixed-length loop (same counters), so the images
+    agree up to float rounding (accumulation order): a few ulps, far below any noise."""
+    scene = _mis_scene("power")
+    fixed, _ = Renderer(scene, lanes=0).render(4, seed=5)
+    refill, _ = Renderer(scene, lanes=256).render(4, seed=5)  # far fewer lanes than paths
+    np.testing.assert_allclose(refill, fixed, rtol=1e-4, atol=1e-6)
+
+
 def test_batch_size_does_not_change_the_image():
     scene = _mis_scene("power")
     a, _ = Renderer(scene, batch_paths=576).render(6, seed=3)  # one pass per batch
     b, _ = Renderer(scene).render(6, seed=3)  # all six passes in one batch
+    c, _ = Renderer(scene, batch_paths=576, lanes=0).render(6, seed=3)
+    d, _ = Renderer(scene, lanes=0).render(6, seed=3)
+    np.testing.assert_allclose(c, d, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
 

@@ -88,7 +88,9 @@ def offset_origin(p: Array, ng: Array, direction: Array) -> Array:
     return p + (eps * side) * ng
 
 
-class _State(NamedTuple):
+class PathState(NamedTuple):
+    """One camera path between two vertices."""
+
     o: Array
     d: Array
     beta: Array
@@ -96,6 +98,93 @@ class _State(NamedTuple):
     alive: Array
     prev_p: Array
     prev_pdf: Array
+
+
+def start_state(o: Array, d: Array) -> PathState:
+    """The state of a new camera path with ray ``o + t d``."""
+    zero3 = jnp.zeros(3, jnp.float32)
+    return PathState(o, d, jnp.ones(3, jnp.float32), zero3, jnp.asarray(True), o, jnp.float32(0.0))
+
+
+def bounce(
+    mats: DeviceMaterials,
+    geo: DeviceGeometry,
+    lights: LightTable,
+    backend,
+    cfg: TraceConfig,
+    key: Array,
+    i: Array,
+    s: PathState,
+) -> PathState:
+    """Advance one path by one vertex: its ``i``-th ray (i = 0 is the camera ray).
+
+    Returns the state after the vertex; ``alive`` is False once the path has ended (escaped,
+    absorbed, rouletted, or reached ``max_depth`` scattering events). A path that is not alive
+    on entry stays as it is (its rays are the inactive o = d = 0).
+    """
+    use_nee = cfg.mis != "bsdf" and lights.sphere.shape[0] > 0
+    bcfg = cfg.bsdf
+
+    hit = closest_hit(geo, backend, s.o, s.d)
+    alive = s.alive & hit.found
+    mat = _material(mats, hit.material)
+    v = -s.d
+
+    inside = dot(s.d, hit.ng) > 0.0
+    dielectric = max3(mat.Kt) > 0.0
+    beer = jnp.exp(hit.t * safe_log(mat.Kt))
+    beta = jnp.where(inside & dielectric & alive, s.beta * beer, s.beta)
+
+    # Emission found by the previous BSDF sample (or the camera ray).
+    sphere_i = jnp.maximum(hit.index, 0)
+    is_light = (hit.kind == SPHERE) & (lights.sphere_prob[sphere_i] > 0.0)
+    p_light = lights.sphere_prob[sphere_i] * cone_pdf(
+        s.prev_p, geo.sphere_center[sphere_i], geo.sphere_radius[sphere_i]
+    ) if geo.sphere_center.shape[0] > 0 else jnp.float32(0.0)
+    if cfg.mis == "nee":
+        w_emit = jnp.where(is_light, 0.0, 1.0)
+    elif cfg.mis == "bsdf":
+        w_emit = jnp.float32(1.0)
+    else:
+        w_emit = jnp.where(is_light, mis_weight(s.prev_pdf, p_light, cfg.mis), 1.0)
+    w_emit = jnp.where(i == 0, 1.0, w_emit)
+    emitted = mats.emission[hit.material]
+    radiance = s.radiance + jnp.where(alive, beta * emitted * w_emit, 0.0)
+
+    scatter = alive & (i < cfg.max_depth)
+    u = uniforms(key, 8 + 8 * i, 7)
+
+    if use_nee:
+        j = jnp.minimum(jnp.searchsorted(lights.cdf, u[0], side="right"), lights.sphere.shape[0] - 1)
+        li = lights.sphere[j]
+        c, r = geo.sphere_center[li], geo.sphere_radius[li]
+        wl, p_cone = sample_cone(hit.p, c, r, u[1:3])
+        o_shadow = jnp.where(scatter, offset_origin(hit.p, hit.ng, wl), 0.0)
+        shadow = closest_hit(geo, backend, o_shadow, jnp.where(scatter, wl, 0.0))
+        visible = (shadow.kind == SPHERE) & (shadow.index == li)
+        f, p_bsdf = bsdf.eval_and_pdf(v, wl, hit.ng, hit.ns, mat, bcfg)
+        p_l = lights.prob[j] * p_cone
+        w = mis_weight(p_l, p_bsdf, cfg.mis)
+        le = mats.emission[geo.sphere_material[li]]
+        contrib = beta * f * jnp.abs(dot(wl, hit.ns)) * le * safe_div(w, p_l, eps=1e-30)
+        radiance = radiance + jnp.where(scatter & visible & (p_l > 0.0), contrib, 0.0)
+
+    smp = bsdf.sample(v, hit.ng, hit.ns, mat, u[3:6], bcfg)
+    weight = smp.f * safe_div(jnp.abs(dot(smp.direction, hit.ns)), smp.pdf, eps=1e-30)
+    beta = beta * weight
+    alive = scatter & (smp.pdf > 0.0)
+
+    # Russian roulette on the stop-gradient throughput.
+    q = jnp.clip(max3(jax.lax.stop_gradient(beta)), 0.05, 1.0)
+    roulette = i >= cfg.rr_depth
+    alive = alive & jnp.where(roulette, u[6] < q, True)
+    beta = jnp.where(roulette, beta / q, beta)
+
+    # A finished path carries the inactive ray (o = 0, d = 0) from here on: mesh backends
+    # skip it at no cost, and no inf/NaN from a miss reaches later bounces or derivatives.
+    o = jnp.where(alive, offset_origin(hit.p, hit.ng, smp.direction), 0.0)
+    d = jnp.where(alive, smp.direction, 0.0)
+    return PathState(o, d, beta, radiance, alive, hit.p, smp.pdf)
 
 
 def trace(
@@ -108,71 +197,13 @@ def trace(
     o: Array,
     d: Array,
 ) -> Array:
-    """Radiance (3,) arriving at ``o`` from direction ``-d`` along one random path named ``key``."""
-    use_nee = cfg.mis != "bsdf" and lights.sphere.shape[0] > 0
-    bcfg = cfg.bsdf
+    """Radiance (3,) arriving at ``o`` from direction ``-d`` along one random path named ``key``.
 
-    def body(i, s: _State) -> _State:
-        hit = closest_hit(geo, backend, s.o, s.d)
-        alive = s.alive & hit.found
-        mat = _material(mats, hit.material)
-        v = -s.d
+    A fixed ``max_depth + 1`` bounces in a rolled ``fori_loop``: this form has reverse-mode
+    derivatives. :mod:`glasspt.integrator.refill` renders the same paths faster, without them.
+    """
 
-        inside = dot(s.d, hit.ng) > 0.0
-        dielectric = max3(mat.Kt) > 0.0
-        beer = jnp.exp(hit.t * safe_log(mat.Kt))
-        beta = jnp.where(inside & dielectric & alive, s.beta * beer, s.beta)
+    def body(i, s: PathState) -> PathState:
+        return bounce(mats, geo, lights, backend, cfg, key, i, s)
 
-        # Emission found by the previous BSDF sample (or the camera ray).
-        sphere_i = jnp.maximum(hit.index, 0)
-        is_light = (hit.kind == SPHERE) & (lights.sphere_prob[sphere_i] > 0.0)
-        p_light = lights.sphere_prob[sphere_i] * cone_pdf(
-            s.prev_p, geo.sphere_center[sphere_i], geo.sphere_radius[sphere_i]
-        ) if geo.sphere_center.shape[0] > 0 else jnp.float32(0.0)
-        if cfg.mis == "nee":
-            w_emit = jnp.where(is_light, 0.0, 1.0)
-        elif cfg.mis == "bsdf":
-            w_emit = jnp.float32(1.0)
-        else:
-            w_emit = jnp.where(is_light, mis_weight(s.prev_pdf, p_light, cfg.mis), 1.0)
-        w_emit = jnp.where(i == 0, 1.0, w_emit)
-        emitted = mats.emission[hit.material]
-        radiance = s.radiance + jnp.where(alive, beta * emitted * w_emit, 0.0)
-
-        scatter = alive & (i < cfg.max_depth)
-        u = uniforms(key, 8 + 8 * i, 7)
-
-        if use_nee:
-            j = jnp.minimum(jnp.searchsorted(lights.cdf, u[0], side="right"), lights.sphere.shape[0] - 1)
-            li = lights.sphere[j]
-            c, r = geo.sphere_center[li], geo.sphere_radius[li]
-            wl, p_cone = sample_cone(hit.p, c, r, u[1:3])
-            shadow = closest_hit(geo, backend, offset_origin(hit.p, hit.ng, wl), wl)
-            visible = (shadow.kind == SPHERE) & (shadow.index == li)
-            f, p_bsdf = bsdf.eval_and_pdf(v, wl, hit.ng, hit.ns, mat, bcfg)
-            p_l = lights.prob[j] * p_cone
-            w = mis_weight(p_l, p_bsdf, cfg.mis)
-            le = mats.emission[geo.sphere_material[li]]
-            contrib = beta * f * jnp.abs(dot(wl, hit.ns)) * le * safe_div(w, p_l, eps=1e-30)
-            radiance = radiance + jnp.where(scatter & visible & (p_l > 0.0), contrib, 0.0)
-
-        smp = bsdf.sample(v, hit.ng, hit.ns, mat, u[3:6], bcfg)
-        weight = smp.f * safe_div(jnp.abs(dot(smp.direction, hit.ns)), smp.pdf, eps=1e-30)
-        beta = beta * weight
-        alive = scatter & (smp.pdf > 0.0)
-
-        # Russian roulette on the stop-gradient throughput.
-        q = jnp.clip(max3(jax.lax.stop_gradient(beta)), 0.05, 1.0)
-        roulette = i >= cfg.rr_depth
-        alive = alive & jnp.where(roulette, u[6] < q, True)
-        beta = jnp.where(roulette, beta / q, beta)
-
-        # A finished path carries the inactive ray (o = 0, d = 0) from here on: mesh backends
-        # skip it at no cost, and no inf/NaN from a miss reaches later bounces or derivatives.
-        o = jnp.where(alive, offset_origin(hit.p, hit.ng, smp.direction), 0.0)
-        d = jnp.where(alive, smp.direction, 0.0)
-        return _State(o, d, beta, radiance, alive, hit.p, smp.pdf)
-
-    zero3 = jnp.zeros(3, jnp.float32)
-    s0 = _State(o, d, jnp.ones(3, jnp.float32), zero3, jnp.asarray(True), o, jnp.float32(0.0))
-    return jax.lax.fori_loop(0, cfg.max_depth + 1, body, s0).radiance
+    return jax.lax.fori_loop(0, cfg.max_depth + 1, body, start_state(o, d)).radiance

@@ -23,9 +23,12 @@ from ..scene.types import Scene
 from .camera import CameraFrame, camera_frame, primary_ray
 from .device_scene import DeviceGeometry, DeviceMaterials, device_geometry, device_materials
 from .path import TraceConfig, light_table, trace
+from .refill import render_paths
 from .rng import path_key, uniforms
 
-DEFAULT_BATCH_PATHS = 1 << 17
+DEFAULT_BATCH_PATHS = 1 << 17  # paths per jit call of the fixed loop
+DEFAULT_REFILL_BATCH_PATHS = 1 << 19  # paths per call with lane refill (a long batch hides the tail)
+DEFAULT_LANES = 1 << 15
 
 
 def enable_compilation_cache(path: str | None = None) -> None:
@@ -64,17 +67,30 @@ _PASS_FUNCTIONS: dict = {}
 _COMPILED: dict = {}  # executables by (pass function, argument shapes): compile time is measured
 
 
-def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backend) -> Callable:
+def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backend, lanes: int = 0) -> Callable:
     """fn(frame, mats, geo, light_spheres, seed, first_sample) -> (H*W, 3) sum of ``passes`` samples.
 
-    Jitted functions are shared by every :class:`Renderer` with the same static settings (and
-    the same mesh backend object), so scenes that differ only in their arrays (other
-    materials, positions, camera) reuse one compilation.
+    ``lanes = 0`` traces every path in one vmap with the fixed-length loop (differentiable);
+    ``lanes > 0`` uses :func:`glasspt.integrator.refill.render_paths` with that many lanes
+    (faster, forward only). Jitted functions are shared by every :class:`Renderer` with the
+    same static settings (and the same mesh backend object), so scenes that differ only in
+    their arrays (other materials, positions, camera) reuse one compilation.
     """
-    key = (cfg, width, height, passes, id(backend) if backend is not None else None)
+    key = (cfg, width, height, passes, id(backend) if backend is not None else None, lanes)
     if key in _PASS_FUNCTIONS:
         return _PASS_FUNCTIONS[key][0]
     npix = width * height
+
+    if lanes > 0:
+
+        def fn_refill(frame, mats, geo, light_spheres, seed, first_sample):
+            lights = light_table(mats, geo, light_spheres)
+            return render_paths(frame, mats, geo, lights, backend, cfg, seed, first_sample,
+                                width, height, passes * npix, lanes)
+
+        jitted = jax.jit(fn_refill)
+        _PASS_FUNCTIONS[key] = (jitted, backend)
+        return jitted
 
     def one(frame, mats, geo, lights, seed, first_sample, flat):
         pixel = flat % npix
@@ -103,6 +119,9 @@ class Renderer:
 
     ``width``/``height`` override the scene's film. ``backend`` overrides the scene's
     ``render.mesh_backend``. ``batch_paths`` bounds the number of paths traced per jit call.
+    ``lanes`` is the number of paths in flight in :meth:`render` (lane refill, see
+    :mod:`glasspt.integrator.refill`); 0 uses the fixed-length loop there too.
+    :meth:`render_jax` always uses the fixed-length loop, which has reverse-mode derivatives.
     """
 
     scene: Scene
@@ -111,7 +130,8 @@ class Renderer:
     max_depth: int | None = None
     mis: str | None = None
     backend: str | None = None
-    batch_paths: int = DEFAULT_BATCH_PATHS
+    batch_paths: int | None = None
+    lanes: int = DEFAULT_LANES
 
     def __post_init__(self) -> None:
         st = self.scene.settings
@@ -135,21 +155,23 @@ class Renderer:
         kind = self.backend or st.mesh_backend
         self.mesh_backend = make_backend(kind, np.asarray(tris, np.float32)) if len(tris) else None
         self.backend_name = self.mesh_backend.name if self.mesh_backend is not None else "none"
+        if self.batch_paths is None:
+            self.batch_paths = DEFAULT_REFILL_BATCH_PATHS if self.lanes > 0 else DEFAULT_BATCH_PATHS
 
     @property
     def npix(self) -> int:
         return self.width * self.height
 
-    def passes_per_batch(self, spp: int) -> int:
-        return int(max(1, min(spp, self.batch_paths // self.npix)))
+    def passes_per_batch(self, spp: int, batch_paths: int | None = None) -> int:
+        return int(max(1, min(spp, (batch_paths or self.batch_paths) // self.npix)))
 
-    def pass_fn(self, passes: int) -> Callable:
+    def pass_fn(self, passes: int, lanes: int = 0) -> Callable:
         """The jitted function tracing ``passes`` samples per pixel (shared, see _pass_function)."""
-        return _pass_function(self.cfg, self.width, self.height, passes, self.mesh_backend)
+        return _pass_function(self.cfg, self.width, self.height, passes, self.mesh_backend, lanes)
 
-    def batches(self, spp: int) -> list[tuple[int, int]]:
+    def batches(self, spp: int, batch_paths: int | None = None) -> list[tuple[int, int]]:
         """(first_sample, passes) of each batch; every batch but the last is full."""
-        k = self.passes_per_batch(spp)
+        k = self.passes_per_batch(spp, batch_paths)
         out, s = [], 0
         while s < spp:
             n = min(k, spp - s)
@@ -177,7 +199,7 @@ class Renderer:
         batches = self.batches(spp)
         for first, n in batches:
             args = (self.frame, mats, self.geometry, self.light_spheres, jnp.uint32(seed), jnp.int32(first))
-            fn = self.pass_fn(n)
+            fn = self.pass_fn(n, self.lanes)
             leaves, tree = jax.tree_util.tree_flatten(args)
             sig = (id(fn), tree, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves))
             if sig not in _COMPILED:
@@ -199,7 +221,7 @@ class Renderer:
     def render_jax(self, materials: DeviceMaterials, spp: int, seed: int | Array = 0) -> Array:
         """Differentiable render: (H, W, 3) mean of ``spp`` samples as a JAX array."""
         total = jnp.zeros((self.npix, 3), jnp.float32)
-        for first, n in self.batches(spp):
+        for first, n in self.batches(spp, min(self.batch_paths, DEFAULT_BATCH_PATHS)):
             fn = self.pass_fn(n)
             total = total + fn(self.frame, materials, self.geometry, self.light_spheres, jnp.uint32(seed),
                                jnp.int32(first))

@@ -1,0 +1,93 @@
+"""Lane-refill rendering: a fixed set of lanes, each taking the next camera path when its own ends.
+
+The fixed-loop tracer (:func:`glasspt.integrator.path.trace`) runs every path for
+``max_depth + 1`` bounces, finished or not, because a vmapped loop steps all lanes together.
+Most paths end early (they escape, are absorbed, or lose at Russian roulette), so at depth 16
+most of that work is wasted. Here ``lanes`` paths are in flight at once; after every bounce the
+lanes whose path ended add its radiance to its pixel and start the next unstarted path of the
+batch, until all ``paths`` are done. Each path's value is the same function of (seed, pixel,
+sample) as in the fixed loop, so the two give the same image up to the order of float
+additions.
+
+The loop is a ``lax.while_loop`` (its trip count depends on the paths), which has no
+reverse-mode derivative: differentiable renders use the fixed loop.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from .camera import CameraFrame, primary_ray
+from .device_scene import DeviceGeometry, DeviceMaterials
+from .path import LightTable, PathState, TraceConfig, bounce, start_state
+from .rng import path_key, uniforms
+
+
+class _Lanes(NamedTuple):
+    state: PathState  # batched over lanes
+    depth: Array  # (L,) int32 index of the next ray of each lane's path
+    path: Array  # (L,) int32 path id within the batch, or -1 for an idle lane
+    acc: Array  # (npix, 3) accumulated radiance
+    next_path: Array  # () int32 first path id not yet started
+
+
+def render_paths(
+    frame: CameraFrame,
+    mats: DeviceMaterials,
+    geo: DeviceGeometry,
+    lights: LightTable,
+    backend,
+    cfg: TraceConfig,
+    seed: Array,
+    first_sample: Array,
+    width: int,
+    height: int,
+    paths: int,
+    lanes: int,
+) -> Array:
+    """Sum of radiance per pixel, (width * height, 3), over ``paths`` camera paths.
+
+    Path ``p`` is sample ``first_sample + p // npix`` of pixel ``p % npix``.
+    """
+    npix = width * height
+    lanes = min(lanes, paths)
+
+    def camera(path_id):
+        pixel = path_id % npix
+        key = path_key(seed, pixel, first_sample + path_id // npix)
+        o, d = primary_ray(frame, pixel % width, pixel // width, uniforms(key, 0, 2), width, height)
+        return key, start_state(o, d)
+
+    def keys_of(path_ids):
+        pixel = path_ids % npix
+        return jax.vmap(path_key, in_axes=(None, 0, 0))(seed, pixel, first_sample + path_ids // npix)
+
+    def step(ln: _Lanes) -> _Lanes:
+        active = ln.path >= 0
+        pid = jnp.maximum(ln.path, 0)
+        keys = keys_of(pid)
+        st = jax.vmap(lambda k, i, s: bounce(mats, geo, lights, backend, cfg, k, i, s))(keys, ln.depth, ln.state)
+        done = active & ~st.alive
+        acc = ln.acc.at[pid % npix].add(jnp.where(done[:, None], st.radiance, 0.0))
+        # Lanes whose path ended take the next unstarted paths, in lane order.
+        new_id = ln.next_path + jnp.cumsum(done.astype(jnp.int32)) - 1
+        refill = done & (new_id < paths)
+        _, fresh = jax.vmap(camera)(jnp.where(refill, new_id, 0))
+        state = jax.tree_util.tree_map(
+            lambda f, s: jnp.where(refill.reshape((-1,) + (1,) * (f.ndim - 1)), f, s), fresh, st
+        )
+        path = jnp.where(refill, new_id, jnp.where(done, -1, ln.path))
+        depth = jnp.where(refill, 0, ln.depth + 1)
+        next_path = ln.next_path + jnp.sum(done.astype(jnp.int32))
+        return _Lanes(state, depth.astype(jnp.int32), path.astype(jnp.int32), acc, next_path)
+
+    first = jnp.arange(lanes, dtype=jnp.int32)
+    _, state0 = jax.vmap(camera)(first)
+    ln0 = _Lanes(state0, jnp.zeros(lanes, jnp.int32), first, jnp.zeros((npix, 3), jnp.float32),
+                 jnp.int32(lanes))
+    out = jax.lax.while_loop(lambda ln: jnp.any(ln.path >= 0), step, ln0)
+    return out.acc
