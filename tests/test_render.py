@@ -192,10 +192,9 @@ def test_batch_size_does_not_change_the_image():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["room", "bunny_room", "scene1", "scene2", "scene3"])
-def test_bundled_scenes_render_finite_at_small_size(name):
+def test_bundled_scenes_render_finite_at_64x64(name):
     scene = load_scene(SCENES / f"{name}.toml")
-    size = 32 if len(scene.triangles.material) else 64  # mesh scenes are slow on the CPU (README)
-    img, _ = Renderer(scene, width=size, height=size).render(1, seed=0)
-    assert img.shape == (size, size, 3)
+    img, _ = Renderer(scene, width=64, height=64).render(2, seed=0)
+    assert img.shape == (64, 64, 3)
     assert np.all(np.isfinite(img))
     assert img.mean() > 0.01
