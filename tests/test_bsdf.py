@@ -131,21 +131,14 @@ def _albedo(v, mat, n=400_000, divide_eta=True, cfg=CFG):
     return w.mean(), w.std() / math.sqrt(n)
 
 
-GLOSSY_CASES = [(k, a) for k in ("beckmann", "ggx") for a in (1.0, 20.0, 1000.0)] + [
-    ("phong", a) for a in (20.0, 100.0, 1000.0)
-]
+GLOSSY_CASES = [(k, a) for k in ("phong", "beckmann", "ggx") for a in (0.0, 1.0, 20.0, 1000.0)]
 
 
 @pytest.mark.parametrize("theta", [0.0, 30.0, 60.0, 80.0, 89.0])
 @pytest.mark.parametrize("kind,alpha", GLOSSY_CASES)
 def test_glossy_albedo_at_most_one(theta, kind, alpha):
-    """Opaque glossy lobe with Ks = 1 (F = 1): albedo <= 1 + 4 standard errors.
-
-    Known limit, not tested here because it fails: the Phong NDF with Walter's Beckmann-mapped
-    Smith G gains energy at grazing angles when alpha < 20 (albedo 1.06 at 80 deg, alpha = 1),
-    because a low-exponent Phong lobe is far from the Beckmann shape that G assumes. Beckmann
-    and GGX, whose G1 belongs to their own D, stay below 1 at every roughness.
-    """
+    """Opaque glossy lobe with Ks = 1 (F = 1): albedo <= 1 + 4 standard errors, every NDF,
+    roughness and direction tried (Phong uses its own Smith G1, see glasspt.bsdf.phong_smith)."""
     mean, se = _albedo(direction(theta), material(0.0, 1.0, alpha, 0.0, 1.0), divide_eta=False,
                        cfg=BsdfConfig(kind))
     assert mean <= 1.0 + 4 * se, (mean, se)
@@ -291,3 +284,21 @@ def test_lobe_weights_sum_to_one_and_follow_fresnel():
     assert w_grazing[1] > w_normal[1]  # more reflection at grazing angles (Fresnel)
     w_tir = np.asarray(bsdf.lobe_weights(direction(60.0, True), N_UP, N_UP, mat, CFG))
     assert w_tir[2] == 0.0  # inside beyond the critical angle nothing is transmitted
+
+
+def test_phong_smith_table_matches_its_integral():
+    """The tabulated Phong G1 against the direct integral at points between the table's nodes:
+    linear interpolation of this smooth, concave function errs by < 3e-3 on this grid; at
+    normal incidence G1 = 1; at ALPHA_MAX it meets Walter's approximation within 2e-3."""
+    from glasspt.bsdf import phong_smith
+
+    cos_v = np.array([0.013, 0.11, 0.37, 0.71, 0.97])
+    for alpha in (0.0, 0.7, 13.0, 450.0, 7000.0):
+        exact = cos_v / phong_smith.projected_area(cos_v, alpha)
+        table = np.asarray(phong_smith.phong_g1(jnp.asarray(cos_v, jnp.float32), jnp.float32(alpha)))
+        np.testing.assert_allclose(table, exact, atol=3e-3)
+    assert float(phong_smith.phong_g1(jnp.float32(1.0), jnp.float32(5.0))) == pytest.approx(1.0, abs=1e-6)
+    c = jnp.asarray(cos_v, jnp.float32)
+    at_max = ndf.smith_g1(c, jnp.ones_like(c), jnp.float32(phong_smith.ALPHA_MAX), "phong")
+    above = ndf.smith_g1(c, jnp.ones_like(c), jnp.float32(phong_smith.ALPHA_MAX * 1.0001), "phong")
+    np.testing.assert_allclose(np.asarray(at_max), np.asarray(above), atol=2e-3)

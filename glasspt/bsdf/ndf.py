@@ -18,6 +18,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from ..mathutil import safe_div, safe_log, safe_sqrt
+from . import phong_smith
 
 NDF_KINDS = ("phong", "beckmann", "ggx")
 
@@ -76,7 +77,9 @@ def sample_cos_theta(u: Array, alpha: Array, kind: str) -> tuple[Array, Array]:
 
 
 def smith_g1(cos_v: Array, cos_vm: Array, alpha: Array, kind: str) -> Array:
-    """Smith masking G1(v, m) with Walter's rational approximation (Phong, Beckmann), exact for GGX.
+    """Smith masking G1(v, m): Phong's own, tabulated (:mod:`.phong_smith`; Walter's rational
+    approximation above alpha = 1e4, where the lobe is Beckmann-shaped), Walter's rational
+    approximation for Beckmann, exact for GGX.
 
     ``cos_v`` = v.n, ``cos_vm`` = v.m. Zero when v sees the back of m relative to n (chi+).
     """
@@ -86,15 +89,18 @@ def smith_g1(cos_v: Array, cos_vm: Array, alpha: Array, kind: str) -> Array:
     if kind == "ggx":
         a2 = width(alpha) ** 2
         g = 2.0 / (1.0 + jnp.sqrt(1.0 + a2 * tan_v * tan_v))
+    elif kind == "phong":
+        g = jnp.where(alpha <= phong_smith.ALPHA_MAX, phong_smith.phong_g1(c, alpha),
+                      _walter_rational(safe_div(jnp.sqrt(0.5 * alpha + 1.0), tan_v, eps=1e-30), tan_v))
+    elif kind == "beckmann":
+        g = _walter_rational(safe_div(1.0 / width(alpha), tan_v, eps=1e-30), tan_v)
     else:
-        if kind == "phong":
-            k = jnp.sqrt(0.5 * alpha + 1.0)
-        elif kind == "beckmann":
-            k = 1.0 / width(alpha)
-        else:
-            raise ValueError(f"unknown NDF {kind!r}")
-        a = safe_div(k, tan_v, eps=1e-30)
-        a = jnp.where(tan_v > 1e-30, a, 1e30)
-        rational = (3.535 * a + 2.181 * a * a) / (1.0 + 2.276 * a + 2.577 * a * a)
-        g = jnp.where(a < 1.6, rational, 1.0)
+        raise ValueError(f"unknown NDF {kind!r}")
     return jnp.where(chi, g, 0.0)
+
+
+def _walter_rational(a: Array, tan_v: Array) -> Array:
+    """Walter's rational fit of the Beckmann Smith G1 in a = 1 / (width tan(theta_v))."""
+    a = jnp.where(tan_v > 1e-30, a, 1e30)
+    rational = (3.535 * a + 2.181 * a * a) / (1.0 + 2.276 * a + 2.577 * a * a)
+    return jnp.where(a < 1.6, rational, 1.0)
