@@ -9,6 +9,10 @@ and their ratio. Writes docs/img/bench_loops.json.
 
 from __future__ import annotations
 
+import os
+
+os.environ.setdefault("GLASSPT_JAX_CACHE", "off")  # report real compile times
+
 import argparse
 import json
 from pathlib import Path

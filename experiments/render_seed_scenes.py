@@ -12,6 +12,10 @@ median of the same pixel over all renders of both heuristics.
 
 from __future__ import annotations
 
+import os
+
+os.environ.setdefault("GLASSPT_JAX_CACHE", "off")  # report real compile times
+
 import argparse
 import json
 import time

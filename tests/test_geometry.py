@@ -525,3 +525,17 @@ def test_make_backend_selection_and_empty():
         oo = jnp.asarray(np.array([[0.2, 0.2, -1], [0.2, 0.2, 1], [2, 2, -1]], f32))
         dd = jnp.asarray(np.array([[0, 0, 1], [0, 0, -1], [0, 0, 1]], f32))
         assert np.asarray(jax.jit(jax.vmap(be.closest_prim))(oo, dd)).tolist() == [0, 0, -1], kind
+
+
+@pytest.mark.parametrize("kind", ["embree", "bvh", "brute"])
+def test_inactive_and_nonfinite_rays_miss(kind):
+    """Finished paths trace the inactive ray (o = d = 0); a NaN ray must miss too (and, for
+    Embree, never reach it: its traversal of NaN rays is slow)."""
+    if kind == "embree" and not embree_available():
+        pytest.skip("embreex not installed")
+    tri = np.array([[[-1, -1, 1], [1, -1, 1], [0, 1, 1]]], f32)
+    be = make_backend(kind, tri)
+    o = jnp.asarray(np.array([[0, 0, 0], [np.nan, 0, 0], [0, 0, 0], [0, 0, 0]], f32))
+    d = jnp.asarray(np.array([[0, 0, 0], [0, 0, 1], [0, 0, np.inf], [0, 0, 1]], f32))
+    ids = np.asarray(jax.jit(jax.vmap(be.closest_prim))(o, d))
+    assert ids.tolist()[:3] == [-1, -1, -1] and ids[3] == 0
