@@ -110,6 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--repeats", type=_positive_int, default=3, help="timed renders per backend (best is kept)")
     b.set_defaults(func=cmd_bench)
 
+    from .gradcheck import add_gradcheck_parser
+
+    add_gradcheck_parser(sub)
     return p
 
 

@@ -93,6 +93,15 @@ def lobe_weights(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial, cfg: Bsdf
     return _lobe_weights(v, _frame(v, ng, ns, mat), mat, cfg)
 
 
+def _select_weights(v, ng, ns, fm: _Frame, mat: SurfaceMaterial, select: SurfaceMaterial | None,
+                    cfg: BsdfConfig) -> Array:
+    """Lobe weights of ``select`` (a material held fixed while ``mat`` varies, e.g. in finite
+    differences, so that no lobe choice flips), or of ``mat`` itself."""
+    if select is None:
+        return _lobe_weights(v, fm, mat, cfg)
+    return _lobe_weights(v, _frame(v, ng, ns, select), select, cfg)
+
+
 def _lobe_weights(v: Array, fm: _Frame, mat: SurfaceMaterial, cfg: BsdfConfig) -> Array:
     f = _dielectric_f(dot(v, fm.n), fm, cfg)
     w_d = mean3(mat.Kd)
@@ -181,30 +190,38 @@ def evaluate(v: Array, l: Array, ng: Array, ns: Array, mat: SurfaceMaterial, cfg
     return _evaluate(v, l, ng, fm, mat, cfg, _geometry(v, l, ng, fm))
 
 
-def pdf(v: Array, l: Array, ng: Array, ns: Array, mat: SurfaceMaterial, cfg: BsdfConfig) -> Array:
-    """Solid-angle density of :func:`sample` producing ``l`` (the lobe mixture), scalar."""
+def pdf(v: Array, l: Array, ng: Array, ns: Array, mat: SurfaceMaterial, cfg: BsdfConfig,
+        select: SurfaceMaterial | None = None) -> Array:
+    """Solid-angle density of :func:`sample` producing ``l`` (the lobe mixture), scalar.
+
+    ``select`` is the material whose lobe weights pick the lobe (default ``mat``); it must be the
+    one the sampler was given.
+    """
     fm = _frame(v, ng, ns, mat)
-    w = _lobe_weights(v, fm, mat, cfg)
+    w = _select_weights(v, ng, ns, fm, mat, select, cfg)
     return _pdf(v, l, fm, mat, cfg, _geometry(v, l, ng, fm), w)
 
 
-def eval_and_pdf(v, l, ng, ns, mat: SurfaceMaterial, cfg: BsdfConfig) -> tuple[Array, Array]:
+def eval_and_pdf(v, l, ng, ns, mat: SurfaceMaterial, cfg: BsdfConfig,
+                 select: SurfaceMaterial | None = None) -> tuple[Array, Array]:
     """Both f(v, l) and pdf(v, l), sharing the geometry (what next-event estimation needs)."""
     fm = _frame(v, ng, ns, mat)
     g = _geometry(v, l, ng, fm)
-    w = _lobe_weights(v, fm, mat, cfg)
+    w = _select_weights(v, ng, ns, fm, mat, select, cfg)
     return _evaluate(v, l, ng, fm, mat, cfg, g), _pdf(v, l, fm, mat, cfg, g, w)
 
 
-def sample(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial, u: Array, cfg: BsdfConfig) -> Sample:
+def sample(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial, u: Array, cfg: BsdfConfig,
+           select: SurfaceMaterial | None = None) -> Sample:
     """Draw l from the lobe mixture using three uniforms ``u`` (3,) in [0, 1).
 
-    u[0] picks the lobe, u[1:] the direction. Returns l with f(v, l) and the mixture pdf, so that
+    u[0] picks the lobe (with the weights of ``select``, default ``mat``), u[1:] the direction.
+    Returns l with f(v, l) and the mixture pdf, so that
     f |l.ns| / pdf is the path throughput weight. pdf == 0 marks a sample to discard (l under the
     surface, a back-facing microfacet, or a material that scatters nothing).
     """
     fm = _frame(v, ng, ns, mat)
-    w = _lobe_weights(v, fm, mat, cfg)
+    w = _select_weights(v, ng, ns, fm, mat, select, cfg)
     lobe = jnp.where(u[0] < w[0], DIFFUSE, jnp.where(u[0] < w[0] + w[1], REFLECT, TRANSMIT))
     phi = 2.0 * math.pi * u[2]
 

@@ -26,6 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from ..mathutil import safe_sqrt
+
 ALPHA_MAX = 1e4
 _N_ALPHA = 48
 _N_Z = 65
@@ -77,7 +79,7 @@ def phong_g1(cos_v: Array, alpha: Array) -> Array:
     i0 = jnp.clip(jnp.floor(u), 0, _N_ALPHA - 2).astype(jnp.int32)
     t = jnp.clip(u - i0, 0.0, 1.0)
     c = jnp.clip(jnp.abs(cos_v), 0.0, 1.0)
-    sin_v = jnp.sqrt(jnp.maximum(1.0 - c * c, 0.0))
+    sin_v = safe_sqrt(1.0 - c * c)
     # z = a / (1 + a) with a = k cos / sin, written as k cos / (sin + k cos): no division by 0.
     kc = jnp.sqrt(0.5 * alpha + 1.0) * c
     z = kc / (sin_v + kc + 1e-30)

@@ -115,12 +115,15 @@ def bounce(
     key: Array,
     i: Array,
     s: PathState,
+    sel_mats: DeviceMaterials | None = None,
 ) -> PathState:
     """Advance one path by one vertex: its ``i``-th ray (i = 0 is the camera ray).
 
     Returns the state after the vertex; ``alive`` is False once the path has ended (escaped,
     absorbed, rouletted, or reached ``max_depth`` scattering events). A path that is not alive
-    on entry stays as it is (its rays are the inactive o = d = 0).
+    on entry stays as it is (its rays are the inactive o = d = 0). ``sel_mats``, if given, is
+    the material table whose lobe weights make the lobe choices (finite differences hold it at
+    the base point so that no choice flips); by default ``mats`` itself (stop-gradient).
     """
     use_nee = cfg.mis != "bsdf" and lights.sphere.shape[0] > 0
     bcfg = cfg.bsdf
@@ -128,6 +131,7 @@ def bounce(
     hit = closest_hit(geo, backend, s.o, s.d)
     alive = s.alive & hit.found
     mat = _material(mats, hit.material)
+    select = None if sel_mats is None else _material(sel_mats, hit.material)
     v = -s.d
 
     inside = dot(s.d, hit.ng) > 0.0
@@ -162,14 +166,14 @@ def bounce(
         o_shadow = jnp.where(scatter, offset_origin(hit.p, hit.ng, wl), 0.0)
         shadow = closest_hit(geo, backend, o_shadow, jnp.where(scatter, wl, 0.0))
         visible = (shadow.kind == SPHERE) & (shadow.index == li)
-        f, p_bsdf = bsdf.eval_and_pdf(v, wl, hit.ng, hit.ns, mat, bcfg)
+        f, p_bsdf = bsdf.eval_and_pdf(v, wl, hit.ng, hit.ns, mat, bcfg, select)
         p_l = lights.prob[j] * p_cone
         w = mis_weight(p_l, p_bsdf, cfg.mis)
         le = mats.emission[geo.sphere_material[li]]
         contrib = beta * f * jnp.abs(dot(wl, hit.ns)) * le * safe_div(w, p_l, eps=1e-30)
         radiance = radiance + jnp.where(scatter & visible & (p_l > 0.0), contrib, 0.0)
 
-    smp = bsdf.sample(v, hit.ng, hit.ns, mat, u[3:6], bcfg)
+    smp = bsdf.sample(v, hit.ng, hit.ns, mat, u[3:6], bcfg, select)
     weight = smp.f * safe_div(jnp.abs(dot(smp.direction, hit.ns)), smp.pdf, eps=1e-30)
     beta = beta * weight
     alive = scatter & (smp.pdf > 0.0)
@@ -196,6 +200,7 @@ def trace(
     key: Array,
     o: Array,
     d: Array,
+    sel_mats: DeviceMaterials | None = None,
 ) -> Array:
     """Radiance (3,) arriving at ``o`` from direction ``-d`` along one random path named ``key``.
 
@@ -204,6 +209,6 @@ def trace(
     """
 
     def body(i, s: PathState) -> PathState:
-        return bounce(mats, geo, lights, backend, cfg, key, i, s)
+        return bounce(mats, geo, lights, backend, cfg, key, i, s, sel_mats)
 
     return jax.lax.fori_loop(0, cfg.max_depth + 1, body, start_state(o, d)).radiance

@@ -92,19 +92,20 @@ def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backe
         _PASS_FUNCTIONS[key] = (jitted, backend)
         return jitted
 
-    def one(frame, mats, geo, lights, seed, first_sample, flat):
+    def one(frame, mats, geo, lights, seed, first_sample, flat, sel):
         pixel = flat % npix
         sample = first_sample + flat // npix
         key = path_key(seed, pixel, sample)
         jitter = uniforms(key, 0, 2)
         o, d = primary_ray(frame, pixel % width, pixel // width, jitter, width, height)
-        return trace(mats, geo, lights, backend, cfg, key, o, d)
+        return trace(mats, geo, lights, backend, cfg, key, o, d, sel)
 
-    def fn(frame: CameraFrame, mats: DeviceMaterials, geo: DeviceGeometry, light_spheres: Array, seed, first_sample):
-        lights = light_table(mats, geo, light_spheres)
+    def fn(frame: CameraFrame, mats: DeviceMaterials, geo: DeviceGeometry, light_spheres: Array, seed,
+           first_sample, sel: DeviceMaterials | None = None):
+        lights = light_table(mats if sel is None else sel, geo, light_spheres)
         flat = jnp.arange(passes * npix, dtype=jnp.int32)
-        rad = jax.vmap(one, in_axes=(None, None, None, None, None, None, 0))(
-            frame, mats, geo, lights, seed, first_sample, flat
+        rad = jax.vmap(one, in_axes=(None, None, None, None, None, None, 0, None))(
+            frame, mats, geo, lights, seed, first_sample, flat, sel
         )
         return rad.reshape(passes, npix, 3).sum(axis=0)
 
@@ -130,6 +131,7 @@ class Renderer:
     max_depth: int | None = None
     mis: str | None = None
     backend: str | None = None
+    rr_depth: int | None = None
     batch_paths: int | None = None
     lanes: int = DEFAULT_LANES
 
@@ -139,7 +141,7 @@ class Renderer:
         self.height = int(self.height or self.scene.film.height)
         self.cfg = TraceConfig(
             max_depth=int(self.max_depth if self.max_depth is not None else st.max_depth),
-            rr_depth=st.rr_depth,
+            rr_depth=int(self.rr_depth if self.rr_depth is not None else st.rr_depth),
             mis=self.mis or st.mis,
             ndf=st.ndf,
             fresnel=st.fresnel,
@@ -218,12 +220,18 @@ class Renderer:
         stats = RenderStats(spp, timed_paths, compile_s, render_s, len(batches))
         return img, stats
 
-    def render_jax(self, materials: DeviceMaterials, spp: int, seed: int | Array = 0) -> Array:
-        """Differentiable render: (H, W, 3) mean of ``spp`` samples as a JAX array."""
+    def render_jax(self, materials: DeviceMaterials, spp: int, seed: int | Array = 0,
+                   select: DeviceMaterials | None = None) -> Array:
+        """Differentiable render: (H, W, 3) mean of ``spp`` samples as a JAX array.
+
+        ``select`` fixes the material table that makes the discrete sampling choices (lobe and
+        light selection); finite differences pass the base point's table so that the estimator
+        is a continuous function of ``materials`` at fixed random numbers.
+        """
         total = jnp.zeros((self.npix, 3), jnp.float32)
         for first, n in self.batches(spp, min(self.batch_paths, DEFAULT_BATCH_PATHS)):
             fn = self.pass_fn(n)
             total = total + fn(self.frame, materials, self.geometry, self.light_spheres, jnp.uint32(seed),
-                               jnp.int32(first))
+                               jnp.int32(first), select)
         return (total / spp).reshape(self.height, self.width, 3)
 

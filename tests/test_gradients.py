@@ -1,0 +1,121 @@
+"""Derivatives: BSDF values against finite differences, and render derivatives in Kt and Ks
+against central differences under common random numbers (``glasspt gradcheck``)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+from glasspt import bsdf
+from glasspt.bsdf.bsdf import BsdfConfig, SurfaceMaterial
+from glasspt.errors import UsageError
+from glasspt.gradcheck import run_gradcheck
+from glasspt.params import get_vector, parse_params, set_vector
+from glasspt.scene import parse_scene
+
+N = np.array([1.0, 0.0, 0.0])
+
+
+def _dir(theta, inside=False, phi=0.0):
+    t, p = math.radians(theta), math.radians(phi)
+    v = np.array([math.cos(t), math.sin(t) * math.cos(p), math.sin(t) * math.sin(p)])
+    return -v if inside else v
+
+
+# (V angle, V inside, L angle, L phi, L on the far side): away from TIR and grazing angles
+PAIRS = [(30.0, False, 25.0, 180.0, True), (20.0, True, 35.0, 180.0, True),
+         (40.0, False, 35.0, 170.0, False), (10.0, True, 15.0, 200.0, False)]
+
+
+@pytest.mark.parametrize("pair", PAIRS)
+@pytest.mark.parametrize("cfg", [BsdfConfig("phong"), BsdfConfig("ggx", "exact")], ids=["phong", "ggx-exact"])
+def test_bsdf_eval_and_pdf_derivatives_match_finite_differences(pair, cfg):
+    """check_grads in float64, forward and reverse mode, in Kd, Ks, alpha, Kt and ior. Central
+    differences with step 1e-4 in float64 err by ~1e-8 relative, far inside check_grads' 1e-3."""
+    th_v, inside, th_l, phi_l, far = pair
+    with jax.enable_x64(True):
+        n = jnp.asarray(N, jnp.float64)
+        v = jnp.asarray(_dir(th_v, inside), jnp.float64)
+        l = jnp.asarray(_dir(th_l, inside != far, phi_l), jnp.float64)
+        args = (jnp.full(3, 0.3, jnp.float64), jnp.full(3, 0.8, jnp.float64), jnp.float64(30.0),
+                jnp.array([0.9, 0.5, 0.2], jnp.float64), jnp.float64(1.45))
+        # The lobe-selection weights are stop-gradient by design (a discrete choice carries no
+        # derivative), so the pdf is differentiated with them held at the base point (select=).
+        base = SurfaceMaterial(*args)
+
+        def fn(kd, ks, alpha, kt, ior):
+            mat = SurfaceMaterial(kd, ks, alpha, kt, ior)
+            f, p = bsdf.eval_and_pdf(v, l, n, n, mat, cfg, select=base)
+            return jnp.concatenate([f, p[None]])
+
+        assert np.all(np.isfinite(np.asarray(fn(*args))))
+        check_grads(fn, args, order=1, modes=("fwd", "rev"), eps=1e-4, atol=1e-6, rtol=1e-3)
+
+
+@pytest.mark.parametrize("alpha", [1e4, 1e7])
+@pytest.mark.parametrize("ior", [1.0 + 1e-6, 1.5])
+def test_no_nan_in_derivatives_at_hard_cases(alpha, ior):
+    """Grazing, TIR, Kt channel 0, huge alpha, ior close to 1: derivatives stay finite."""
+    mat = SurfaceMaterial(jnp.zeros(3), jnp.ones(3), jnp.float32(alpha), jnp.array([1.0, 0.0, 0.5]),
+                          jnp.float32(ior))
+    for v, u in [(_dir(89.9), (0.9, 0.3, 0.2)), (_dir(60.0, True), (0.9, 0.3, 0.2)), (_dir(0.0), (0.2, 0.5, 0.5))]:
+        v = jnp.asarray(v, jnp.float32)
+        n = jnp.asarray(N, jnp.float32)
+
+        def weight(m):
+            s = bsdf.sample(v, n, n, SurfaceMaterial(*m), jnp.asarray(u, jnp.float32), BsdfConfig())
+            return jnp.sum(s.f) * jnp.abs(s.direction[0]) / jnp.maximum(s.pdf, 1e-30)
+
+        g = jax.grad(weight)(tuple(mat))
+        assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(g))
+
+
+def _glass_room(kt=(0.8, 0.5, 0.3)):
+    q = lambda c, e1, e2, m: {"type": "quad", "corner": c, "edge1": e1, "edge2": e2, "material": m}  # noqa: E731
+    return parse_scene({
+        "film": {"width": 32, "height": 32},
+        "camera": {"eye": [0, 1, 3.4], "target": [0, 0.8, 0], "fov": 40},
+        "render": {"spp": 4, "max_depth": 6},
+        "materials": {"white": {"Kd": 0.7}, "red": {"Kd": [0.7, 0.1, 0.1]}, "light": {"emission": 8.0},
+                      "glass": {"Ks": 1.0, "Kt": list(kt), "ior": 1.4, "alpha": 200.0}},
+        "shapes": [q([-1, 0, -1], [0, 0, 2], [2, 0, 0], "white"), q([-1, 0, -1], [2, 0, 0], [0, 2, 0], "white"),
+                   q([-1, 0, -1], [0, 2, 0], [0, 0, 2], "red"),
+                   {"type": "sphere", "center": [0, 1.7, 0], "radius": 0.25, "material": "light"},
+                   {"type": "sphere", "center": [0, 0.6, 0], "radius": 0.45, "material": "glass"}],
+    })
+
+
+def test_render_derivative_in_kt_ks_kd_emission_matches_central_differences():
+    """One glass sphere in the room, 32x32: the image loss's derivative in each channel of Kt,
+    Ks, a wall's Kd and the light's emission agrees with central differences within the
+    float32-and-step tolerance documented in glasspt.gradcheck, and every pixel value agrees (with lobe and light choices held at the base
+    point, the estimator is smooth in these parameters at fixed random numbers)."""
+    rep = run_gradcheck(_glass_room(), ["glass.Kt", "glass.Ks", "white.Kd", "light.emission"], spp=4, seed=0,
+                        min_pixel_fraction=1.0)
+    for e in rep.entries:
+        assert e.loss_ok, (e.name, e.loss_ad, e.loss_fd, e.loss_tol)
+        assert e.pixel_fraction == 1.0, (e.name, e.pixel_fraction, e.worst)
+        assert abs(e.loss_ad - e.loss_fd) <= 1e-3 * abs(e.loss_fd) + 1e-7  # and much closer than the bound
+    assert rep.passed
+
+
+def test_parameter_names_and_vectors():
+    scene = _glass_room()
+    params = parse_params(["glass.ior", "glass.Kt"], scene.materials)
+    from glasspt.integrator.device_scene import device_materials
+
+    mats = device_materials(scene.materials)
+    theta = get_vector(mats, params)
+    np.testing.assert_allclose(np.asarray(theta), [1.4, 0.8, 0.5, 0.3], rtol=1e-6)
+    new = set_vector(mats, params, jnp.array([1.5, 0.1, 0.2, 0.3]))
+    assert float(new.ior[params[0].index]) == pytest.approx(1.5)
+    for bad, words in [("glass", "MATERIAL.FIELD"), ("nope.ior", "unknown material"),
+                       ("glass.roughness", "unknown field")]:
+        with pytest.raises(UsageError, match=words):
+            parse_params([bad], scene.materials)
