@@ -119,3 +119,27 @@ def test_parameter_names_and_vectors():
                        ("glass.roughness", "unknown field")]:
         with pytest.raises(UsageError, match=words):
             parse_params([bad], scene.materials)
+
+
+def test_reverse_mode_by_batches_matches_forward_mode():
+    """Renderer.image_vjp (reverse mode, one batch at a time, checkpointed bounces) gives the
+    same loss gradient as forward mode, entry by entry, to float32 rounding (rtol 1e-4)."""
+    from glasspt.integrator.render import Renderer
+
+    scene = _glass_room()
+    r = Renderer(scene, width=16, height=16, batch_paths=256 * 2)  # 2 passes a batch: 2 batches
+    params = parse_params(["glass.ior", "glass.Kt", "white.Kd"], scene.materials)
+    base = r.materials
+    theta0 = get_vector(base, params)
+    spp, seed = 4, 3
+
+    def loss_of_theta(theta):
+        img = r.render_jax(set_vector(base, params, theta), spp, seed, select=base)
+        return 0.5 * jnp.mean(img**2)
+
+    fwd = np.asarray(jax.jacfwd(loss_of_theta)(theta0))
+    img = r.render_jax(base, spp, seed, select=base)
+    cot = img / img.size  # d(0.5 mean(img^2)) / d img
+    g = r.image_vjp(base, cot, spp, seed, select=base)
+    rev = np.asarray(get_vector(g, params))
+    np.testing.assert_allclose(rev, fwd, rtol=1e-4, atol=1e-9)

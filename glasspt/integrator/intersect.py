@@ -36,6 +36,12 @@ class Hit(NamedTuple):
         return self.kind != NONE
 
 
+def _finite(t: Array) -> Array:
+    """t where finite, else 0: a miss's t = inf must not reach a point (its derivative would be
+    0 * inf = NaN even where a later ``where`` discards the point)."""
+    return jnp.where(jnp.isfinite(t), t, 0.0)
+
+
 def closest_hit(geo: DeviceGeometry, backend, o: Array, d: Array) -> Hit:
     """Closest hit with t > 0 of the ray o + t d (d unit). ``backend`` may be None if no triangles."""
     t_s, i_s = intersect_spheres(o, d, geo.sphere_center, geo.sphere_radius)
@@ -52,7 +58,7 @@ def closest_hit(geo: DeviceGeometry, backend, o: Array, d: Array) -> Hit:
     if geo.sphere_center.shape[0] > 0:
         js = jnp.maximum(i_s, 0)
         c = geo.sphere_center[js]
-        p_s = o + t_s * d
+        p_s = o + _finite(t_s) * d
         n_s = sphere_normal(p_s, c, geo.sphere_radius[js])
         m_s = geo.sphere_material[js]
     else:
@@ -65,7 +71,7 @@ def closest_hit(geo: DeviceGeometry, backend, o: Array, d: Array) -> Hit:
     else:
         n_q, m_q = zero3, jnp.int32(0)
 
-    p = jnp.where(take_q, o + t_q * d, p_s)
+    p = jnp.where(take_q, o + _finite(t_q) * d, p_s)
     ng = jnp.where(take_q, n_q, n_s)
     ns = ng
     material = jnp.where(take_q, m_q, m_s)

@@ -136,7 +136,7 @@ def bounce(
 
     inside = dot(s.d, hit.ng) > 0.0
     dielectric = max3(mat.Kt) > 0.0
-    beer = jnp.exp(hit.t * safe_log(mat.Kt))
+    beer = jnp.exp(jnp.where(alive, hit.t, 0.0) * safe_log(mat.Kt))  # t = inf on a miss
     beta = jnp.where(inside & dielectric & alive, s.beta * beer, s.beta)
 
     # Emission found by the previous BSDF sample (or the camera ray).
@@ -208,6 +208,9 @@ def trace(
     derivatives. :mod:`glasspt.integrator.refill` renders the same paths faster, without them.
     """
 
+    # Checkpointed: reverse mode stores each bounce's carry (the path state), not its
+    # intermediates, and recomputes the bounce on the way back.
+    @jax.checkpoint
     def body(i, s: PathState) -> PathState:
         return bounce(mats, geo, lights, backend, cfg, key, i, s, sel_mats)
 

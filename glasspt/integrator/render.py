@@ -114,6 +114,21 @@ def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backe
     return jitted
 
 
+_VJP_FUNCTIONS: dict = {}
+
+
+def _vjp_function(pass_fn: Callable) -> Callable:
+    """jit(materials, cotangent -> cotangent of the materials) for one pass function."""
+    if id(pass_fn) not in _VJP_FUNCTIONS:
+
+        def vjp(frame, mats, geo, light_spheres, seed, first, sel, cot):
+            _, pull = jax.vjp(lambda m: pass_fn(frame, m, geo, light_spheres, seed, first, sel), mats)
+            return pull(cot)[0]
+
+        _VJP_FUNCTIONS[id(pass_fn)] = (jax.jit(vjp), pass_fn)
+    return _VJP_FUNCTIONS[id(pass_fn)][0]
+
+
 @dataclass
 class Renderer:
     """A scene prepared for rendering: device arrays, mesh backend and compiled pass functions.
@@ -219,6 +234,25 @@ class Renderer:
         img = (acc / spp).astype(np.float32).reshape(self.height, self.width, 3)
         stats = RenderStats(spp, timed_paths, compile_s, render_s, len(batches))
         return img, stats
+
+    def image_vjp(self, materials: DeviceMaterials, cotangent: Array, spp: int, seed: int = 0,
+                  select: DeviceMaterials | None = None) -> DeviceMaterials:
+        """Reverse mode, one batch at a time: the cotangent (H, W, 3) of the image pulled back to
+        the material table (same structure as ``materials``).
+
+        Each batch's backward pass is run and freed before the next, so peak memory is that of
+        one batch (at most 131,072 paths, each storing one path state per bounce), whatever
+        the spp. ``select`` defaults to the stop-gradient materials (the lobe choices' table).
+        """
+        sel = jax.lax.stop_gradient(materials) if select is None else select
+        cot = jnp.reshape(jnp.asarray(cotangent, jnp.float32), (self.npix, 3)) / spp
+        total = jax.tree_util.tree_map(jnp.zeros_like, materials)
+        for first, n in self.batches(spp, min(self.batch_paths, DEFAULT_BATCH_PATHS)):
+            vjp_fn = _vjp_function(self.pass_fn(n))
+            g = vjp_fn(self.frame, materials, self.geometry, self.light_spheres, jnp.uint32(seed),
+                       jnp.int32(first), sel, cot)
+            total = jax.tree_util.tree_map(jnp.add, total, g)
+        return total
 
     def render_jax(self, materials: DeviceMaterials, spp: int, seed: int | Array = 0,
                    select: DeviceMaterials | None = None) -> Array:
