@@ -105,6 +105,25 @@ def test_render_derivative_in_kt_ks_kd_emission_matches_central_differences():
     assert rep.passed
 
 
+def test_render_derivative_in_ior_and_kt_matches_central_differences_off_structure_changes():
+    """One glass sphere in the room, 32x32, 4 spp: ior and each channel of Kt. Pixels where a
+    sample path changes its discrete structure within the steps (another surface hit, a TIR
+    outcome, a light sample that starts or stops counting, another tangent frame) carry jumps
+    that the derivative of the estimator lacks by design; they are detected by path signatures,
+    counted, and left out. On every other pixel value, and on the loss over those pixels,
+    autodiff agrees with the central difference within the float32 rounding and truncation
+    tolerance of glasspt.gradcheck. Moving ior moves refracted rays, so some pixels do change
+    (but few); Kt moves nothing, so none do."""
+    rep = run_gradcheck(_glass_room(), ["glass.ior", "glass.Kt"], spp=4, seed=0, min_pixel_fraction=1.0)
+    ior, kt = rep.entries[0], rep.entries[1:]
+    assert 0 < ior.changed_pixels < 0.1 * ior.total_pixels, ior.changed_pixels
+    assert all(e.changed_pixels == 0 for e in kt)
+    for e in rep.entries:
+        assert e.loss_ok, (e.name, e.loss_ad, e.loss_fd, e.loss_tol)
+        assert e.pixel_fraction == 1.0, (e.name, e.pixels - e.pixels_agree, e.worst)
+    assert rep.passed
+
+
 def test_parameter_names_and_vectors():
     scene = _glass_room()
     params = parse_params(["glass.ior", "glass.Kt"], scene.materials)

@@ -20,8 +20,11 @@ single pair of unit directions (vmap them for batches). Conventions:
   integrator along segments inside the medium.
 - The lobe is picked with probabilities proportional to the magnitudes of the lobes:
   mean(Kd), mean(Ks) (times F for a dielectric) and (1 - F) for a dielectric's transmission.
-  Those probabilities are stop-gradient values (a discrete choice carries no derivative);
-  :func:`pdf` is the matching mixture, :func:`evaluate` the sum of the lobes.
+  Those probabilities are stop-gradient values, detached from the material *and* from the
+  geometry (v, n) they are computed at: f |l.n| / pdf is an unbiased estimate for any fixed
+  weights, so its derivative with the weights held fixed is an unbiased derivative, and no
+  derivative flows through the discrete choice. :func:`pdf` is the matching mixture,
+  :func:`evaluate` the sum of the lobes.
 - Total internal reflection: when the Snell radicand 1 - eta^2 (1 - (v.m)^2) is negative the
   transmission lobe reflects about m. The sampler, pdf and eval make that same test.
 - Sampled directions are *attached*: they are differentiable functions of ``alpha`` and ``ior``
@@ -67,6 +70,9 @@ class Sample(NamedTuple):
     f: Array  # (3,) BSDF value at (v, l), no cosine
     pdf: Array  # () mixture pdf in 1/sr; 0 marks an invalid sample
     lobe: Array  # () int32: DIFFUSE, REFLECT or TRANSMIT
+    # () int32 discrete outcome: lobe + 3 * refracted (not TIR) + 6 * valid + 12 * basis branch
+    # (which of the two tangent frames of mathutil.orthonormal_basis mapped u to a direction)
+    structure: Array
 
 
 class _Frame(NamedTuple):
@@ -93,12 +99,14 @@ def lobe_weights(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial, cfg: Bsdf
     return _lobe_weights(v, _frame(v, ng, ns, mat), mat, cfg)
 
 
-def _select_weights(v, ng, ns, fm: _Frame, mat: SurfaceMaterial, select: SurfaceMaterial | None,
-                    cfg: BsdfConfig) -> Array:
-    """Lobe weights of ``select`` (a material held fixed while ``mat`` varies, e.g. in finite
-    differences, so that no lobe choice flips), or of ``mat`` itself."""
+def _select_weights(v, ng, ns, fm: _Frame, mat: SurfaceMaterial,
+                    select: SurfaceMaterial | Array | None, cfg: BsdfConfig) -> Array:
+    """The lobe weights to use: ``select`` itself if it is an array of weights (3,), else those
+    of the material ``select`` (held fixed while ``mat`` varies), else those of ``mat``."""
     if select is None:
         return _lobe_weights(v, fm, mat, cfg)
+    if not isinstance(select, SurfaceMaterial):
+        return jax.lax.stop_gradient(jnp.asarray(select))
     return _lobe_weights(v, _frame(v, ng, ns, select), select, cfg)
 
 
@@ -191,11 +199,11 @@ def evaluate(v: Array, l: Array, ng: Array, ns: Array, mat: SurfaceMaterial, cfg
 
 
 def pdf(v: Array, l: Array, ng: Array, ns: Array, mat: SurfaceMaterial, cfg: BsdfConfig,
-        select: SurfaceMaterial | None = None) -> Array:
+        select: SurfaceMaterial | Array | None = None) -> Array:
     """Solid-angle density of :func:`sample` producing ``l`` (the lobe mixture), scalar.
 
-    ``select`` is the material whose lobe weights pick the lobe (default ``mat``); it must be the
-    one the sampler was given.
+    ``select`` is the material whose lobe weights pick the lobe (default ``mat``), or the weights
+    (3,) themselves, as from :func:`lobe_weights`; it must be what the sampler was given.
     """
     fm = _frame(v, ng, ns, mat)
     w = _select_weights(v, ng, ns, fm, mat, select, cfg)
@@ -203,7 +211,7 @@ def pdf(v: Array, l: Array, ng: Array, ns: Array, mat: SurfaceMaterial, cfg: Bsd
 
 
 def eval_and_pdf(v, l, ng, ns, mat: SurfaceMaterial, cfg: BsdfConfig,
-                 select: SurfaceMaterial | None = None) -> tuple[Array, Array]:
+                 select: SurfaceMaterial | Array | None = None) -> tuple[Array, Array]:
     """Both f(v, l) and pdf(v, l), sharing the geometry (what next-event estimation needs)."""
     fm = _frame(v, ng, ns, mat)
     g = _geometry(v, l, ng, fm)
@@ -212,10 +220,11 @@ def eval_and_pdf(v, l, ng, ns, mat: SurfaceMaterial, cfg: BsdfConfig,
 
 
 def sample(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial, u: Array, cfg: BsdfConfig,
-           select: SurfaceMaterial | None = None) -> Sample:
+           select: SurfaceMaterial | Array | None = None) -> Sample:
     """Draw l from the lobe mixture using three uniforms ``u`` (3,) in [0, 1).
 
-    u[0] picks the lobe (with the weights of ``select``, default ``mat``), u[1:] the direction.
+    u[0] picks the lobe (with the weights of ``select``, default ``mat``; see :func:`pdf`), u[1:]
+    the direction.
     Returns l with f(v, l) and the mixture pdf, so that
     f |l.ns| / pdf is the path throughput weight. pdf == 0 marks a sample to discard (l under the
     surface, a back-facing microfacet, or a material that scatters nothing).
@@ -247,4 +256,8 @@ def sample(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial, u: Array, cfg: 
     refracted = (lobe == TRANSMIT) & (radicand >= 0.0)
     side_ok = jnp.where(refracted, g.transmit_ok, g.reflect_ok)
     valid = (w[0] + w[1] + w[2] > 0.0) & ((lobe == DIFFUSE) | (vm > 0.0)) & side_ok & (p > 0.0)
-    return Sample(l, jnp.where(valid, f, 0.0), jnp.where(valid, p, 0.0), lobe.astype(jnp.int32))
+    branch = fm.n[2] >= 0.0
+    structure = (lobe + 3 * refracted.astype(jnp.int32) + 6 * valid.astype(jnp.int32)
+                 + 12 * branch.astype(jnp.int32))
+    return Sample(l, jnp.where(valid, f, 0.0), jnp.where(valid, p, 0.0), lobe.astype(jnp.int32),
+                  structure.astype(jnp.int32))

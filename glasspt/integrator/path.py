@@ -31,7 +31,7 @@ from ..lights import cone_pdf, sample_cone
 from ..mathutil import dot, luminance, max3, safe_div, safe_log
 from .device_scene import DeviceGeometry, DeviceMaterials
 from .intersect import SPHERE, closest_hit
-from .rng import uniforms
+from .rng import hash32, uniforms
 
 
 class TraceConfig(NamedTuple):
@@ -98,12 +98,27 @@ class PathState(NamedTuple):
     alive: Array
     prev_p: Array
     prev_pdf: Array
+    signature: Array  # () uint32 hash of the path's discrete structure so far
+    lobe_w: Array  # (3,) lobe weights used at the last vertex (zero before the first)
 
 
 def start_state(o: Array, d: Array) -> PathState:
     """The state of a new camera path with ray ``o + t d``."""
     zero3 = jnp.zeros(3, jnp.float32)
-    return PathState(o, d, jnp.ones(3, jnp.float32), zero3, jnp.asarray(True), o, jnp.float32(0.0))
+    return PathState(o, d, jnp.ones(3, jnp.float32), zero3, jnp.asarray(True), o, jnp.float32(0.0),
+                     jnp.uint32(0), zero3)
+
+
+def _structure_code(hit_kind: Array, hit_index: Array, nee: Array, light_branch: Array,
+                    sample_structure: Array, alive: Array) -> Array:
+    """One vertex's discrete outcome as a uint32: which primitive was hit, whether the light
+    sample counted and which tangent frame mapped its uniforms to a direction, the BSDF sample's
+    outcome (``Sample.structure``), and whether the path goes on. Two parameter values give the
+    same code at a vertex exactly when nothing discrete changed there; :func:`bounce` hashes the
+    codes of a path into ``PathState.signature``."""
+    u = lambda x: jnp.asarray(x).astype(jnp.uint32)  # noqa: E731
+    return (u(hit_kind) | (u(nee) << 2) | (u(alive) << 3) | (u(light_branch) << 4)
+            | (u(sample_structure) << 5) | (u(hit_index + 1) << 10))
 
 
 def bounce(
@@ -116,6 +131,7 @@ def bounce(
     i: Array,
     s: PathState,
     sel_mats: DeviceMaterials | None = None,
+    frozen_w: Array | None = None,
 ) -> PathState:
     """Advance one path by one vertex: its ``i``-th ray (i = 0 is the camera ray).
 
@@ -124,6 +140,9 @@ def bounce(
     on entry stays as it is (its rays are the inactive o = d = 0). ``sel_mats``, if given, is
     the material table whose lobe weights make the lobe choices (finite differences hold it at
     the base point so that no choice flips); by default ``mats`` itself (stop-gradient).
+    ``frozen_w`` (3,), if given, replaces the lobe weights at this vertex altogether (finite
+    differences pass the weights the base point's path used, which is what the derivative holds
+    fixed). The weights used are returned in ``lobe_w``.
     """
     use_nee = cfg.mis != "bsdf" and lights.sphere.shape[0] > 0
     bcfg = cfg.bsdf
@@ -131,7 +150,11 @@ def bounce(
     hit = closest_hit(geo, backend, s.o, s.d)
     alive = s.alive & hit.found
     mat = _material(mats, hit.material)
-    select = None if sel_mats is None else _material(sel_mats, hit.material)
+    if frozen_w is None:
+        select_mat = mat if sel_mats is None else _material(sel_mats, hit.material)
+        lobe_w = bsdf.lobe_weights(-s.d, hit.ng, hit.ns, select_mat, bcfg)
+    else:
+        lobe_w = jax.lax.stop_gradient(frozen_w)
     v = -s.d
 
     inside = dot(s.d, hit.ng) > 0.0
@@ -158,22 +181,26 @@ def bounce(
     scatter = alive & (i < cfg.max_depth)
     u = uniforms(key, 8 + 8 * i, 7)
 
+    nee_counts = light_branch = jnp.asarray(False)
     if use_nee:
         j = jnp.minimum(jnp.searchsorted(lights.cdf, u[0], side="right"), lights.sphere.shape[0] - 1)
         li = lights.sphere[j]
         c, r = geo.sphere_center[li], geo.sphere_radius[li]
         wl, p_cone = sample_cone(hit.p, c, r, u[1:3])
+        light_branch = scatter & ((c - hit.p)[2] >= 0.0)  # the cone axis's tangent frame
         o_shadow = jnp.where(scatter, offset_origin(hit.p, hit.ng, wl), 0.0)
         shadow = closest_hit(geo, backend, o_shadow, jnp.where(scatter, wl, 0.0))
         visible = (shadow.kind == SPHERE) & (shadow.index == li)
-        f, p_bsdf = bsdf.eval_and_pdf(v, wl, hit.ng, hit.ns, mat, bcfg, select)
+        f, p_bsdf = bsdf.eval_and_pdf(v, wl, hit.ng, hit.ns, mat, bcfg, lobe_w)
         p_l = lights.prob[j] * p_cone
         w = mis_weight(p_l, p_bsdf, cfg.mis)
         le = mats.emission[geo.sphere_material[li]]
         contrib = beta * f * jnp.abs(dot(wl, hit.ns)) * le * safe_div(w, p_l, eps=1e-30)
-        radiance = radiance + jnp.where(scatter & visible & (p_l > 0.0), contrib, 0.0)
+        nee_on = scatter & visible & (p_l > 0.0)
+        nee_counts = nee_on & (max3(f) > 0.0)
+        radiance = radiance + jnp.where(nee_on, contrib, 0.0)
 
-    smp = bsdf.sample(v, hit.ng, hit.ns, mat, u[3:6], bcfg, select)
+    smp = bsdf.sample(v, hit.ng, hit.ns, mat, u[3:6], bcfg, lobe_w)
     weight = smp.f * safe_div(jnp.abs(dot(smp.direction, hit.ns)), smp.pdf, eps=1e-30)
     beta = beta * weight
     alive = scatter & (smp.pdf > 0.0)
@@ -188,7 +215,10 @@ def bounce(
     # skip it at no cost, and no inf/NaN from a miss reaches later bounces or derivatives.
     o = jnp.where(alive, offset_origin(hit.p, hit.ng, smp.direction), 0.0)
     d = jnp.where(alive, smp.direction, 0.0)
-    return PathState(o, d, beta, radiance, alive, hit.p, smp.pdf)
+    code = _structure_code(hit.kind, hit.index, nee_counts, light_branch,
+                           jnp.where(scatter, smp.structure, 0), alive)
+    signature = jnp.where(s.alive, hash32(s.signature ^ hash32(code)), s.signature)
+    return PathState(o, d, beta, radiance, alive, hit.p, smp.pdf, signature, lobe_w)
 
 
 def trace(
@@ -201,8 +231,15 @@ def trace(
     o: Array,
     d: Array,
     sel_mats: DeviceMaterials | None = None,
-) -> Array:
-    """Radiance (3,) arriving at ``o`` from direction ``-d`` along one random path named ``key``.
+    frozen_w: Array | None = None,
+    record_w: bool = False,
+) -> tuple[PathState, Array | None]:
+    """One random path named ``key`` from ray ``o + t d``: its final state and lobe weights.
+
+    The state's ``radiance`` (3,) is the radiance arriving at ``o`` from direction ``-d``, its
+    ``signature`` names the path's discrete structure. With ``record_w`` the second value is the
+    (max_depth + 1, 3) lobe weights used at each vertex (else None); ``frozen_w`` of that shape
+    makes the path use those weights instead (see :func:`bounce`).
 
     A fixed ``max_depth + 1`` bounces in a rolled ``fori_loop``: this form has reverse-mode
     derivatives. :mod:`glasspt.integrator.refill` renders the same paths faster, without them.
@@ -211,7 +248,13 @@ def trace(
     # Checkpointed: reverse mode stores each bounce's carry (the path state), not its
     # intermediates, and recomputes the bounce on the way back.
     @jax.checkpoint
-    def body(i, s: PathState) -> PathState:
-        return bounce(mats, geo, lights, backend, cfg, key, i, s, sel_mats)
+    def body(i, carry):
+        s, w_rec = carry
+        w_i = None if frozen_w is None else frozen_w[i]
+        s = bounce(mats, geo, lights, backend, cfg, key, i, s, sel_mats, w_i)
+        if record_w:
+            w_rec = w_rec.at[i].set(s.lobe_w)
+        return s, w_rec
 
-    return jax.lax.fori_loop(0, cfg.max_depth + 1, body, start_state(o, d)).radiance
+    w0 = jnp.zeros((cfg.max_depth + 1, 3), jnp.float32) if record_w else None
+    return jax.lax.fori_loop(0, cfg.max_depth + 1, body, (start_state(o, d), w0))

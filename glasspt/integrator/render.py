@@ -24,7 +24,7 @@ from .camera import CameraFrame, camera_frame, primary_ray
 from .device_scene import DeviceGeometry, DeviceMaterials, device_geometry, device_materials
 from .path import TraceConfig, light_table, trace
 from .refill import render_paths
-from .rng import path_key, uniforms
+from .rng import hash32, path_key, uniforms
 
 DEFAULT_BATCH_PATHS = 1 << 17  # paths per jit call of the fixed loop
 DEFAULT_REFILL_BATCH_PATHS = 1 << 19  # paths per call with lane refill (a long batch hides the tail)
@@ -67,8 +67,17 @@ _PASS_FUNCTIONS: dict = {}
 _COMPILED: dict = {}  # executables by (pass function, argument shapes): compile time is measured
 
 
-def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backend, lanes: int = 0) -> Callable:
-    """fn(frame, mats, geo, light_spheres, seed, first_sample) -> (H*W, 3) sum of ``passes`` samples.
+def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backend, lanes: int = 0,
+                   output: str = "radiance") -> Callable:
+    """fn(frame, mats, geo, light_spheres, seed, first_sample[, sel, frozen_w]) -> per pixel sums.
+
+    ``output`` (fixed loop only) chooses what is returned:
+
+    - ``"radiance"``: the (H*W, 3) sum of the ``passes`` samples of each pixel;
+    - ``"signature"``: the (H*W,) uint32 sum over the pixel's samples of a hash of each path's
+      discrete structure (see :meth:`Renderer.signatures`);
+    - ``"weights"``: (passes * H*W, max_depth + 1, 3) lobe weights of every path's vertices,
+      which ``frozen_w`` (same shape) takes back to replay the paths with those weights.
 
     ``lanes = 0`` traces every path in one vmap with the fixed-length loop (differentiable);
     ``lanes > 0`` uses :func:`glasspt.integrator.refill.render_paths` with that many lanes
@@ -76,7 +85,7 @@ def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backe
     same static settings (and the same mesh backend object), so scenes that differ only in
     their arrays (other materials, positions, camera) reuse one compilation.
     """
-    key = (cfg, width, height, passes, id(backend) if backend is not None else None, lanes)
+    key = (cfg, width, height, passes, id(backend) if backend is not None else None, lanes, output)
     if key in _PASS_FUNCTIONS:
         return _PASS_FUNCTIONS[key][0]
     npix = width * height
@@ -92,22 +101,30 @@ def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backe
         _PASS_FUNCTIONS[key] = (jitted, backend)
         return jitted
 
-    def one(frame, mats, geo, lights, seed, first_sample, flat, sel):
+    def one(frame, mats, geo, lights, seed, first_sample, flat, sel, frozen_w):
         pixel = flat % npix
         sample = first_sample + flat // npix
         key = path_key(seed, pixel, sample)
         jitter = uniforms(key, 0, 2)
         o, d = primary_ray(frame, pixel % width, pixel // width, jitter, width, height)
-        return trace(mats, geo, lights, backend, cfg, key, o, d, sel)
+        end, w = trace(mats, geo, lights, backend, cfg, key, o, d, sel, frozen_w, output == "weights")
+        if output == "weights":
+            return w
+        return hash32(end.signature ^ key) if output == "signature" else end.radiance
 
     def fn(frame: CameraFrame, mats: DeviceMaterials, geo: DeviceGeometry, light_spheres: Array, seed,
-           first_sample, sel: DeviceMaterials | None = None):
+           first_sample, sel: DeviceMaterials | None = None, frozen_w: Array | None = None):
         lights = light_table(mats if sel is None else sel, geo, light_spheres)
         flat = jnp.arange(passes * npix, dtype=jnp.int32)
-        rad = jax.vmap(one, in_axes=(None, None, None, None, None, None, 0, None))(
-            frame, mats, geo, lights, seed, first_sample, flat, sel
+        w_axis = None if frozen_w is None else 0
+        out = jax.vmap(one, in_axes=(None, None, None, None, None, None, 0, None, w_axis))(
+            frame, mats, geo, lights, seed, first_sample, flat, sel, frozen_w
         )
-        return rad.reshape(passes, npix, 3).sum(axis=0)
+        if output == "weights":
+            return out
+        if output == "signature":
+            return out.reshape(passes, npix).sum(axis=0, dtype=jnp.uint32)
+        return out.reshape(passes, npix, 3).sum(axis=0)
 
     jitted = jax.jit(fn)
     _PASS_FUNCTIONS[key] = (jitted, backend)  # keeps the backend alive, so its id stays unique
@@ -182,9 +199,10 @@ class Renderer:
     def passes_per_batch(self, spp: int, batch_paths: int | None = None) -> int:
         return int(max(1, min(spp, (batch_paths or self.batch_paths) // self.npix)))
 
-    def pass_fn(self, passes: int, lanes: int = 0) -> Callable:
+    def pass_fn(self, passes: int, lanes: int = 0, output: str = "radiance") -> Callable:
         """The jitted function tracing ``passes`` samples per pixel (shared, see _pass_function)."""
-        return _pass_function(self.cfg, self.width, self.height, passes, self.mesh_backend, lanes)
+        return _pass_function(self.cfg, self.width, self.height, passes, self.mesh_backend, lanes,
+                              output)
 
     def batches(self, spp: int, batch_paths: int | None = None) -> list[tuple[int, int]]:
         """(first_sample, passes) of each batch; every batch but the last is full."""
@@ -247,25 +265,66 @@ class Renderer:
         sel = jax.lax.stop_gradient(materials) if select is None else select
         cot = jnp.reshape(jnp.asarray(cotangent, jnp.float32), (self.npix, 3)) / spp
         total = jax.tree_util.tree_map(jnp.zeros_like, materials)
-        for first, n in self.batches(spp, min(self.batch_paths, DEFAULT_BATCH_PATHS)):
+        for first, n in self._fixed_loop_batches(spp):
             vjp_fn = _vjp_function(self.pass_fn(n))
             g = vjp_fn(self.frame, materials, self.geometry, self.light_spheres, jnp.uint32(seed),
                        jnp.int32(first), sel, cot)
             total = jax.tree_util.tree_map(jnp.add, total, g)
         return total
 
+    def _fixed_loop_batches(self, spp: int):
+        return self.batches(spp, min(self.batch_paths, DEFAULT_BATCH_PATHS))
+
+    def _frozen_slice(self, frozen_w: Array | None, first: int, n: int) -> Array | None:
+        if frozen_w is None:
+            return None
+        return frozen_w[first * self.npix:(first + n) * self.npix]
+
     def render_jax(self, materials: DeviceMaterials, spp: int, seed: int | Array = 0,
-                   select: DeviceMaterials | None = None) -> Array:
+                   select: DeviceMaterials | None = None, frozen_w: Array | None = None) -> Array:
         """Differentiable render: (H, W, 3) mean of ``spp`` samples as a JAX array.
 
         ``select`` fixes the material table that makes the discrete sampling choices (lobe and
-        light selection); finite differences pass the base point's table so that the estimator
-        is a continuous function of ``materials`` at fixed random numbers.
+        light selection). ``frozen_w`` (spp * H * W, max_depth + 1, 3), from
+        :meth:`lobe_weights`, replays every path with the lobe weights of another render: the
+        weights the derivative holds fixed. Finite differences pass both, so that at fixed
+        random numbers the estimator is the function whose derivative autodiff computes.
         """
         total = jnp.zeros((self.npix, 3), jnp.float32)
-        for first, n in self.batches(spp, min(self.batch_paths, DEFAULT_BATCH_PATHS)):
+        for first, n in self._fixed_loop_batches(spp):
             fn = self.pass_fn(n)
             total = total + fn(self.frame, materials, self.geometry, self.light_spheres, jnp.uint32(seed),
-                               jnp.int32(first), select)
+                               jnp.int32(first), select, self._frozen_slice(frozen_w, first, n))
         return (total / spp).reshape(self.height, self.width, 3)
 
+    def lobe_weights(self, materials: DeviceMaterials, spp: int, seed: int = 0,
+                     select: DeviceMaterials | None = None) -> Array:
+        """(spp * H * W, max_depth + 1, 3) lobe weights at every vertex of every sample path.
+
+        Path ``sample * H * W + pixel``; the order :meth:`render_jax` takes them back in.
+        """
+        parts = []
+        for first, n in self._fixed_loop_batches(spp):
+            fn = self.pass_fn(n, output="weights")
+            parts.append(fn(self.frame, materials, self.geometry, self.light_spheres, jnp.uint32(seed),
+                            jnp.int32(first), select))
+        return jnp.concatenate(parts, axis=0)
+
+    def signatures(self, materials: DeviceMaterials, spp: int, seed: int = 0,
+                   select: DeviceMaterials | None = None, frozen_w: Array | None = None) -> np.ndarray:
+        """(H, W) uint32 fingerprint of the discrete structure of each pixel's sample paths.
+
+        Each path hashes, vertex by vertex, which primitive it hit, whether its light sample
+        counted, and its BSDF sample's lobe, TIR and validity outcome; a pixel sums its paths'
+        hashes. Two renders with the same seed, ``select`` and ``frozen_w`` have the same
+        fingerprint at a pixel exactly when (up to a 2^-32 collision) no path of that pixel
+        changed its discrete structure: there the estimator is a smooth function of the
+        materials, and elsewhere a finite difference sees a jump that no derivative has.
+        """
+        total = np.zeros(self.npix, np.uint32)
+        for first, n in self._fixed_loop_batches(spp):
+            fn = self.pass_fn(n, output="signature")
+            out = fn(self.frame, materials, self.geometry, self.light_spheres, jnp.uint32(seed),
+                     jnp.int32(first), select, self._frozen_slice(frozen_w, first, n))
+            total = total + np.asarray(out, np.uint32)
+        return total.reshape(self.height, self.width)
