@@ -6,6 +6,7 @@ Public API::
     img = glasspt.render(scene, spp=64, seed=0)        # (H, W, 3) float32 linear RGB
     glasspt.write_exr("out/scene1.exr", img)
     glasspt.write_png("out/scene1.png", img)
+    res = glasspt.fit(scene, "target.exr", ["glass_red.ior", "glass_red.Kt"], out_dir="fit_out")
 
 :class:`glasspt.Renderer` keeps the compiled renderer of one scene for repeated renders.
 """
@@ -18,10 +19,11 @@ from .api import load_scene, render  # noqa: E402 - after the XLA flags
 from .errors import GlassptError  # noqa: E402, ImageError, SceneError, UsageError
 from .integrator.render import Renderer, RenderStats  # noqa: E402
 from .io import read_exr, read_exr_rgb, write_exr, write_png  # noqa: E402
+from .inverse import FitResult, fit  # noqa: E402
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "GlassptError", "ImageError", "Renderer", "RenderStats", "SceneError", "UsageError",
-    "load_scene", "read_exr", "read_exr_rgb", "render", "write_exr", "write_png",
+    "FitResult", "GlassptError", "ImageError", "Renderer", "RenderStats", "SceneError", "UsageError",
+    "fit", "load_scene", "read_exr", "read_exr_rgb", "render", "write_exr", "write_png",
 ]

@@ -113,6 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
     from .gradcheck import add_gradcheck_parser
 
     add_gradcheck_parser(sub)
+    from .inverse.cli import add_fit_parser
+
+    add_fit_parser(sub)
     return p
 
 

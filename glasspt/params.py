@@ -36,20 +36,21 @@ class Param:
         return [self.name] if self.size == 1 else [f"{self.name}[{c}]" for c in range(3)]
 
 
-def parse_params(names: list[str], materials: Materials) -> list[Param]:
-    """``["red_glass.ior", ...]`` -> Params; an unknown material or field is a UsageError."""
+def parse_params(names: list[str], materials: Materials, flag: str = "--param") -> list[Param]:
+    """``["red_glass.ior", ...]`` -> Params; an unknown material or field is a UsageError whose
+    message starts with ``flag`` (the command-line option that named it)."""
     out: list[Param] = []
     for name in names:
         mat, dot, field = name.partition(".")
         if not dot or not mat or not field:
-            raise UsageError(f"--param {name!r}: expected MATERIAL.FIELD, e.g. glass.ior")
+            raise UsageError(f"{flag} {name!r}: expected MATERIAL.FIELD, e.g. glass.ior")
         if mat not in materials.names:
-            raise UsageError(f"--param {name!r}: unknown material {mat!r} (scene has {', '.join(materials.names)})")
+            raise UsageError(f"{flag} {name!r}: unknown material {mat!r} (scene has {', '.join(materials.names)})")
         if field not in MATERIAL_FIELDS:
-            raise UsageError(f"--param {name!r}: unknown field {field!r} (one of {', '.join(MATERIAL_FIELDS)})")
+            raise UsageError(f"{flag} {name!r}: unknown field {field!r} (one of {', '.join(MATERIAL_FIELDS)})")
         p = Param(mat, field, materials.index(mat))
         if p in out:
-            raise UsageError(f"--param {name!r}: given twice")
+            raise UsageError(f"{flag} {name!r}: given twice")
         out.append(p)
     return out
 

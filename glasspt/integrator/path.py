@@ -100,13 +100,14 @@ class PathState(NamedTuple):
     prev_pdf: Array
     signature: Array  # () uint32 hash of the path's discrete structure so far
     lobe_w: Array  # (3,) lobe weights used at the last vertex (zero before the first)
+    touched: Array  # () uint32 bit m set once the path has hit material m (m < 32)
 
 
 def start_state(o: Array, d: Array) -> PathState:
     """The state of a new camera path with ray ``o + t d``."""
     zero3 = jnp.zeros(3, jnp.float32)
     return PathState(o, d, jnp.ones(3, jnp.float32), zero3, jnp.asarray(True), o, jnp.float32(0.0),
-                     jnp.uint32(0), zero3)
+                     jnp.uint32(0), zero3, jnp.uint32(0))
 
 
 def _structure_code(hit_kind: Array, hit_index: Array, nee: Array, light_branch: Array,
@@ -218,7 +219,9 @@ def bounce(
     code = _structure_code(hit.kind, hit.index, nee_counts, light_branch,
                            jnp.where(scatter, smp.structure, 0), alive)
     signature = jnp.where(s.alive, hash32(s.signature ^ hash32(code)), s.signature)
-    return PathState(o, d, beta, radiance, alive, hit.p, smp.pdf, signature, lobe_w)
+    bit = jnp.left_shift(jnp.uint32(1), jnp.minimum(hit.material, 31).astype(jnp.uint32))
+    touched = jnp.where(s.alive & hit.found, s.touched | bit, s.touched)
+    return PathState(o, d, beta, radiance, alive, hit.p, smp.pdf, signature, lobe_w, touched)
 
 
 def trace(

@@ -68,8 +68,9 @@ _COMPILED: dict = {}  # executables by (pass function, argument shapes): compile
 
 
 def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backend, lanes: int = 0,
-                   output: str = "radiance") -> Callable:
-    """fn(frame, mats, geo, light_spheres, seed, first_sample[, sel, frozen_w]) -> per pixel sums.
+                   output: str = "radiance", roi: int = 0) -> Callable:
+    """fn(frame, mats, geo, light_spheres, seed, first_sample[, sel, frozen_w, pixel_ids, bits])
+    -> per pixel sums.
 
     ``output`` (fixed loop only) chooses what is returned:
 
@@ -77,7 +78,12 @@ def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backe
     - ``"signature"``: the (H*W,) uint32 sum over the pixel's samples of a hash of each path's
       discrete structure (see :meth:`Renderer.signatures`);
     - ``"weights"``: (passes * H*W, max_depth + 1, 3) lobe weights of every path's vertices,
-      which ``frozen_w`` (same shape) takes back to replay the paths with those weights.
+      which ``frozen_w`` (same shape) takes back to replay the paths with those weights;
+    - ``"touch"``: the (H*W,) int32 number of the pixel's samples whose path hit a material
+      whose bit is set in ``bits`` (uint32, bit m for material m).
+
+    ``roi > 0`` traces only the ``roi`` pixels ``pixel_ids`` (flat indices y * W + x) instead of
+    the whole film; per-pixel results then have ``roi`` rows, in that order.
 
     ``lanes = 0`` traces every path in one vmap with the fixed-length loop (differentiable);
     ``lanes > 0`` uses :func:`glasspt.integrator.refill.render_paths` with that many lanes
@@ -85,10 +91,10 @@ def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backe
     same static settings (and the same mesh backend object), so scenes that differ only in
     their arrays (other materials, positions, camera) reuse one compilation.
     """
-    key = (cfg, width, height, passes, id(backend) if backend is not None else None, lanes, output)
+    key = (cfg, width, height, passes, id(backend) if backend is not None else None, lanes, output, roi)
     if key in _PASS_FUNCTIONS:
         return _PASS_FUNCTIONS[key][0]
-    npix = width * height
+    npix = roi if roi > 0 else width * height
 
     if lanes > 0:
 
@@ -101,8 +107,8 @@ def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backe
         _PASS_FUNCTIONS[key] = (jitted, backend)
         return jitted
 
-    def one(frame, mats, geo, lights, seed, first_sample, flat, sel, frozen_w):
-        pixel = flat % npix
+    def one(frame, mats, geo, lights, seed, first_sample, flat, sel, frozen_w, pixel_ids, bits):
+        pixel = flat % npix if pixel_ids is None else pixel_ids[flat % npix]
         sample = first_sample + flat // npix
         key = path_key(seed, pixel, sample)
         jitter = uniforms(key, 0, 2)
@@ -110,18 +116,23 @@ def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backe
         end, w = trace(mats, geo, lights, backend, cfg, key, o, d, sel, frozen_w, output == "weights")
         if output == "weights":
             return w
+        if output == "touch":
+            return ((end.touched & bits) != 0).astype(jnp.int32)
         return hash32(end.signature ^ key) if output == "signature" else end.radiance
 
     def fn(frame: CameraFrame, mats: DeviceMaterials, geo: DeviceGeometry, light_spheres: Array, seed,
-           first_sample, sel: DeviceMaterials | None = None, frozen_w: Array | None = None):
+           first_sample, sel: DeviceMaterials | None = None, frozen_w: Array | None = None,
+           pixel_ids: Array | None = None, bits: Array | None = None):
         lights = light_table(mats if sel is None else sel, geo, light_spheres)
         flat = jnp.arange(passes * npix, dtype=jnp.int32)
         w_axis = None if frozen_w is None else 0
-        out = jax.vmap(one, in_axes=(None, None, None, None, None, None, 0, None, w_axis))(
-            frame, mats, geo, lights, seed, first_sample, flat, sel, frozen_w
+        out = jax.vmap(one, in_axes=(None, None, None, None, None, None, 0, None, w_axis, None, None))(
+            frame, mats, geo, lights, seed, first_sample, flat, sel, frozen_w, pixel_ids, bits
         )
         if output == "weights":
             return out
+        if output == "touch":
+            return out.reshape(passes, npix).sum(axis=0)
         if output == "signature":
             return out.reshape(passes, npix).sum(axis=0, dtype=jnp.uint32)
         return out.reshape(passes, npix, 3).sum(axis=0)
@@ -199,10 +210,10 @@ class Renderer:
     def passes_per_batch(self, spp: int, batch_paths: int | None = None) -> int:
         return int(max(1, min(spp, (batch_paths or self.batch_paths) // self.npix)))
 
-    def pass_fn(self, passes: int, lanes: int = 0, output: str = "radiance") -> Callable:
+    def pass_fn(self, passes: int, lanes: int = 0, output: str = "radiance", roi: int = 0) -> Callable:
         """The jitted function tracing ``passes`` samples per pixel (shared, see _pass_function)."""
         return _pass_function(self.cfg, self.width, self.height, passes, self.mesh_backend, lanes,
-                              output)
+                              output, roi)
 
     def batches(self, spp: int, batch_paths: int | None = None) -> list[tuple[int, int]]:
         """(first_sample, passes) of each batch; every batch but the last is full."""
@@ -328,3 +339,31 @@ class Renderer:
                      jnp.int32(first), select, self._frozen_slice(frozen_w, first, n))
             total = total + np.asarray(out, np.uint32)
         return total.reshape(self.height, self.width)
+
+    def touch_fraction(self, material_bits: int, spp: int, seed: int = 0) -> np.ndarray:
+        """(H, W) fraction of each pixel's ``spp`` sample paths that hit any of the materials whose
+        bits (bit m for material index m) are set in ``material_bits``, at any vertex."""
+        total = np.zeros(self.npix, np.int64)
+        for first, n in self._fixed_loop_batches(spp):
+            fn = self.pass_fn(n, output="touch")
+            out = fn(self.frame, self.materials, self.geometry, self.light_spheres, jnp.uint32(seed),
+                     jnp.int32(first), None, None, None, jnp.uint32(material_bits))
+            total += np.asarray(out, np.int64)
+        return (total / spp).reshape(self.height, self.width)
+
+    def render_pixels_jax(self, materials: DeviceMaterials, pixel_ids: Array, spp: int, seed: int | Array = 0,
+                          select: DeviceMaterials | None = None) -> Array:
+        """Differentiable render of the pixels ``pixel_ids`` (K,) only (flat indices y * W + x):
+        (K, 3), each pixel the same mean of ``spp`` samples that :meth:`render_jax` gives it."""
+        ids = jnp.asarray(pixel_ids, jnp.int32)
+        k = int(ids.shape[0])
+        passes = int(max(1, min(spp, min(self.batch_paths, DEFAULT_BATCH_PATHS) // k)))
+        total = jnp.zeros((k, 3), jnp.float32)
+        first = 0
+        while first < spp:
+            n = min(passes, spp - first)
+            fn = self.pass_fn(n, roi=k)
+            total = total + fn(self.frame, materials, self.geometry, self.light_spheres, jnp.uint32(seed),
+                               jnp.int32(first), select, None, ids)
+            first += n
+        return total / spp

@@ -1,0 +1,152 @@
+"""The output folder of a fit. Every file is written atomically (a temporary file renamed into
+place), and the iteration history is rewritten after every iteration, so an interrupted fit
+leaves complete files: the history so far, and whatever else it had finished.
+
+- ``summary.json``: fitted values, standard errors (robust and classical), covariance, losses,
+  counts of renders and Jacobians, wall time, stop reason, settings;
+- ``history.json``: one record per solver step; ``scan.json``: the loss along each scanned ior;
+- ``convergence.png``: loss and parameters against the step; ``scan.png``: the scan;
+- ``fitted.exr`` / ``fitted.png``: the render at the solution (fresh seed);
+- ``residual.exr`` / ``residual.png``: fitted minus target (PNG in false colour: red where the
+  render is brighter, blue where darker).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ImageError
+from ..io import write_exr, write_png
+from .solver import FitResult, Iteration
+
+
+def write_json(path: Path, data) -> None:
+    """Write JSON atomically."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=1)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def prepare_folder(out: Path) -> Path:
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ImageError(str(out), f"cannot create the output folder: {e.strerror}") from None
+    return out
+
+
+class HistoryWriter:
+    """Rewrites ``history.json`` after each iteration."""
+
+    def __init__(self, out: Path, names: list[str]):
+        self.path = Path(out) / "history.json"
+        self.names = names
+        self.rows: list[dict] = []
+
+    def __call__(self, it: Iteration) -> None:
+        self.rows.append(asdict(it))
+        write_json(self.path, {"names": self.names, "iterations": self.rows})
+
+
+def _png_to(path: Path, fig) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=110)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def residual_false_colour(res: np.ndarray) -> np.ndarray:
+    """(H, W, 3) linear RGB of a residual image: red positive, blue negative, scaled to the
+    99th percentile of |residual| (of the luminance-like mean over channels)."""
+    m = np.mean(res, axis=-1)
+    scale = float(np.percentile(np.abs(m), 99)) or 1.0
+    v = np.clip(m / scale, -1.0, 1.0)
+    out = np.zeros(m.shape + (3,), np.float32)
+    out[..., 0] = np.maximum(v, 0.0)
+    out[..., 2] = np.maximum(-v, 0.0)
+    return out
+
+
+def write_report(out: Path, result: FitResult, settings: dict) -> list[Path]:
+    """Write the summary, plots and images of a finished fit; returns the paths written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    written = []
+    summary = {
+        "parameters": {n: {"initial": float(result.initial[i]), "start": float(result.start[i]),
+                           "value": float(result.value[i]), "stderr": float(result.stderr[i]),
+                           "stderr_classical": float(result.stderr_classical[i])}
+                       for i, n in enumerate(result.names)},
+        "covariance": result.covariance.tolist(),
+        "loss": result.loss, "check_loss": result.check_loss,
+        "steps": len(result.iterations), "renders": result.renders, "jacobians": result.jacobians,
+        "wall_s": result.wall_s, "stop_reason": result.stop_reason, "settings": settings,
+    }
+    write_json(out / "summary.json", summary)
+    written.append(out / "summary.json")
+    if result.scan:
+        write_json(out / "scan.json", result.scan)
+        written.append(out / "scan.json")
+        fig, ax = plt.subplots(figsize=(4.5, 3.2))
+        for name, stages in result.scan.items():
+            for stage, s in stages.items():
+                order = np.argsort(s["values"])
+                ax.plot(np.asarray(s["values"])[order], np.asarray(s["loss"])[order], "o-", ms=3,
+                        label=f"{name} ({stage})")
+        ax.set_xlabel("ior")
+        ax.set_ylabel("loss (cross product of two seeds)")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        _png_to(out / "scan.png", fig)
+        plt.close(fig)
+        written.append(out / "scan.png")
+
+    steps = [it.step for it in result.iterations]
+    fig, axes = plt.subplots(1, 2, figsize=(8, 3.2))
+    axes[0].semilogy(steps, [it.accepted_loss for it in result.iterations], "o-", ms=3)
+    axes[0].set_xlabel("solver step")
+    axes[0].set_ylabel("loss (last accepted)")
+    thetas = np.array([it.theta for it in result.iterations]) if result.iterations else np.zeros((0, len(result.names)))
+    for i, n in enumerate(result.names):
+        axes[1].plot(steps, thetas[:, i] if len(thetas) else [], "o-", ms=3, label=n)
+    axes[1].set_xlabel("solver step")
+    axes[1].set_ylabel("value")
+    axes[1].legend(fontsize=7)
+    fig.tight_layout()
+    _png_to(out / "convergence.png", fig)
+    plt.close(fig)
+    written.append(out / "convergence.png")
+
+    if result.fitted_image is not None:
+        write_exr(out / "fitted.exr", result.fitted_image)
+        write_png(out / "fitted.png", result.fitted_image)
+        written += [out / "fitted.exr", out / "fitted.png"]
+    if result.residual_image is not None:
+        res = result.residual_image
+        rgb = res if res.shape[-1] == 3 else np.repeat(res, 3, axis=-1)
+        write_exr(out / "residual.exr", rgb)
+        write_png(out / "residual.png", residual_false_colour(res))
+        written += [out / "residual.exr", out / "residual.png"]
+    return written

@@ -1,0 +1,184 @@
+"""``glasspt fit``: bad inputs get one-line errors; the bounds keep parameters physical; the
+standard errors follow from J and r; a small fit recovers ior and Kt."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import OpenEXR
+import pytest
+
+from glasspt.cli import main
+from glasspt.inverse.bounds import bounds_for
+from glasspt.inverse.solver import covariance
+
+SCENE = """
+[film]
+width = 16
+height = 16
+[camera]
+eye = [0.0, 1.0, 3.0]
+target = [0.0, 1.0, 0.0]
+fov = 30.0
+[render]
+spp = 4
+max_depth = 6
+[materials.red]
+Kd = [0.8, 0.1, 0.1]
+[materials.blue]
+Kd = [0.1, 0.2, 0.8]
+[materials.light]
+emission = 6.0
+[materials.glass]
+Ks = 1.0
+Kt = [0.7, 0.5, 0.3]
+ior = 1.5
+alpha = 1e4
+[[shapes]]
+type = "quad"
+corner = [-2.0, -1.0, -1.0]
+edge1 = [2.0, 0.0, 0.0]
+edge2 = [0.0, 4.0, 0.0]
+material = "red"
+[[shapes]]
+type = "quad"
+corner = [0.0, -1.0, -1.0]
+edge1 = [2.0, 0.0, 0.0]
+edge2 = [0.0, 4.0, 0.0]
+material = "blue"
+[[shapes]]
+type = "sphere"
+center = [0.0, 2.4, 1.5]
+radius = 0.4
+material = "light"
+[[shapes]]
+type = "sphere"
+center = [0.0, 1.0, 0.0]
+radius = 0.5
+material = "glass"
+"""
+
+
+def write_raw(path: Path, channels: dict[str, np.ndarray]) -> Path:
+    OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage},
+                 channels).write(str(path))
+    return path
+
+
+@pytest.fixture()
+def scene_file(tmp_path) -> Path:
+    p = tmp_path / "small.toml"
+    p.write_text(SCENE)
+    return p
+
+
+def rgb(h=16, w=16, value=0.5) -> dict[str, np.ndarray]:
+    return {c: np.full((h, w), value, np.float32) for c in "RGB"}
+
+
+def run_cli(args, capsys) -> tuple[int, str]:
+    code = main(args)
+    err = capsys.readouterr().err.strip()
+    return code, err
+
+
+@pytest.mark.parametrize("case, words", [
+    ("size", "target is 8x16 but the fit renders 16x16"),
+    ("channels", "missing channel(s) B"),
+    ("nan", "NaN/Inf"),
+    ("mask_size", "mask is 4x4 but the fit renders 16x16"),
+    ("material", "unknown material 'nope'"),
+    ("field", "unknown field 'roughness'"),
+    ("init_range", "outside its range"),
+    ("init_form", "expected MATERIAL.FIELD=VALUE"),
+    ("range_outside", "must lie inside the physical range"),
+])
+def test_bad_fit_inputs_are_one_line_errors(case, words, scene_file, tmp_path, capsys):
+    target = tmp_path / "target.exr"
+    mask = None
+    fits = ["glass.ior", "glass.Kt"]
+    extra: list[str] = []
+    if case == "size":
+        write_raw(target, rgb(16, 8))
+    elif case == "channels":
+        write_raw(target, {"R": np.ones((16, 16), np.float32), "G": np.ones((16, 16), np.float32)})
+    elif case == "nan":
+        ch = rgb()
+        ch["G"][3, 4] = np.nan
+        write_raw(target, ch)
+    else:
+        write_raw(target, rgb())
+    if case == "mask_size":
+        mask = write_raw(tmp_path / "mask.exr", {"Y": np.ones((4, 4), np.float32)})
+        extra = ["--mask", str(mask)]
+    if case == "material":
+        fits = ["nope.ior"]
+    if case == "field":
+        fits = ["glass.roughness"]
+    if case == "init_range":
+        extra = ["--init", "glass.ior=3.5"]
+    if case == "init_form":
+        extra = ["--init", "glass.ior"]
+    if case == "range_outside":
+        extra = ["--range", "glass.Kt=0.2,1.5"]
+    args = ["fit", str(scene_file), "--target", str(target), "--out", str(tmp_path / "out")]
+    for f in fits:
+        args += ["--fit", f]
+    code, err = run_cli(args + extra, capsys)
+    assert code == 2
+    assert err.count("\n") == 0 and err.startswith("glasspt: error:"), err
+    assert words in err, err
+    if case in ("size", "channels", "nan"):
+        assert str(target) in err
+
+
+def test_bounds_keep_values_inside_and_round_trip():
+    b = bounds_for(["ior", "Kt", "Kt", "Kt", "alpha"], {0: (1.1, 2.0)})
+    theta = np.array([1.37, 0.9, 0.1, 1.0, 250.0])
+    z = b.to_z(theta)
+    back = np.asarray(b.to_theta(z), np.float64)
+    np.testing.assert_allclose(back[:3], theta[:3], rtol=1e-5)
+    assert back[3] == pytest.approx(1.0, abs=2e-6)  # the open end, moved inside by 1e-6
+    assert back[4] == pytest.approx(250.0, rel=1e-5)
+    wild = np.asarray(b.to_theta(np.array([40.0, -40.0, 40.0, 0.0, -30.0], np.float32)))
+    assert 1.1 <= wild[0] <= 2.0 and 0.0 <= wild[1] <= 1.0 and wild[4] >= 0.0
+
+
+def test_covariance_matches_ordinary_least_squares():
+    """For a linear model with independent noise, the classical covariance is s^2 (X^T X)^-1 and
+    the robust one agrees with it to sampling error when the noise is homoscedastic."""
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((3000, 2))
+    r = 0.1 * rng.standard_normal(3000)
+    robust, classical = covariance(x, r, channels=1)
+    expected = (r @ r / (3000 - 2)) * np.linalg.inv(x.T @ x)
+    np.testing.assert_allclose(classical, expected, rtol=1e-10)
+    # The robust estimate's relative sampling error on a variance is ~ sqrt(2 / n) = 2.6%.
+    np.testing.assert_allclose(np.diag(robust), np.diag(classical), rtol=0.15)
+
+
+@pytest.mark.slow
+def test_small_fit_recovers_ior_and_kt(scene_file, tmp_path):
+    """32x32, a smooth glass sphere before a red/blue backdrop. Target: 1024 spp at the scene's
+    values (ior 1.5, Kt (0.7, 0.5, 0.3)); fit: 16 spp from ior scanned over (1, 3) and Kt 0.5.
+    Each fitted value must lie within 4 of its reported (robust) standard errors of the truth:
+    for a calibrated error that fails with probability 6e-5 per entry. The output folder must
+    hold every file the report promises."""
+    import glasspt
+    from glasspt.integrator.render import Renderer
+
+    text = scene_file.read_text().replace("width = 16", "width = 32").replace("height = 16", "height = 32")
+    scene_file.write_text(text)
+    scene = glasspt.load_scene(scene_file)
+    target, _ = Renderer(scene).render(1024, seed=12345)
+    out = tmp_path / "fit"
+    res = glasspt.fit(scene, target, ["glass.ior", "glass.Kt"], init={"glass.Kt": 0.5}, spp=16,
+                      seed=0, out_dir=out)
+    truth = np.array([1.5, 0.7, 0.5, 0.3])
+    err = np.abs(res.value - truth)
+    assert np.all(err <= 4.0 * res.stderr), (res.value.tolist(), res.stderr.tolist())
+    assert np.all(res.stderr > 0) and np.all(np.isfinite(res.stderr))
+    for name in ("summary.json", "history.json", "scan.json", "convergence.png", "scan.png",
+                 "fitted.exr", "fitted.png", "residual.exr", "residual.png"):
+        assert (out / name).is_file(), name
