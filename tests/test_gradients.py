@@ -4,7 +4,6 @@ against central differences under common random numbers (``glasspt gradcheck``).
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp

@@ -13,7 +13,8 @@
 3. Solve. Gauss-Newton (default) or Levenberg-Marquardt from optimistix, on the other entries
    with ior held, stepped one iteration at a time from Python so that each iteration is
    reported and recorded as it happens; residuals from the solve's seed and the Jacobian from an
-   independent one (see problem.py). It stops when optimistix's own test is met, after two
+   independent one (see problem.py); no step may change an unconstrained variable by more than
+   1.5 (a colour channel from 0.5 to 0.82). It stops when optimistix's own test is met, after two
    accepted steps that move every parameter by less than ``xtol``, or after ``max_steps``.
    Then a last, narrower scan refines each ior at that solution, and the other entries are
    solved once more at the refined ior. ior is not a solver variable:
@@ -101,6 +102,8 @@ def covariance(jac: np.ndarray, r: np.ndarray, channels: int) -> tuple[np.ndarra
 
 
 FINE_POINTS = 9
+MAX_DZ = 1.5  # largest change of any unconstrained entry in one step
+Z_LIMIT = 12.0  # |z| beyond this is within 6e-6 of a range's end: the solve stops there
 FINE_SPP_FACTOR = 4  # the refining scans render this many times the solve's spp
 
 
@@ -189,8 +192,22 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
     small_steps = 0
     for i in range(max_steps):
         y_eval = state.y_eval
+        y_prev = y
         y, state, _ = step(y, state)
         done, _result = terminate(y, state)
+        z_now = np.asarray(z_of(y))
+        if not np.all(np.isfinite(z_now)) or np.any(np.abs(z_now[free]) > Z_LIMIT) \
+                or not np.all(np.isfinite(np.asarray(state.y_eval))):
+            # A step that runs a parameter into the end of its range (sigmoid saturated) or to
+            # NaN: keep the last good point. The noise of a small render can do this.
+            y = y_prev
+            stop_reason = "stopped: a step ran a parameter to the end of its range"
+            break
+        # Cap the next step at MAX_DZ in every unconstrained entry (a step from 0.5 to 0.8 in a
+        # colour): far from the solution, render noise can make a Gauss-Newton step huge.
+        dz = np.abs(np.asarray((state.y_eval - y) * z_scale))
+        if np.all(np.isfinite(dz)) and dz.max() > MAX_DZ:
+            state = eqx.tree_at(lambda st: st.y_eval, state, y + (state.y_eval - y) * (MAX_DZ / dz.max()))
         theta_acc = np.asarray(bounds.to_theta(z_of(y)), np.float64)
         accepted = bool(jnp.all(y == y_eval))
         loss_acc = float(problem.loss(state.f_info.residual))
