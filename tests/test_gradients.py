@@ -4,6 +4,7 @@ against central differences under common random numbers (``glasspt gradcheck``).
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -161,3 +162,28 @@ def test_reverse_mode_by_batches_matches_forward_mode():
     g = r.image_vjp(base, cot, spp, seed, select=base)
     rev = np.asarray(get_vector(g, params))
     np.testing.assert_allclose(rev, fwd, rtol=1e-4, atol=1e-9)
+
+
+@pytest.mark.slow
+def test_reverse_mode_is_finite_on_a_path_that_hits_the_light():
+    """Scene1 at 128x128, pixel 4244, sample 10, seed 0: a path that ends on the sphere light.
+    Its reverse-mode derivative in the light material's alpha and ior was NaN (0 * NaN through
+    lobes that a light does not have); a material that scatters nothing now holds them."""
+    from glasspt.integrator.render import Renderer
+    from glasspt.scene import load_scene
+
+    scene = load_scene(Path(__file__).resolve().parent.parent / "scenes" / "scene1.toml")
+    r = Renderer(scene, width=128, height=128)
+    base = r.materials
+    fn = r.pass_fn(1, roi=1)
+    ids = jnp.asarray([4244], jnp.int32)
+
+    def pixel(m):
+        return fn(r.frame, m, r.geometry, r.light_spheres, jnp.uint32(0), jnp.int32(10),
+                  jax.lax.stop_gradient(base), None, ids)
+
+    out, pull = jax.vjp(pixel, base)
+    g = pull(jnp.ones_like(out))[0]
+    assert float(jnp.sum(out)) > 0.0  # the path does carry light
+    for name, v in g._asdict().items():
+        assert np.all(np.isfinite(np.asarray(v))), name

@@ -156,6 +156,12 @@ def bounce(
         lobe_w = bsdf.lobe_weights(-s.d, hit.ng, hit.ns, select_mat, bcfg)
     else:
         lobe_w = jax.lax.stop_gradient(frozen_w)
+    # Where the material scatters nothing (a light, a black surface) its alpha and ior reach
+    # nothing either; holding them makes their derivative exactly 0 there, not 0 * NaN from the
+    # unused lobes' geometry (found on scene1: the light's alpha and ior, reverse mode).
+    scatters = jnp.sum(lobe_w) > 0.0
+    mat = mat._replace(alpha=jnp.where(scatters, mat.alpha, jax.lax.stop_gradient(mat.alpha)),
+                       ior=jnp.where(scatters, mat.ior, jax.lax.stop_gradient(mat.ior)))
     v = -s.d
 
     inside = dot(s.d, hit.ng) > 0.0
