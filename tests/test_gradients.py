@@ -58,6 +58,38 @@ def test_bsdf_eval_and_pdf_derivatives_match_finite_differences(pair, cfg):
         check_grads(fn, args, order=1, modes=("fwd", "rev"), eps=1e-4, atol=1e-6, rtol=1e-3)
 
 
+
+# (V angle, V inside, lobe-picking uniform, direction uniforms): one sample per lobe and side,
+# away from TIR, grazing angles and lobe boundaries (the weights at the base point are about
+# (0.232, 0.022, 0.746) outside, so u0 = 0.1, 0.243 and 0.8 pick diffuse, reflection, transmission).
+SAMPLES = [(25.0, False, 0.1, (0.3, 0.6)), (25.0, False, 0.243, (0.4, 0.2)),
+           (25.0, False, 0.8, (0.35, 0.7)), (15.0, True, 0.8, (0.3, 0.4))]
+
+
+@pytest.mark.parametrize("case", SAMPLES)
+def test_bsdf_sample_derivatives_match_finite_differences(case):
+    """The sampled direction, its BSDF value and pdf as functions of Kd, Ks, alpha, Kt and ior at
+    fixed uniforms (lobe weights held at the base point): check_grads in float64, both modes,
+    as for eval and pdf. The sampled direction moves with alpha (microfacet normal) and with
+    ior (refraction); both derivatives are checked here."""
+    th_v, inside, u0, (u1, u2) = case
+    with jax.enable_x64(True):
+        n = jnp.asarray(N, jnp.float64)
+        v = jnp.asarray(_dir(th_v, inside), jnp.float64)
+        u = jnp.asarray([u0, u1, u2], jnp.float64)
+        args = (jnp.full(3, 0.3, jnp.float64), jnp.full(3, 0.8, jnp.float64), jnp.float64(30.0),
+                jnp.array([0.9, 0.5, 0.2], jnp.float64), jnp.float64(1.45))
+        base = SurfaceMaterial(*args)
+
+        def fn(kd, ks, alpha, kt, ior):
+            s = bsdf.sample(v, n, n, SurfaceMaterial(kd, ks, alpha, kt, ior), u, BsdfConfig(), base)
+            return jnp.concatenate([s.direction, s.f, s.pdf[None]])
+
+        out = np.asarray(fn(*args))
+        assert np.all(np.isfinite(out)) and out[-1] > 0.0  # a valid sample
+        check_grads(fn, args, order=1, modes=("fwd", "rev"), eps=1e-4, atol=1e-6, rtol=1e-3)
+
+
 @pytest.mark.parametrize("alpha", [1e4, 1e7])
 @pytest.mark.parametrize("ior", [1.0 + 1e-6, 1.5])
 def test_no_nan_in_derivatives_at_hard_cases(alpha, ior):
