@@ -154,7 +154,9 @@ def test_covariance_matches_ordinary_least_squares():
     robust, classical = covariance(x, r, channels=1)
     expected = (r @ r / (3000 - 2)) * np.linalg.inv(x.T @ x)
     np.testing.assert_allclose(classical, expected, rtol=1e-10)
-    # The robust estimate's relative sampling error on a variance is ~ sqrt(2 / n) = 2.6%.
+    # The robust variance is a mean of x^2 r^2 over n = 3000 rows; for Gaussian x and r its
+    # relative standard deviation is sqrt((E[x^4] E[r^4] - 1) / n) = sqrt(8 / n) = 5.2%, so
+    # 15% is a 3-sigma bound (the seed is fixed).
     np.testing.assert_allclose(np.diag(robust), np.diag(classical), rtol=0.15)
 
 

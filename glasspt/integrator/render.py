@@ -215,9 +215,11 @@ class Renderer:
         return _pass_function(self.cfg, self.width, self.height, passes, self.mesh_backend, lanes,
                               output, roi)
 
-    def batches(self, spp: int, batch_paths: int | None = None) -> list[tuple[int, int]]:
-        """(first_sample, passes) of each batch; every batch but the last is full."""
-        k = self.passes_per_batch(spp, batch_paths)
+    def batches(self, spp: int, batch_paths: int | None = None, npix: int | None = None) -> list[tuple[int, int]]:
+        """(first_sample, passes) of each batch of passes over ``npix`` pixels (default the film);
+        every batch but the last is full."""
+        bp = batch_paths or self.batch_paths
+        k = self.passes_per_batch(spp, bp) if npix is None else int(max(1, min(spp, bp // npix)))
         out, s = [], 0
         while s < spp:
             n = min(k, spp - s)
@@ -357,13 +359,9 @@ class Renderer:
         (K, 3), each pixel the same mean of ``spp`` samples that :meth:`render_jax` gives it."""
         ids = jnp.asarray(pixel_ids, jnp.int32)
         k = int(ids.shape[0])
-        passes = int(max(1, min(spp, min(self.batch_paths, DEFAULT_BATCH_PATHS) // k)))
         total = jnp.zeros((k, 3), jnp.float32)
-        first = 0
-        while first < spp:
-            n = min(passes, spp - first)
+        for first, n in self.batches(spp, min(self.batch_paths, DEFAULT_BATCH_PATHS), npix=k):
             fn = self.pass_fn(n, roi=k)
             total = total + fn(self.frame, materials, self.geometry, self.light_spheres, jnp.uint32(seed),
                                jnp.int32(first), select, None, ids)
-            first += n
         return total / spp

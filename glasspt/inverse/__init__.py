@@ -127,8 +127,7 @@ def fit(
             lo_b, hi_b = ("(", ")") if open_ends else ("[", "]")
             raise UsageError(f"{src} {names[i]}: {v:g} is outside its range "
                              f"{lo_b}{bounds.lo[i]:g}, {bounds.hi[i]:g}{hi_b}")
-    scan_entries = [i for i, f in enumerate(fields) if f == "ior" and not any(
-        names[i] == k for k in inits)]
+    scan_entries = [i for i, f in enumerate(fields) if f == "ior" and names[i] not in inits]
 
     if not 0.0 < roi_threshold <= 1.0:
         raise UsageError(f"--roi-threshold: expected a fraction in (0, 1], got {roi_threshold}")

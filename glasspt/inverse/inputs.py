@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ImageError, UsageError
-from ..io.exr import read_exr_channels
+from ..io.exr import read_exr_channels, read_exr_rgb_or_y
 from ..params import Param
 from .bounds import DEFAULT_RANGES
 
@@ -34,17 +34,7 @@ def load_target(path: str | Path, width: int, height: int) -> Target:
     """Read a target EXR: R, G, B (any A ignored) or a single Y channel, of exactly
     ``width`` x ``height`` pixels, finite everywhere (the reader checks NaN/Inf)."""
     p = Path(path)
-    ch = read_exr_channels(p)
-    if all(c in ch for c in "RGB"):
-        pixels = np.stack([ch["R"], ch["G"], ch["B"]], axis=-1)
-    elif "Y" in ch and not any(c in ch for c in "RGB"):
-        pixels = ch["Y"][:, :, None]
-    else:
-        found = ", ".join(sorted(ch))
-        missing = [c for c in "RGB" if c not in ch]
-        if any(c in ch for c in "RGB"):
-            raise ImageError(str(p), f"missing channel(s) {', '.join(missing)} (found: {found})")
-        raise ImageError(str(p), f"no R, G, B or Y channels (found: {found})")
+    pixels = read_exr_rgb_or_y(p)
     h, w = pixels.shape[:2]
     if (w, h) != (width, height):
         raise ImageError(str(p), f"target is {w}x{h} but the fit renders {width}x{height} "

@@ -66,10 +66,7 @@ class FitProblem:
                                                self.seed if seed is None else seed, select=self.select)
 
     def residual_of_image(self, img: Array) -> Array:
-        """Residuals (K * C,) of a render of the fitted pixels (K, 3), or of the whole film."""
-        img = jnp.reshape(img, (-1, 3))
-        if img.shape[0] != self._ids.shape[0]:
-            img = img[self._ids]
+        """Residuals (K * C,) of a render (K, 3) of the fitted pixels."""
         model = luminance(img)[..., None] if self.target.luminance_only else img
         return jnp.reshape(self._w * (model - self._target), (-1,))
 

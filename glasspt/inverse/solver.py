@@ -254,8 +254,9 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
     renders = 0
     scan: dict[str, dict[str, list[float]]] = {}
     iterations: list[Iteration] = []
-    seed0 = problem_factory(theta).seed
-    jac_seed = seed0 + 1_000_003 if decorrelate else None
+    base_problem = problem_factory(theta)
+    jac_seed = base_problem.seed + 1_000_003 if decorrelate else None
+    solves = 0
     kw = dict(xtol=xtol, method=method, jac_seed=jac_seed, names=names, t_start=t_start,
               progress=progress, on_iteration=on_iteration)
     others = [i for i in range(len(names)) if i not in scan_entries]
@@ -286,9 +287,10 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
 
     if scan_entries:
         if others and prefit_steps > 0:
-            theta, its, _ = _solve(problem_factory(theta), bounds, theta, others, max_steps=prefit_steps,
+            theta, its, _ = _solve(base_problem, bounds, theta, others, max_steps=prefit_steps,
                                    first_step=0, **kw)
             iterations += its
+            solves += 1
         scan_problem = problem_factory(theta)
         for k in scan_entries:
             lo, hi = bounds.lo[k], bounds.hi[k]
@@ -307,14 +309,16 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
         theta, its, stop_reason = _solve(problem, bounds, start, free, max_steps=max_steps,
                                          first_step=len(iterations), **kw)
         iterations += its
+        solves += 1
     if scan_entries:
         fine_problem = problem_factory(theta, FINE_SPP_FACTOR)
         for k in scan_entries:
             refine(k, 0.25 * (bounds.hi[k] - bounds.lo[k]) / (scan_points + 1), "final")
         if others:  # the other entries again, at the refined ior
-            theta, its, stop_reason = _solve(problem_factory(start), bounds, theta, others,
+            theta, its, stop_reason = _solve(problem, bounds, theta, others,
                                              max_steps=max_steps, first_step=len(iterations), **kw)
             iterations += its
+            solves += 1
     value = theta.copy()
 
     r, jac = problem.residual_and_jacobian(jnp.asarray(value, jnp.float32), jac_seed)
@@ -332,7 +336,7 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
         stderr=np.sqrt(np.maximum(np.diag(cov_robust), 0.0)),
         stderr_classical=np.sqrt(np.maximum(np.diag(cov_classical), 0.0)),
         covariance=cov_robust, loss=loss, check_loss=float(problem.loss(check_r)),
-        iterations=iterations, scan=scan, renders=renders, jacobians=len(iterations) + 3,
+        iterations=iterations, scan=scan, renders=renders, jacobians=len(iterations) + solves + 1,
         wall_s=time.perf_counter() - t_start, stop_reason=stop_reason,
         pixels_fitted=int(problem.pixel_ids.size), fitted_image=fitted, residual_image=(model - problem.target.pixels).astype(np.float32),
     )

@@ -185,13 +185,19 @@ def read_exr_rgb(path: str | Path) -> np.ndarray:
     channel Y (repeated into R, G and B). Raises :class:`ImageError` if neither is there, e.g.
     ``missing channel(s) B (found: R, G)``, or as :func:`read_exr_channels` does.
     """
+    img = read_exr_rgb_or_y(path)
+    return np.repeat(img, 3, axis=-1) if img.shape[-1] == 1 else img
+
+
+def read_exr_rgb_or_y(path: str | Path) -> np.ndarray:
+    """Like :func:`read_exr_rgb`, but a Y-only file comes back as ``(H, W, 1)``."""
     p = Path(path)
     ch = read_exr_channels(p)
     if all(c in ch for c in "RGB"):
         return np.stack([ch["R"], ch["G"], ch["B"]], axis=-1)
     found = ", ".join(sorted(ch))
     if "Y" in ch and not any(c in ch for c in "RGB"):
-        return np.repeat(ch["Y"][:, :, None], 3, axis=-1)
+        return ch["Y"][:, :, None]
     missing = [c for c in "RGB" if c not in ch]
     if any(c in ch for c in "RGB"):
         raise ImageError(str(p), f"missing channel(s) {', '.join(missing)} (found: {found})")
