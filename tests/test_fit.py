@@ -163,7 +163,8 @@ def test_covariance_matches_ordinary_least_squares():
 @pytest.mark.slow
 def test_small_fit_recovers_ior_and_kt(scene_file, tmp_path):
     """32x32, a smooth glass sphere before a red/blue backdrop. Target: 1024 spp at the scene's
-    values (ior 1.5, Kt (0.7, 0.5, 0.3)); fit: 16 spp from ior scanned over (1, 3) and Kt 0.5.
+    values (ior 1.5, Kt (0.7, 0.5, 0.3)); fit: 16 spp (64 in the polish and the errors) from ior
+    scanned over (1, 3) and Kt 0.5, residuals weighted by inverse variance.
     Each fitted value must lie within 4 of its reported (robust) standard errors of the truth:
     for a calibrated error that fails with probability 6e-5 per entry. The output folder must
     hold every file the report promises."""
@@ -176,7 +177,7 @@ def test_small_fit_recovers_ior_and_kt(scene_file, tmp_path):
     target, _ = Renderer(scene).render(1024, seed=12345)
     out = tmp_path / "fit"
     res = glasspt.fit(scene, target, ["glass.ior", "glass.Kt"], init={"glass.Kt": 0.5}, spp=16,
-                      seed=0, out_dir=out)
+                      polish_spp=64, seed=0, out_dir=out)
     truth = np.array([1.5, 0.7, 0.5, 0.3])
     err = np.abs(res.value - truth)
     assert np.all(err <= 4.0 * res.stderr), (res.value.tolist(), res.stderr.tolist())

@@ -22,7 +22,7 @@ from ..params import parse_params, set_vector
 from ..scene.types import Scene
 from .bounds import Bounds, bounds_for
 from .inputs import Target, load_mask, load_target, parse_inits, parse_ranges
-from .problem import FitProblem
+from .problem import CompiledResiduals, FitProblem
 from .solver import FitResult, initial_vector, run_fit
 
 __all__ = ["fit", "FitResult", "Bounds", "Target", "METHODS"]
@@ -60,6 +60,8 @@ def fit(
     method: str = "gauss-newton",
     decorrelate: bool = True,
     ior_jacobian: str = "fd",
+    weighted: bool = True,
+    polish_spp: int | None = 256,
     out_dir: str | Path | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> FitResult:
@@ -75,7 +77,10 @@ def fit(
     is written there. ``progress(line)`` receives one line per scan point and solver step.
     ``method`` is ``"gauss-newton"`` or ``"levenberg-marquardt"`` (optimistix solvers);
     ``decorrelate`` takes the Jacobian from an independent seed (see
-    :meth:`FitProblem.residual_and_jacobian`).
+    :meth:`FitProblem.residual_and_jacobian`). ``weighted`` weights each pixel's residual by
+    the inverse of its render variance (:mod:`glasspt.inverse.weighting`). ``polish_spp``
+    (0 or None: none) gives the entries other than ior a last few solver steps, and the
+    standard errors, at that spp (see :mod:`glasspt.inverse.solver`).
     """
     from ..api import load_scene
     from ..integrator.render import Renderer
@@ -87,6 +92,8 @@ def fit(
         raise UsageError(f"--method: expected one of {', '.join(METHODS)}, got {method!r}")
     if spp <= 0:
         raise UsageError(f"--spp: expected a positive integer, got {spp}")
+    if polish_spp is not None and polish_spp < 0:
+        raise UsageError(f"--polish-spp: expected a non-negative integer, got {polish_spp}")
     params = parse_params(list(fit), scene.materials, flag="--fit")
     if not params:
         raise UsageError("--fit: name at least one MATERIAL.FIELD to fit")
@@ -142,13 +149,19 @@ def fit(
                              f"(in >= {roi_threshold:g} of its paths); check the camera or give --mask")
     else:
         pixel_ids = np.flatnonzero(weights.reshape(-1) > 0)
+    if progress is not None:
+        how = "mask > 0" if mask is not None else f">= {roi_threshold:g} of {pilot_spp} pilot paths reach the material"
+        progress(f"fitting {pixel_ids.size} of {r.npix} pixels ({how})")
     if ior_jacobian not in ("fd", "autodiff"):
         raise UsageError(f"--ior-jacobian: expected fd or autodiff, got {ior_jacobian!r}")
     fd_steps = {i: IOR_FD_STEP for i, f in enumerate(fields) if f == "ior"} if ior_jacobian == "fd" else {}
 
-    def factory(theta_start: np.ndarray, spp_factor: int = 1) -> FitProblem:
+    compiled = CompiledResiduals(r, params, fd_steps, tgt.luminance_only)
+
+    def factory(theta_start: np.ndarray, render_spp: int | None = None, noise_weights: np.ndarray | None = None) -> FitProblem:
         sel = jax.lax.stop_gradient(set_vector(r.materials, params, jnp.asarray(theta_start, jnp.float32)))
-        return FitProblem(r, params, bounds, tgt, weights, spp * spp_factor, seed, sel, pixel_ids, fd_steps)
+        return FitProblem(r, params, bounds, tgt, weights, render_spp or spp, seed, sel, pixel_ids, fd_steps,
+                          noise_weights, compiled)
 
     history = None
     if out_dir is not None:
@@ -156,13 +169,13 @@ def fit(
         history = HistoryWriter(out, names)
     result = run_fit(factory, params, bounds, theta0, scan_entries, scan_points=scan_points,
                      max_steps=max_steps, progress=progress, on_iteration=history, method=method,
-                     decorrelate=decorrelate)
+                     decorrelate=decorrelate, weighted=weighted, polish_spp=polish_spp)
     if out_dir is not None:
         settings = {"scene": str(scene.path) if getattr(scene, "path", None) else None,
                     "target": tgt.path, "fit": list(fit), "spp": spp, "seed": seed,
                     "width": r.width, "height": r.height, "max_depth": depth,
                     "scan_points": scan_points, "max_steps": max_steps, "pixels_fitted": int(pixel_ids.size),
-                    "method": method, "decorrelate": decorrelate, "ior_jacobian": ior_jacobian,
+                    "method": method, "decorrelate": decorrelate, "ior_jacobian": ior_jacobian, "polish_spp": polish_spp, "weighted": weighted,
                     "roi_threshold": roi_threshold if mask is None else None,
                     "ranges": {n: [float(bounds.lo[i]), float(bounds.hi[i])] for i, n in enumerate(names)}}
         result.extra["written"] = [str(p) for p in write_report(out, result, settings)]

@@ -33,6 +33,10 @@ def add_fit_parser(sub) -> None:
     f.add_argument("--roi-threshold", type=float, default=0.5,
                    help="without --mask: fit pixels where at least this fraction of paths reach "
                         "a fitted material (default 0.5)")
+    f.add_argument("--polish-spp", type=int, default=256,
+                   help="spp of the last solver steps and the standard errors (default 256; 0: none)")
+    f.add_argument("--unweighted", action="store_true",
+                   help="plain least squares (default: each pixel weighted by its inverse render variance)")
     f.add_argument("--out", help="output folder (default out/fit_SCENE)")
     f.set_defaults(func=cmd_fit)
 
@@ -44,6 +48,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
     from .inputs import parse_inits, parse_ranges
     from ..params import parse_params
 
+    if args.polish_spp < 0:
+        raise UsageError(f"--polish-spp: expected a non-negative integer, got {args.polish_spp}")
     for flag, v in (("--spp", args.spp), ("--scan-points", args.scan_points), ("--max-steps", args.max_steps),
                     ("--width", args.width), ("--height", args.height)):
         if v is not None and v <= 0:
@@ -68,7 +74,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
     res = fit(scene, args.target, args.fit, init=inits, ranges=ranges, mask=args.mask, spp=args.spp,
               seed=args.seed, width=args.width, height=args.height, max_depth=args.max_depth,
               backend=args.backend, scan_points=args.scan_points, max_steps=args.max_steps,
-              roi_threshold=args.roi_threshold, method=args.method, out_dir=out, progress=progress)
+              roi_threshold=args.roi_threshold, method=args.method, weighted=not args.unweighted,
+              polish_spp=args.polish_spp or None, out_dir=out, progress=progress)
     print(res.table())
     print(f"{res.pixels_fitted} pixels fitted; {len(res.iterations)} steps ({res.stop_reason}); "
           f"{res.renders} renders and {res.jacobians} Jacobians in {res.wall_s:.1f} s")

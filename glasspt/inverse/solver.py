@@ -10,7 +10,10 @@
    lowest five. The scanned loss is the cross product
    0.5 mean(r_A r_B) of two independent renders: unbiased for the noise-free loss, unlike the
    same-seed loss, whose render-noise term depends on ior. An ``--init`` ior is not scanned.
-3. Solve. Gauss-Newton (default) or Levenberg-Marquardt from optimistix, on the other entries
+3. Weights. From here on each residual is weighted by the inverse of its render variance,
+   estimated from independent renders at the scanned start (generalised least squares, see
+   weighting.py): the noisiest pixels (the light's reflection, caustics) no longer dominate.
+4. Solve. Gauss-Newton (default) or Levenberg-Marquardt from optimistix, on the other entries
    with ior held, stepped one iteration at a time from Python so that each iteration is
    reported and recorded as it happens; residuals from the solve's seed and the Jacobian from an
    independent one (see problem.py); no step may change an unconstrained variable by more than
@@ -20,13 +23,19 @@
    solved once more at the refined ior. ior is not a solver variable:
    its derivative through a render is noisy where edges are seen through the glass (the
    forward-mode one also misses their motion), too noisy for a Gauss-Newton step to move it.
-4. Errors. At the solution, from the Jacobian J (N, P) in the physical parameters (ior by a
-   central difference) and the residuals r: the classical ``s^2 (J^T J)^-1`` with
-   s^2 = |r|^2 / (N - P), and the robust (sandwich) ``A^-1 B A^-1``, A = J^T J,
-   B = sum over pixels of g g^T, g = J_pixel^T r_pixel (a pixel's channels share their paths, so
-   a pixel is the unit of independent noise). The robust one is reported: render noise is far
-   from uniform over an image of glass.
-5. Check. The loss at the solution with a fresh seed is reported next to the solve's.
+5. Polish. With ``polish_spp``, the other entries get a few more steps at that spp (only the
+   fitted pixels are rendered, so many spp are affordable): the solve's own render noise sets
+   the error of a weakly absorbing channel (Kt near 1), and it falls as 1/sqrt(spp).
+6. Errors. At the solution, from the Jacobian in the physical parameters (ior by a central
+   difference) and the residuals r: the classical ``s^2 A^-1`` with s^2 = |r|^2 / (N - P), and
+   the robust (sandwich) ``A^-1 B A^-1``, B = sum over pixels of g g^T, g = J_pixel^T r_pixel
+   (a pixel's channels share their paths, so a pixel is the unit of independent noise). A is
+   the symmetrised cross product of two Jacobians from independent renders, (J_1^T J_2 +
+   J_2^T J_1) / 2, whose expectation is the noise-free J^T J; J^T J of one render's Jacobian
+   adds the Jacobian's own noise and makes the errors too small (ior's above all: its column of
+   finite differences is noisy). The robust one is reported:
+   render noise is far from uniform over an image of glass.
+7. Check. The loss at the solution with a fresh seed is reported next to the solve's.
 """
 
 from __future__ import annotations
@@ -41,9 +50,11 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from ..mathutil import luminance
 from ..params import Param, entry_names, get_vector, set_vector
 from .bounds import Bounds
 from .problem import FitProblem
+from .weighting import noise_weights
 
 
 @dataclass
@@ -87,16 +98,31 @@ class FitResult:
         return "\n".join(rows)
 
 
-def covariance(jac: np.ndarray, r: np.ndarray, channels: int) -> tuple[np.ndarray, np.ndarray]:
+def covariance(jac: np.ndarray, r: np.ndarray, channels: int,
+               jac_other: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(robust, classical) covariance of least-squares estimates from J (N, P) and r (N,), with
-    rows in pixel-major order of ``channels`` each (see the module docstring)."""
+    rows in pixel-major order of ``channels`` each (see the module docstring).
+
+    With ``jac_other``, a second Jacobian estimate from renders independent of ``jac``'s, the
+    normal matrix is the symmetrised cross product (J_1^T J_2 + J_2^T J_1) / 2 and the scores use
+    their mean. A Jacobian estimated from a render is noisy (the ior column of finite
+    differences across edges seen through the glass above all), and J^T J of one estimate adds
+    that noise's variance to the curvature, which makes the standard errors too small; the
+    cross product's expectation is the noise-free J^T J."""
     jac = np.asarray(jac, np.float64)
     r = np.asarray(r, np.float64)
     n, p = jac.shape
-    a = jac.T @ jac
+    if jac_other is None:
+        a = jac.T @ jac
+        j_mean = jac
+    else:
+        j2 = np.asarray(jac_other, np.float64)
+        cross = jac.T @ j2
+        a = 0.5 * (cross + cross.T)
+        j_mean = 0.5 * (jac + j2)
     a_inv = np.linalg.pinv(a)
     s2 = float(r @ r) / max(n - p, 1)
-    g = (jac * r[:, None]).reshape(-1, channels, p).sum(axis=1)  # per-pixel scores
+    g = (j_mean * r[:, None]).reshape(-1, channels, p).sum(axis=1)  # per-pixel scores
     b = g.T @ g
     return a_inv @ b @ a_inv, s2 * a_inv
 
@@ -105,6 +131,11 @@ FINE_POINTS = 9
 MAX_DZ = 1.5  # largest change of any unconstrained entry in one step
 Z_LIMIT = 12.0  # |z| beyond this is within 6e-6 of a range's end: the solve stops there
 FINE_SPP_FACTOR = 4  # the refining scans render this many times the solve's spp
+POLISH_MAX_DZ = 0.5  # step cap of the polish, which starts near the solution
+POLISH_STEPS = 6
+ERROR_SEED_OFFSET = 2_000_029  # the errors' second Jacobian seed, after the solve's jac_seed
+WEIGHT_SPP = 64  # spp of each render of the weights' variance estimate
+WEIGHT_SEEDS = 16  # renders of the weights' variance estimate
 
 
 def parabola_minimum(x: np.ndarray, y: np.ndarray) -> float:
@@ -143,8 +174,12 @@ def _scan_ior(problem: FitProblem, theta: np.ndarray, k: int, values: np.ndarray
 
 def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[int], *, max_steps: int,
            xtol: float, method: str, jac_seed: int | None, names: list[str], t_start: float,
-           first_step: int, progress, on_iteration) -> tuple[np.ndarray, list[Iteration], str]:
-    """Solve for the entries ``free`` of the parameter vector, the others held at ``start``."""
+           first_step: int, progress, on_iteration, max_dz: float = MAX_DZ,
+           scale_problem: FitProblem | None = None, small_steps_to_stop: int = 2) -> tuple[np.ndarray, list[Iteration], str]:
+    """Solve for the entries ``free`` of the parameter vector, the others held at ``start``.
+
+    The column scaling comes from ``scale_problem``'s Jacobian (default ``problem``'s): a cheaper,
+    lower-spp problem does as well, since the scaling only has to be about right."""
     free_idx = jnp.asarray(free, jnp.int32)
     z_start = bounds.to_z(start)
     z_full = jnp.asarray(z_start)
@@ -153,7 +188,8 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
     # proportion to each parameter's own curvature), so that a parameter with a weak signal
     # (a Kt channel) is not held still by the damping a strong one (ior) needs; it also
     # conditions Gauss-Newton's normal equations.
-    _, jac0 = problem.residual_and_jacobian(jnp.asarray(start, jnp.float32), jac_seed)
+    _, jac0 = (scale_problem or problem).residual_and_jacobian(jnp.asarray(start, jnp.float32), jac_seed,
+                                                               tuple(free))
     jac0_z = np.asarray(jac0, np.float64) * np.asarray(bounds.dtheta_dz(z_full))[None, :]
     norms = np.linalg.norm(jac0_z[:, free], axis=0)
     z_scale = jnp.asarray(np.where(norms > 0, 1.0 / np.maximum(norms, 1e-12), 1.0), jnp.float32)
@@ -161,15 +197,29 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
     def z_of(y):
         return z_full.at[free_idx].set(y * z_scale)
 
+    # The renders run as host callbacks of problem's own jit-compiled functions: optimistix's
+    # step then compiles in a moment, and every stage of the fit shares one compiled render
+    # per spp (see CompiledResiduals) instead of tracing the path tracer into each solve.
+    n_res, n_par = problem.n_residuals, len(z_start)
+    r_struct = jax.ShapeDtypeStruct((n_res,), jnp.float32)
+    j_struct = jax.ShapeDtypeStruct((n_res, n_par), jnp.float32)
+
+    def host_residual(theta):
+        return np.asarray(problem.residual(theta), np.float32)
+
+    def host_residual_and_jacobian(theta):
+        r, jac = problem.residual_and_jacobian(theta, jac_seed, tuple(free))
+        return np.asarray(r, np.float32), np.asarray(jac, np.float32)
+
     @jax.custom_jvp
     def residual_y(y):
-        return problem.residual(bounds.to_theta(z_of(y)))
+        return jax.pure_callback(host_residual, r_struct, bounds.to_theta(z_of(y)))
 
     @residual_y.defjvp
     def _(primals, tangents):
         (y,), (dy,) = primals, tangents
         z = z_of(y)
-        r, jac = problem.residual_and_jacobian(bounds.to_theta(z), jac_seed)
+        r, jac = jax.pure_callback(host_residual_and_jacobian, (r_struct, j_struct), bounds.to_theta(z))
         jac_y = (jac * bounds.dtheta_dz(z)[None, :])[:, free_idx] * z_scale[None, :]
         return r, jac_y @ dy
 
@@ -203,11 +253,11 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
             y = y_prev
             stop_reason = "stopped: a step ran a parameter to the end of its range"
             break
-        # Cap the next step at MAX_DZ in every unconstrained entry (a step from 0.5 to 0.8 in a
-        # colour): far from the solution, render noise can make a Gauss-Newton step huge.
+        # Cap the next step at max_dz in every unconstrained entry (MAX_DZ: a step from 0.5 to
+        # 0.8 in a colour): far from the solution, render noise can make a Gauss-Newton step huge.
         dz = np.abs(np.asarray((state.y_eval - y) * z_scale))
-        if np.all(np.isfinite(dz)) and dz.max() > MAX_DZ:
-            state = eqx.tree_at(lambda st: st.y_eval, state, y + (state.y_eval - y) * (MAX_DZ / dz.max()))
+        if np.all(np.isfinite(dz)) and dz.max() > max_dz:
+            state = eqx.tree_at(lambda st: st.y_eval, state, y + (state.y_eval - y) * (max_dz / dz.max()))
         theta_acc = np.asarray(bounds.to_theta(z_of(y)), np.float64)
         accepted = bool(jnp.all(y == y_eval))
         loss_acc = float(problem.loss(state.f_info.residual))
@@ -225,8 +275,8 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
         if accepted and prev_accepted is not None:
             small = bool(np.all(np.abs(theta_acc - prev_accepted) < xtol))
             small_steps = small_steps + 1 if small else 0
-            if small_steps >= 2:
-                stop_reason = f"two accepted steps below xtol = {xtol:g} in every parameter"
+            if small_steps >= small_steps_to_stop:
+                stop_reason = f"{small_steps} accepted step(s) below xtol = {xtol:g} in every parameter"
                 break
         if accepted:
             prev_accepted = theta_acc
@@ -237,16 +287,20 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
             theta_init: np.ndarray, scan_entries: list[int], *, scan_points: int = 16,
             max_steps: int = 40, xtol: float = 1e-4, check_seed: int | None = None,
             method: str = "gauss-newton", decorrelate: bool = True, prefit_steps: int = 6,
+            weighted: bool = True, polish_spp: int | None = None, polish_steps: int = POLISH_STEPS,
             progress: Callable[[str], None] | None = None,
             on_iteration: Callable[[Iteration], None] | None = None) -> FitResult:
     """Fit the entries of ``params`` from ``theta_init`` (physical, inside ``bounds``).
 
-    ``problem_factory(theta_start, spp_factor=1)`` builds the :class:`FitProblem` whose lobe
-    choices are made at ``theta_start``, rendering ``spp_factor`` times the fit's spp.
-    ``scan_entries`` are the indices of the ior entries to place by scanning (see the module
-    docstring): the other entries get ``prefit_steps`` solver steps at the initial ior, the ior
-    is scanned and refined, the other entries are solved with it held, and a last finer scan
-    refines the ior at their solution.
+    ``problem_factory(theta_start, render_spp=None, noise_weights=None)`` builds the
+    :class:`FitProblem` whose lobe choices are made at ``theta_start``, rendering ``render_spp``
+    (default: the fit's spp) with those residual weights. ``scan_entries`` are the indices of
+    the ior entries to place by scanning (see the module docstring): the other entries get
+    ``prefit_steps`` solver steps at the initial ior, the ior is scanned and refined, the other
+    entries are solved with it held, and a last finer scan refines the ior at their solution.
+    With ``weighted``, residuals are weighted by inverse variance from the scanned start on.
+    With ``polish_spp``, the entries other than ior then get up to ``polish_steps`` more
+    solver steps at that spp, and the errors come from renders at that spp.
     """
     t_start = time.perf_counter()
     names = entry_names(params)
@@ -261,7 +315,8 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
               progress=progress, on_iteration=on_iteration)
     others = [i for i in range(len(names)) if i not in scan_entries]
     per_point = 2 if jac_seed is not None else 1
-    fine_problem = problem_factory(theta, FINE_SPP_FACTOR) if scan_entries else None
+    fine_spp = base_problem.spp * FINE_SPP_FACTOR
+    fine_problem = problem_factory(theta, fine_spp) if scan_entries else None
 
     def refine(k: int, half_width: float, tag: str) -> None:
         """Scan FINE_POINTS values across theta[k] +- half_width; while the lowest is at an end
@@ -302,7 +357,14 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
             refine(k, (hi - lo) / (scan_points + 1), "fine")
     start = theta.copy()
 
-    problem = problem_factory(start)
+    # Inverse-variance weights, from independent renders at the scanned start (weighting.py).
+    weights = None
+    if weighted:
+        weights = noise_weights(problem_factory(start, WEIGHT_SPP), start, WEIGHT_SEEDS)
+        renders += WEIGHT_SEEDS
+        if progress is not None:
+            progress(f"weights: inverse variance from {WEIGHT_SEEDS} renders of {WEIGHT_SPP} spp")
+    problem = problem_factory(start, None, weights)
     stop_reason = "ior by scan only"
     if others or not scan_entries:
         free = others if scan_entries else list(range(len(names)))
@@ -311,7 +373,7 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
         iterations += its
         solves += 1
     if scan_entries:
-        fine_problem = problem_factory(theta, FINE_SPP_FACTOR)
+        fine_problem = problem_factory(theta, fine_spp, weights)
         for k in scan_entries:
             refine(k, 0.25 * (bounds.hi[k] - bounds.lo[k]) / (scan_points + 1), "final")
         if others:  # the other entries again, at the refined ior
@@ -319,26 +381,46 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
                                              max_steps=max_steps, first_step=len(iterations), **kw)
             iterations += its
             solves += 1
+    if polish_spp and polish_spp != problem.spp:
+        polish = problem_factory(theta, polish_spp, weights)
+        free = others if scan_entries else list(range(len(names)))
+        if free:
+            if progress is not None:
+                progress(f"polish: {', '.join(names[k] for k in free)} at {polish_spp} spp")
+            theta, its, stop_reason = _solve(polish, bounds, theta, free, max_steps=polish_steps,
+                                             first_step=len(iterations), max_dz=POLISH_MAX_DZ,
+                                             scale_problem=problem, small_steps_to_stop=1, **kw)
+            iterations += its
+            solves += 1
+        problem = polish
     value = theta.copy()
 
-    r, jac = problem.residual_and_jacobian(jnp.asarray(value, jnp.float32), jac_seed)
-    cov_robust, cov_classical = covariance(np.asarray(jac), np.asarray(r), problem.target.pixels.shape[-1])
+    th_value = jnp.asarray(value, jnp.float32)
+    r, jac = problem.residual_and_jacobian(th_value, jac_seed)
+    jac_other = None
+    if jac_seed is not None:
+        _, jac_other = problem.residual_and_jacobian(th_value, jac_seed + ERROR_SEED_OFFSET)
+    channels = problem.target.pixels.shape[-1]
+    cov_robust, cov_classical = covariance(np.asarray(jac), np.asarray(r), channels,
+                                           None if jac_other is None else np.asarray(jac_other))
+    one_jacobian, _ = covariance(np.asarray(jac), np.asarray(r), channels)
     loss = float(problem.loss(r))
     seed_check = problem.seed + 1 if check_seed is None else check_seed
     check_r = problem.residual(jnp.asarray(value, jnp.float32), seed=seed_check)
     mats = set_vector(problem.base, problem.params, jnp.asarray(value, jnp.float32))
-    fitted, _ = problem.renderer.render(max(problem.spp, 16), seed_check, materials=mats)
+    fitted, _ = problem.renderer.render(max(base_problem.spp, 16), seed_check, materials=mats)
     renders += 2
-    model = fitted if not problem.target.luminance_only else (fitted @ np.array([0.2126, 0.7152, 0.0722],
-                                                                                 np.float32))[..., None]
+    model = fitted if not problem.target.luminance_only else np.asarray(luminance(jnp.asarray(fitted)))[..., None]
     return FitResult(
         names=names, initial=np.asarray(theta_init, np.float64), start=start, value=value,
         stderr=np.sqrt(np.maximum(np.diag(cov_robust), 0.0)),
         stderr_classical=np.sqrt(np.maximum(np.diag(cov_classical), 0.0)),
         covariance=cov_robust, loss=loss, check_loss=float(problem.loss(check_r)),
-        iterations=iterations, scan=scan, renders=renders, jacobians=len(iterations) + solves + 1,
+        iterations=iterations, scan=scan, renders=renders, jacobians=len(iterations) + solves + (2 if jac_other is not None else 1),
         wall_s=time.perf_counter() - t_start, stop_reason=stop_reason,
-        pixels_fitted=int(problem.pixel_ids.size), fitted_image=fitted, residual_image=(model - problem.target.pixels).astype(np.float32),
+        pixels_fitted=int(problem.pixel_ids.size), fitted_image=fitted,
+        residual_image=(model - problem.target.pixels).astype(np.float32),
+        extra={"stderr_one_jacobian": np.sqrt(np.maximum(np.diag(one_jacobian), 0.0)).tolist()},
     )
 
 
