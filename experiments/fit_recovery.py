@@ -1,14 +1,16 @@
-"""Recovery study: fit scene1's red sphere (ior, Kt) from targets rendered with known values.
+"""Recovery study: fit a glass material's (ior, Kt) from targets rendered with known values.
 
-    python experiments/fit_recovery.py [--size 128] [--spp 32] [--target-spp 1024]
-                                       [--starts 4] [--noise 0.05]
+    python experiments/fit_recovery.py [--scene scene1] [--size 128] [--spp 32]
+                                       [--polish-spp 256] [--target-spp 4096]
+                                       [--starts 3] [--noise 0.05]
 
-The target is a ``--target-spp`` render of scene1 at its own values (ior 1.25, Kt (0.9, 0.1,
-0.1)). Each fit starts from one of ``--starts`` guesses spread over ior in [1.1, 2.0] and Kt in
-[0.2, 0.95] (the ior guess matters only through the scan's range, which it does not change:
-ior is always scanned over (1, 3); the Kt guess is where the solve starts). The same fits are
-repeated on the target with Gaussian noise of standard deviation ``--noise`` times the target's
-mean added. Writes docs/img/fit_recovery.json and prints the table for the README.
+``--scene scene1`` fits the red sphere (ior 1.25, Kt (0.9, 0.1, 0.1)), ``scene2`` the bunny
+(ior 1.5, Kt (0.9, 0.1, 0.9)). The target is a ``--target-spp`` render of the scene at its own
+values. Each fit starts from one of ``--starts`` guesses spread over ior in [1.1, 2.0] and Kt in
+[0.2, 0.95] (the ior guess does not change the scan, which always covers (1, 3); the Kt guess
+is where the solve starts). The same fits are repeated on the target with Gaussian noise of
+standard deviation ``--noise`` times the target's mean added. Writes
+docs/img/fit_recovery_SCENE.json and prints the table for the README.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import glasspt
 from glasspt.integrator.render import Renderer
 
 ROOT = Path(__file__).resolve().parent.parent
-TRUTH = np.array([1.25, 0.9, 0.1, 0.1])
+MATERIAL = {"scene1": "glass_red", "scene2": "glass_pink"}
 
 
 def starts(n: int) -> list[tuple[float, float]]:
@@ -36,34 +38,39 @@ def starts(n: int) -> list[tuple[float, float]]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scene", choices=sorted(MATERIAL), default="scene1")
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--spp", type=int, default=32)
-    ap.add_argument("--target-spp", type=int, default=1024)
-    ap.add_argument("--starts", type=int, default=4)
+    ap.add_argument("--polish-spp", type=int, default=256)
+    ap.add_argument("--target-spp", type=int, default=4096)
+    ap.add_argument("--starts", type=int, default=3)
     ap.add_argument("--noise", type=float, default=0.05)
     args = ap.parse_args()
 
-    scene = glasspt.load_scene(ROOT / "scenes" / "scene1.toml")
+    scene = glasspt.load_scene(ROOT / "scenes" / f"{args.scene}.toml")
+    mat = MATERIAL[args.scene]
+    truth = np.array([scene.materials.ior[scene.materials.index(mat)], *scene.materials.Kt[scene.materials.index(mat)]])
+    t0 = time.perf_counter()
     target, _ = Renderer(scene, width=args.size, height=args.size).render(args.target_spp, seed=424242)
+    print(f"target: {args.target_spp} spp in {time.perf_counter() - t0:.0f} s", flush=True)
     noisy = target + np.random.default_rng(1).normal(0.0, args.noise * float(target.mean()), target.shape)
     noisy = np.maximum(noisy, 0.0).astype(np.float32)
     rows = []
     for label, tgt in (("clean", target), ("noisy", noisy)):
         for ior0, kt0 in starts(args.starts):
             t0 = time.perf_counter()
-            res = glasspt.fit(scene, tgt, ["glass_red.ior", "glass_red.Kt"],
-                              init={"glass_red.Kt": kt0}, spp=args.spp, seed=0,
+            res = glasspt.fit(scene, tgt, [f"{mat}.ior", f"{mat}.Kt"], init={f"{mat}.Kt": kt0},
+                              spp=args.spp, polish_spp=args.polish_spp, seed=0,
                               width=args.size, height=args.size)
             row = {"target": label, "start_ior": ior0, "start_kt": kt0, "value": res.value.tolist(),
-                   "stderr": res.stderr.tolist(), "error": (res.value - TRUTH).tolist(),
+                   "stderr": res.stderr.tolist(), "error": (res.value - truth).tolist(),
                    "steps": len(res.iterations), "renders": res.renders, "jacobians": res.jacobians,
                    "pixels": res.pixels_fitted, "wall_s": time.perf_counter() - t0}
             rows.append(row)
             print(json.dumps(row), flush=True)
-    out = {"size": args.size, "spp": args.spp, "target_spp": args.target_spp, "noise": args.noise,
-           "truth": TRUTH.tolist(), "rows": rows}
+    out = {**vars(args), "material": mat, "truth": truth.tolist(), "rows": rows}
     (ROOT / "docs" / "img").mkdir(parents=True, exist_ok=True)
-    (ROOT / "docs" / "img" / "fit_recovery.json").write_text(json.dumps(out, indent=1))
+    (ROOT / "docs" / "img" / f"fit_recovery_{args.scene}.json").write_text(json.dumps(out, indent=1))
     print("| target | start Kt | ior | Kt | ior err | max Kt err | s.e. (ior, Kt) | steps | renders + Jacobians | wall |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
