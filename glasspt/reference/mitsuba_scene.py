@@ -1,0 +1,228 @@
+"""A glasspt :class:`~glasspt.scene.types.Scene` rebuilt as a Mitsuba 3 scene (its dict API).
+
+The translation states glasspt's model in Mitsuba's terms; wherever the two cannot describe the
+same physics it raises :class:`ReferenceError_` naming the scene file and the field, rather
+than approximating.
+
+- Camera: ``perspective`` with ``fov_axis = "y"`` (glasspt's ``fov`` is the full vertical
+  angle), ``look_at(eye, target, up)``; ``hdrfilm`` of the render's size with a ``box`` filter
+  (glasspt jitters uniformly inside the pixel).
+- Opaque surfaces are two-sided in glasspt (the lobe frame is flipped to the viewer's side), so
+  every opaque BSDF is wrapped in ``twosided``. ``Kd`` alone is ``diffuse`` (both are Kd / pi).
+  ``Ks = 1`` with ``Kd = 0`` is a ``roughconductor`` with ``material = "none"`` (F = 1): glasspt's
+  Schlick term with F0 = 1 is exactly 1 too. Other opaque mixes (Lambert plus a Schlick lobe of
+  F0 < 1) have no Mitsuba equivalent and are refused.
+- Dielectrics (any ``Kt > 0``) are ``roughdielectric`` (``dielectric`` with ``smooth=True``),
+  ``int_ior = ior``, ``ext_ior = 1`` exactly (Mitsuba's default outside is air, 1.000277),
+  ``specular_reflectance = Ks`` (glasspt's reflection is Ks * F), with an interior
+  ``homogeneous`` medium of ``albedo = 0`` and ``sigma_t = -log(Kt)`` per scene unit: Beer's
+  law exp(-sigma_t t) is glasspt's exp(t log Kt). A dielectric must have ``Kd = 0``.
+- Roughness: glasspt's Beckmann / GGX width is ``a = sqrt(2 / (alpha + 2))`` (see
+  :mod:`glasspt.bsdf.ndf`); Mitsuba's ``alpha`` is that width. Phong has no Mitsuba
+  counterpart, and Mitsuba's dielectric Fresnel is the exact one: a scene must say
+  ``ndf = "ggx" | "beckmann"`` and ``fresnel = "exact"``. ``aligned=False`` translates a
+  Phong / Schlick scene anyway (as Beckmann of the same width, exact Fresnel), to measure what
+  those modelling differences do.
+- Emitters: a material with ``emission > 0`` is an ``area`` emitter of that radiance on a
+  black ``diffuse`` (glasspt lights reflect nothing). Mitsuba's area emitter is one-sided
+  (outward); glasspt's sphere lights are two-sided, which differs only when a light is seen
+  from inside.
+- Depth: glasspt's ``max_depth`` counts scattering events, Mitsuba's counts path segments, so
+  Mitsuba gets ``max_depth + 1`` (and ``rr_depth + 1``). Medium interactions end the path
+  (albedo 0) and so never use up depth.
+- Geometry: spheres are Mitsuba ``sphere`` shapes; quads and mesh triangles become Mitsuba
+  meshes (one per material and kind) built from glasspt's own world-space triangles, after
+  glasspt's repair, with glasspt's per-corner shading normals when the triangles are smooth.
+
+The dict holds live Mitsuba objects (meshes), so build it after :func:`~glasspt.reference.
+mitsuba_render.use_variant`, in the same variant it is rendered with.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from ..errors import GlassptError
+from ..scene.types import Scene
+
+#: Mitsuba's name of each glasspt NDF that it offers.
+MITSUBA_NDF = {"ggx": "ggx", "beckmann": "beckmann"}
+
+
+class ReferenceError_(GlassptError):
+    """The scene uses a model with no Mitsuba equivalent: names the scene file and the field."""
+
+    def __init__(self, file: str, field: str, message: str):
+        self.file, self.field, self.message = str(file), field, message
+        super().__init__(f"{self.file}: {field}: {message}")
+
+
+def mitsuba_width(alpha: float) -> float:
+    """Mitsuba's microfacet ``alpha`` (the Beckmann / GGX width) for glasspt's exponent."""
+    return math.sqrt(2.0 / (float(alpha) + 2.0))
+
+
+def _rgb(c: np.ndarray) -> dict[str, Any]:
+    return {"type": "rgb", "value": [float(x) for x in c]}
+
+
+def _medium(kt: np.ndarray) -> dict[str, Any] | None:
+    """Homogeneous absorbing medium whose transmittance after one scene unit is ``kt`` (3,);
+    None for Kt = 1 (nothing absorbed)."""
+    sigma = -np.log(np.asarray(kt, np.float64))
+    top = float(sigma.max())
+    if top <= 0:
+        return None
+    # Mitsuba's rgb refuses values above 1 as a medium's sigma_t: store sigma / top, scale top.
+    return {"type": "homogeneous", "albedo": 0.0, "sigma_t": _rgb(sigma / top), "scale": top}
+
+
+def _material(scene: Scene, i: int, aligned: bool, smooth: bool) -> tuple[dict, dict | None, dict | None]:
+    """(bsdf, interior medium or None, area emitter or None) of material ``i``."""
+    m = scene.materials
+    name = m.names[i]
+    file = str(scene.path) if scene.path is not None else "<scene>"
+    field = f"materials.{name}"
+    kd, ks, kt, em = m.Kd[i], m.Ks[i], m.Kt[i], m.emission[i]
+    alpha = float(m.alpha[i])
+    width = mitsuba_width(alpha)
+
+    def ndf() -> str:
+        """Mitsuba's NDF; checked only for materials that have a microfacet lobe."""
+        st = scene.settings
+        if aligned and st.ndf not in MITSUBA_NDF:
+            raise ReferenceError_(file, "render.ndf", f"Mitsuba has no {st.ndf!r} NDF (use ggx or beckmann)")
+        if aligned and st.fresnel != "exact":
+            raise ReferenceError_(file, "render.fresnel",
+                                  f"Mitsuba's dielectrics use the exact Fresnel term, not {st.fresnel!r}")
+        return MITSUBA_NDF.get(st.ndf, "beckmann")  # Phong -> Beckmann of the same width
+
+    if np.max(em) > 0:
+        if np.max(kd) > 0 or np.max(ks) > 0 or np.max(kt) > 0:
+            raise ReferenceError_(file, field, "an emitter that also scatters has no Mitsuba equivalent here")
+        return {"type": "diffuse", "reflectance": 0.0}, None, {"type": "area", "radiance": _rgb(em)}
+
+    if np.max(kt) > 0:
+        if np.max(kd) > 0:
+            raise ReferenceError_(file, f"{field}.Kd", "a dielectric with a diffuse lobe has no Mitsuba equivalent")
+        if np.min(kt) <= 0:
+            raise ReferenceError_(file, f"{field}.Kt", "a Kt channel of 0 would need an infinite sigma_t")
+        ior = float(m.ior[i])
+        if smooth:
+            bsdf = {"type": "dielectric", "int_ior": ior, "ext_ior": 1.0, "specular_reflectance": _rgb(ks)}
+        else:
+            bsdf = {"type": "roughdielectric", "distribution": ndf(), "alpha": width,
+                    "int_ior": ior, "ext_ior": 1.0, "specular_reflectance": _rgb(ks)}
+        return bsdf, _medium(kt), None
+
+    if np.max(ks) == 0:
+        return {"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": _rgb(kd)}}, None, None
+    if np.max(kd) == 0 and np.all(ks == 1.0):
+        cond = {"type": "roughconductor", "material": "none", "distribution": ndf(), "alpha": width}
+        return {"type": "twosided", "bsdf": cond}, None, None
+    raise ReferenceError_(
+        file, field,
+        "Lambert plus a Schlick lobe with F0 = Ks < 1 has no Mitsuba equivalent "
+        "(use Kd alone, or Kd = 0 and Ks = 1 for a rough conductor)",
+    )
+
+
+def _mesh(mi, name: str, vertices: np.ndarray, normals: np.ndarray | None, props: dict):
+    """A Mitsuba mesh of (T, 3, 3) world-space triangles, corners unshared so that each corner
+    keeps glasspt's own shading normal."""
+    t = vertices.shape[0]
+    p = mi.Properties()
+    for k, v in props.items():
+        p[k] = v
+    mesh = mi.Mesh(name, 3 * t, t, p, has_vertex_normals=normals is not None)
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = np.ascontiguousarray(vertices, np.float32).ravel()
+    params["faces"] = np.arange(3 * t, dtype=np.uint32)
+    if normals is not None:
+        params["vertex_normals"] = np.ascontiguousarray(normals, np.float32).ravel()
+    params.update()
+    return mesh
+
+
+def mitsuba_scene_dict(
+    scene: Scene,
+    *,
+    width: int | None = None,
+    height: int | None = None,
+    max_depth: int | None = None,
+    aligned: bool = True,
+    smooth_dielectric: bool = False,
+) -> dict[str, Any]:
+    """The Mitsuba scene dict (``mi.load_dict(d, optimize=False)``) equivalent to ``scene``.
+
+    ``width``/``height``/``max_depth`` override the scene's film and depth (glasspt's meaning:
+    scattering events). ``aligned=False`` accepts Phong / Schlick scenes (see the module doc).
+    ``smooth_dielectric`` makes every dielectric Mitsuba's perfectly smooth ``dielectric``, to
+    compare against glasspt's smooth limit (a very large ``alpha``).
+    Requires a Mitsuba variant to be set (:func:`glasspt.reference.mitsuba_render.use_variant`).
+    """
+    import mitsuba as mi
+
+    w = int(width or scene.film.width)
+    h = int(height or scene.film.height)
+    depth = int(scene.settings.max_depth if max_depth is None else max_depth)
+    cam = scene.camera
+    d: dict[str, Any] = {
+        "type": "scene",
+        "integrator": {"type": "volpath", "max_depth": depth + 1, "rr_depth": scene.settings.rr_depth + 1,
+                       "hide_emitters": False},
+        "sensor": {
+            "type": "perspective",
+            "fov": float(cam.fov),
+            "fov_axis": "y",
+            "to_world": mi.ScalarTransform4f().look_at(
+                origin=[float(x) for x in cam.eye], target=[float(x) for x in cam.target],
+                up=[float(x) for x in cam.up]),
+            "film": {"type": "hdrfilm", "width": w, "height": h, "pixel_format": "rgb",
+                     "component_format": "float32", "rfilter": {"type": "box"}},
+            "sampler": {"type": "independent"},
+        },
+    }
+    n_mat = len(scene.materials.names)
+    mats = [_material(scene, i, aligned, smooth_dielectric) for i in range(n_mat)]
+
+    def shape_props(i: int) -> dict[str, Any]:
+        bsdf, medium, emitter = mats[i]
+        props: dict[str, Any] = {"bsdf": bsdf}
+        if medium is not None:
+            props["interior"] = medium
+        if emitter is not None:
+            props["emitter"] = emitter
+        return props
+
+    def loaded(props: dict[str, Any]) -> dict[str, Any]:
+        return {k: mi.load_dict(v) for k, v in props.items()}
+
+    sp = scene.spheres
+    for k in range(len(sp.radius)):
+        d[f"sphere_{k}"] = {"type": "sphere", "center": [float(x) for x in sp.center[k]],
+                            "radius": float(sp.radius[k]), **shape_props(int(sp.material[k]))}
+
+    q = scene.quads
+    for mat in np.unique(q.material):
+        sel = q.material == mat
+        c, e1, e2 = q.corner[sel], q.edge1[sel], q.edge2[sel]
+        # Two triangles per quad, wound so that their normal is edge1 x edge2, like the quad's.
+        a = np.stack([c, c + e1, c + e1 + e2], axis=1)
+        b = np.stack([c, c + e1 + e2, c + e2], axis=1)
+        tris = np.concatenate([a, b], axis=0)
+        d[f"quads_{int(mat)}"] = _mesh(mi, f"quads_{int(mat)}", tris, None, loaded(shape_props(int(mat))))
+
+    tr = scene.triangles
+    for mat in np.unique(tr.material):
+        for smooth in (True, False):
+            sel = (tr.material == mat) & (tr.smooth == smooth)
+            if not np.any(sel):
+                continue
+            key = f"mesh_{int(mat)}_{'smooth' if smooth else 'flat'}"
+            d[key] = _mesh(mi, key, tr.vertices[sel], tr.normals[sel] if smooth else None,
+                           loaded(shape_props(int(mat))))
+    return d
