@@ -283,7 +283,10 @@ def test_lobe_weights_sum_to_one_and_follow_fresnel():
     np.testing.assert_allclose(w_normal.sum(), 1.0, rtol=1e-6)
     assert w_grazing[1] > w_normal[1]  # more reflection at grazing angles (Fresnel)
     w_tir = np.asarray(bsdf.lobe_weights(direction(60.0, True), N_UP, N_UP, mat, CFG))
-    assert w_tir[2] == 0.0  # inside beyond the critical angle nothing is transmitted
+    # Inside beyond the critical angle the macro Fresnel is 1, but the transmission lobe keeps
+    # its floor: rough microfacets still refract there.
+    np.testing.assert_allclose(w_tir[2], bsdf.bsdf.TRANSMIT_FLOOR / (0.5 + 1.0 + bsdf.bsdf.TRANSMIT_FLOOR),
+                               rtol=1e-6)
 
 
 def test_phong_smith_table_matches_its_integral():
@@ -327,3 +330,41 @@ def test_phong_smith_table_derivative_is_continuous_at_its_nodes():
         slopes = [float(jax.grad(phong_smith.phong_g1, argnums=1)(jnp.float64(0.3), jnp.float64(a_node * (1 + s))))
                   for s in (-1e-6, 1e-6)]
         assert slopes[0] == pytest.approx(slopes[1], rel=2e-3)
+
+
+@pytest.mark.parametrize("kind", ["ggx", "beckmann", "phong"])
+def test_rough_glass_refracts_beyond_the_critical_angle(kind):
+    """Inside rough glass (GGX a = 0.2, ior 1.5) at 57 degrees, beyond the 41.8 degree critical
+    angle: the sampled albedo (f |cos| / pdf, eta^2 not divided out) equals the integral of
+    f |cos| by quadrature of :func:`bsdf.evaluate`, and some of it is transmitted (GGX: about a
+    fifth, as Mitsuba 3's roughdielectric gives, 0.205 of 0.992; Phong's lighter tails 2.6%). The sampler used to pick the
+    transmission lobe with weight 1 - F(macro normal) = 0 there and lost that light (found by
+    the Mitsuba reference suite). Tolerance: 4 Monte Carlo standard errors plus the
+    quadrature's error, bounded by comparing 2048 x 1024 against 1024 x 512 nodes."""
+    v = direction(57.3, inside=True)
+    mat = material(0.0, 1.0, 2.0 / 0.2**2 - 2.0, 1.0, 1.5)
+    cfg = BsdfConfig(kind, "exact")
+    u = jax.random.uniform(jax.random.PRNGKey(3), (400_000, 3))
+    d, p, f = (np.asarray(x) for x in _sample_batch(v, mat, u, cfg))
+    w = np.where(p > 0, f[:, 0] * np.abs(d[:, 0]) / np.maximum(p, 1e-30), 0.0)
+    mc, se = w.mean(), w.std() / math.sqrt(len(w))
+    transmitted_mc = np.where(d[:, 0] > 0, w, 0.0).mean()  # inside: V.x < 0, so L.x > 0 crossed
+
+    ev = jax.jit(jax.vmap(lambda l: bsdf.evaluate(v, l, N_UP, N_UP, mat, cfg)[0]))
+
+    def quadrature(nz: int, nphi: int) -> tuple[float, float]:
+        # Midpoint rule in (cos theta about N_UP, phi): d omega = dz dphi.
+        z = (np.arange(nz) + 0.5) / nz * 2.0 - 1.0
+        phi = (np.arange(nphi) + 0.5) / nphi * 2.0 * math.pi
+        zz, pp = np.meshgrid(z, phi, indexing="ij")
+        r = np.sqrt(1.0 - zz**2)
+        dirs = np.stack([zz, r * np.cos(pp), r * np.sin(pp)], -1).reshape(-1, 3).astype(np.float32)
+        vals = np.asarray(ev(jnp.asarray(dirs))).reshape(nz, nphi) * np.abs(zz)
+        cell = (2.0 / nz) * (2.0 * math.pi / nphi)
+        return float(vals.sum() * cell), float(vals[z > 0].sum() * cell)
+
+    total, transmitted = quadrature(2048, 1024)
+    coarse, _ = quadrature(1024, 512)
+    tol = 4 * se + abs(total - coarse)
+    assert abs(mc - total) <= tol, (mc, se, total, coarse)
+    assert transmitted > 0.02 * total and abs(transmitted_mc - transmitted) <= tol, (transmitted_mc, transmitted)

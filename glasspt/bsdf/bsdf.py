@@ -19,7 +19,9 @@ single pair of unit directions (vmap them for batches). Conventions:
   ``Kt`` itself does not scale the BTDF: it is Beer's absorption per unit length, applied by the
   integrator along segments inside the medium.
 - The lobe is picked with probabilities proportional to the magnitudes of the lobes:
-  mean(Kd), mean(Ks) (times F for a dielectric) and (1 - F) for a dielectric's transmission.
+  mean(Kd), mean(Ks) (times F for a dielectric) and max(1 - F, 0.1) for a dielectric's
+  transmission (F is taken at the macro normal, where it is 1 beyond the critical angle even
+  though a rough surface still refracts there).
   Those probabilities are stop-gradient values, detached from the material *and* from the
   geometry (v, n) they are computed at: f |l.n| / pdf is an unbiased estimate for any fixed
   weights, so its derivative with the weights held fixed is an unbiased derivative, and no
@@ -110,11 +112,18 @@ def _select_weights(v, ng, ns, fm: _Frame, mat: SurfaceMaterial,
     return _lobe_weights(v, _frame(v, ng, ns, select), select, cfg)
 
 
+TRANSMIT_FLOOR = 0.1
+"""Least (unnormalised) weight of a dielectric's transmission lobe. F at the macro normal is 1
+beyond the critical angle, but a rough surface still refracts through its tilted microfacets
+there (GGX a = 0.2, ior 1.5, 57 degrees inside: 21% of the light); a weight of 1 - F = 0 would
+never sample that light. Where it is truly TIR the lobe reflects about m, so no sample is lost."""
+
+
 def _lobe_weights(v: Array, fm: _Frame, mat: SurfaceMaterial, cfg: BsdfConfig) -> Array:
     f = _dielectric_f(dot(v, fm.n), fm, cfg)
     w_d = mean3(mat.Kd)
     w_s = mean3(mat.Ks) * jnp.where(fm.dielectric, f, 1.0)
-    w_t = jnp.where(fm.dielectric, 1.0 - f, 0.0)
+    w_t = jnp.where(fm.dielectric, jnp.maximum(1.0 - f, TRANSMIT_FLOOR), 0.0)
     w = jax.lax.stop_gradient(jnp.stack([w_d, w_s, w_t]))
     total = w[0] + w[1] + w[2]
     return safe_div(w, total)
