@@ -11,7 +11,8 @@ than approximating.
   every opaque BSDF is wrapped in ``twosided``. ``Kd`` alone is ``diffuse`` (both are Kd / pi).
   ``Ks = 1`` with ``Kd = 0`` is a ``roughconductor`` with ``material = "none"`` (F = 1): glasspt's
   Schlick term with F0 = 1 is exactly 1 too. Other opaque mixes (Lambert plus a Schlick lobe of
-  F0 < 1) have no Mitsuba equivalent and are refused.
+  F0 < 1) have no Mitsuba equivalent and are refused (``aligned=False``: a ``roughplastic``
+  whose coat reflects mean(Ks) at normal incidence, close enough to time, not to compare).
 - Dielectrics (any ``Kt > 0``) are ``roughdielectric`` (``dielectric`` with ``smooth=True``),
   ``int_ior = ior``, ``ext_ior = 1`` exactly (Mitsuba's default outside is air, 1.000277),
   ``specular_reflectance = Ks`` (glasspt's reflection is Ks * F), with an interior
@@ -123,6 +124,13 @@ def _material(scene: Scene, i: int, aligned: bool, smooth: bool) -> tuple[dict, 
     if np.max(kd) == 0 and np.all(ks == 1.0):
         cond = {"type": "roughconductor", "material": "none", "distribution": ndf(), "alpha": width}
         return {"type": "twosided", "bsdf": cond}, None, None
+    if not aligned:
+        # Nearest Mitsuba model, for timings only: a diffuse base under a rough dielectric coat
+        # whose normal-incidence reflectance is mean(Ks).
+        r0 = float(np.sqrt(np.clip(np.mean(ks), 0.0, 0.99)))
+        coat = {"type": "roughplastic", "distribution": ndf(), "alpha": width, "int_ior": (1 + r0) / (1 - r0),
+                "ext_ior": 1.0, "diffuse_reflectance": _rgb(kd), "nonlinear": False}
+        return {"type": "twosided", "bsdf": coat}, None, None
     raise ReferenceError_(
         file, field,
         "Lambert plus a Schlick lobe with F0 = Ks < 1 has no Mitsuba equivalent "

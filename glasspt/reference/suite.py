@@ -70,14 +70,18 @@ ROOM: dict[str, Any] = {
 }
 
 
-def _glass_sphere(material: dict[str, Any]) -> tuple[dict[str, dict], list[dict]]:
+def _glass_sphere(material: dict[str, Any]) -> dict[str, Any]:
     mats = {"glass": {"Kd": 0.0, "Ks": 1.0, **material}}
     shapes = [{"name": "glass sphere", "type": "sphere", "center": [0.0, 0.65, -0.3], "radius": 0.3,
                "material": "glass"}]
-    return mats, shapes
+    return {"materials": mats, "shapes": shapes, "camera": CLOSE_UP}
 
 
 _SMOOTH_GLASS = {"ior": 1.5, "Kt": [0.7, 0.8, 0.9]}
+
+CLOSE_UP = {"eye": [0.0, 0.85, 1.5], "target": [0.0, 0.62, -0.3], "up": [0.0, 1.0, 0.0], "fov": 30.0}
+"""The glass scenes' camera: the sphere fills about half the frame, so most tiles test light
+that went through glass (the room's camera sees it as a 14-pixel disc at 64x64)."""
 
 
 @dataclass(frozen=True)
@@ -90,12 +94,18 @@ class ReferenceCase:
     shapes: list[dict] = field(default_factory=list)
     max_depth: int = 12
     smooth_dielectric: bool = False  # Mitsuba renders every dielectric as a smooth `dielectric`
+    render: dict[str, Any] = field(default_factory=dict)  # glasspt [render] overrides (ndf, fresnel)
+    aligned: bool = True  # False: Mitsuba renders its nearest models (see mitsuba_scene_dict)
+    camera: dict[str, Any] | None = None  # default: the room's camera
 
     def scene_data(self) -> dict[str, Any]:
         d = copy.deepcopy(ROOM)
         d["materials"].update(copy.deepcopy(self.materials))
         d["shapes"] += copy.deepcopy(self.shapes)
         d["render"]["max_depth"] = self.max_depth
+        d["render"].update(self.render)
+        if self.camera is not None:
+            d["camera"] = dict(self.camera)
         return d
 
     def scene(self) -> Scene:
@@ -116,22 +126,45 @@ CASES: dict[str, ReferenceCase] = {
             max_depth=8,
         ),
         ReferenceCase("glass_rough", "clear rough glass sphere (a = 0.2, ior 1.5, Kt = 1)",
-                      *_glass_sphere({"alpha": phong_exponent(0.2), "ior": 1.5, "Kt": 1.0})),
+                      **_glass_sphere({"alpha": phong_exponent(0.2), "ior": 1.5, "Kt": 1.0})),
         ReferenceCase("glass_tinted", "absorbing tinted sphere (a = 0.08, ior 1.33, Kt (0.85, 0.35, 0.15))",
-                      *_glass_sphere({"alpha": phong_exponent(0.08), "ior": 1.33, "Kt": [0.85, 0.35, 0.15]})),
+                      **_glass_sphere({"alpha": phong_exponent(0.08), "ior": 1.33, "Kt": [0.85, 0.35, 0.15]})),
         ReferenceCase("glass_near_smooth", "near-smooth glass sphere (a = 0.01, ior 1.5, Kt (0.7, 0.8, 0.9))",
-                      *_glass_sphere({"alpha": phong_exponent(0.01), **_SMOOTH_GLASS})),
+                      **_glass_sphere({"alpha": phong_exponent(0.01), **_SMOOTH_GLASS})),
         ReferenceCase("glass_smooth", "glasspt's smooth limit (alpha = 1e8) against Mitsuba's smooth dielectric",
-                      *_glass_sphere({"alpha": 1e8, **_SMOOTH_GLASS}), smooth_dielectric=True),
+                      **_glass_sphere({"alpha": 1e8, **_SMOOTH_GLASS}), smooth_dielectric=True),
         ReferenceCase(
             "bunny", "glass bunny mesh (a = 0.1, ior 1.4, Kt (0.9, 0.5, 0.6), smooth normals)",
             materials={"glass": {"Kd": 0.0, "Ks": 1.0, "alpha": phong_exponent(0.1), "ior": 1.4,
                                  "Kt": [0.9, 0.5, 0.6]}},
             shapes=[{"name": "bunny", "type": "mesh", "file": "stanford-bunny.obj", "material": "glass",
                      "scale": 5.2, "translate": [0.1, 0.1785, -0.3], "normals": "vertex"}],
+            camera={"eye": [0.0, 0.8, 1.6], "target": [0.0, 0.6, -0.3], "up": [0.0, 1.0, 0.0], "fov": 32.0},
         ),
     ]
 }
+
+_ROUGH = CASES["glass_rough"]
+MODEL_CASES: dict[str, ReferenceCase] = {
+    c.name: c
+    for c in [
+        ReferenceCase("glass_rough_phong_schlick",
+                      "glass_rough with glasspt's defaults (Phong NDF, Schlick Fresnel) against Mitsuba's "
+                      "Beckmann of the same width with exact Fresnel",
+                      _ROUGH.materials, _ROUGH.shapes, render={"ndf": "phong", "fresnel": "schlick"},
+                      aligned=False, camera=CLOSE_UP),
+        ReferenceCase("glass_rough_phong_exact", "the same with glasspt's exact Fresnel: Phong against Beckmann only",
+                      _ROUGH.materials, _ROUGH.shapes, render={"ndf": "phong", "fresnel": "exact"}, aligned=False,
+                      camera=CLOSE_UP),
+        ReferenceCase("glass_rough_beckmann", "the same, aligned: Beckmann and exact Fresnel in both",
+                      _ROUGH.materials, _ROUGH.shapes, render={"ndf": "beckmann", "fresnel": "exact"},
+                      camera=CLOSE_UP),
+    ]
+}
+"""Modelling differences: glasspt's Phong NDF and Schlick Fresnel against Mitsuba's nearest
+models, and the same scene with the models aligned."""
+
+ALL_CASES: dict[str, ReferenceCase] = {**CASES, **MODEL_CASES}
 
 
 @dataclass
@@ -191,10 +224,10 @@ def run_case(case: ReferenceCase | str, *, size: int = 64, spp: int = 16, replic
     """Render ``case`` at ``size`` x ``size`` in both renderers (``replicates`` independent images
     of ``spp`` samples per pixel each) and compare them (:func:`compare_replicates`)."""
     if isinstance(case, str):
-        case = CASES[case]
+        case = ALL_CASES[case]
     scene = case.scene()
     g = render_glasspt(scene, spp, replicates, width=size, height=size)
     # Mitsuba's seeds are its own; offset them anyway so that no one mistakes them for glasspt's.
     m = render_mitsuba(scene, spp, replicates, variant=variant, width=size, height=size,
-                       smooth_dielectric=case.smooth_dielectric, first_seed=1000)
+                       aligned=case.aligned, smooth_dielectric=case.smooth_dielectric, first_seed=1000)
     return CaseResult(case, g, m, compare_replicates(g.images, m.images, tile, family_alpha))
