@@ -57,6 +57,11 @@ def main() -> int:
     names = list(ALL_CASES) if args.cases == "all" else args.cases.split(",")
     results = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                "versions": versions(), "settings": vars(args), "cases": [], "speed": []}
+    previous = out / "results.json"
+    if args.cases != "all" and previous.exists():  # a subset rerun replaces only its own rows
+        old = json.loads(previous.read_text())
+        results["cases"] = [c for c in old.get("cases", []) if c["case"] not in names]
+        results["speed"] = old.get("speed", []) if args.no_speed else []
 
     print("| case | replicates x spp | tiles x channels | max abs z | threshold | failing | image z (R, G, B) "
           "| relMSE | relMSE from noise | verdict |")

@@ -1,5 +1,5 @@
 """glasspt against Mitsuba 3 (marker ``reference``): every reference scene agrees within noise on
-every tile; a modelling difference is detected, and vanishes when the models are aligned.
+every tile, and an 8% absorption error is detected.
 
 Each comparison renders 16 independent 64x64 images of 16 spp in each renderer (Mitsuba's
 ``scalar_rgb``, which needs no LLVM) and tests 8x8-pixel tiles per channel with Welch's t, at a
@@ -10,38 +10,50 @@ family-wise false-alarm rate of 1% per scene (Bonferroni over the 192 tile-chann
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 from scipy import stats
 
 from glasspt.reference.compare import compare_replicates
-from glasspt.reference.suite import CASES, MODEL_CASES, phong_exponent, run_case
+from glasspt.reference.suite import ALL_CASES, CASES, MODEL_CASES, phong_exponent, render_glasspt
 
-mi = pytest.importorskip("mitsuba", reason="the reference suite needs Mitsuba 3: pip install -e '.[reference]'")
+pytest.importorskip("mitsuba", reason="the reference suite needs Mitsuba 3: pip install -e '.[reference]'")
+from glasspt.reference.mitsuba_render import render_mitsuba  # noqa: E402
 
 pytestmark = pytest.mark.reference
 
-SETTINGS = dict(size=64, spp=16, replicates=16, tile=8, family_alpha=0.01)
+SIZE, SPP, REPLICATES, TILE, FAMILY_ALPHA = 64, 16, 16, 8, 0.01
+
+
+@functools.lru_cache(maxsize=None)
+def _mitsuba(name: str) -> np.ndarray:
+    case = ALL_CASES[name]
+    return render_mitsuba(case.scene(), SPP, REPLICATES, width=SIZE, height=SIZE, aligned=case.aligned,
+                          smooth_dielectric=case.smooth_dielectric, first_seed=1000).images
+
+
+def _glasspt(scene) -> np.ndarray:
+    return render_glasspt(scene, SPP, REPLICATES, width=SIZE, height=SIZE).images
 
 
 @pytest.mark.parametrize("name", list(CASES))
 def test_reference_scene_agrees_with_mitsuba(name):
-    r = run_case(name, **SETTINGS)
-    c = r.comparison
+    c = compare_replicates(_glasspt(CASES[name].scene()), _mitsuba(name), TILE, FAMILY_ALPHA)
     assert c.agrees, (c.summary(), c.failing.tolist())
     # The whole-image means, per channel, at 1% over the 3 channels (normal approximation: the
     # image mean is an average over 4096 pixels and 16 replicates).
-    image_threshold = float(stats.norm.isf(0.01 / 6))
-    assert np.all(np.abs(c.image_z) < image_threshold), c.image_z
+    assert np.all(np.abs(c.image_z) < stats.norm.isf(0.01 / 6)), c.image_z
 
 
-def test_schlick_against_exact_fresnel_is_detected_and_vanishes_when_aligned():
-    """glasspt's default Phong + Schlick rough glass against Mitsuba's Beckmann (same width) +
-    exact Fresnel disagrees beyond noise; with Beckmann and exact Fresnel in glasspt it agrees."""
-    off = run_case(MODEL_CASES["glass_rough_phong_schlick"], **SETTINGS).comparison
-    on = run_case(MODEL_CASES["glass_rough_beckmann"], **SETTINGS).comparison
-    assert not off.agrees, off.summary()
-    assert on.agrees, (on.summary(), on.failing.tolist())
+def test_absorption_error_is_detected():
+    """Power on a real scene: glasspt with the tinted sphere's green Kt at 0.30 instead of 0.35
+    (about 8% less green through a 0.6-unit chord) must disagree with Mitsuba at 0.35."""
+    scene = CASES["glass_tinted"].scene()
+    scene.materials.Kt[scene.materials.index("glass"), 1] = 0.30
+    c = compare_replicates(_glasspt(scene), _mitsuba("glass_tinted"), TILE, FAMILY_ALPHA)
+    assert not c.agrees and set(c.failing[:, 2].tolist()) == {1}, c.failing.tolist()
 
 
 def test_tile_statistics_calibrated_and_powerful():

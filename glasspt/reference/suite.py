@@ -12,8 +12,13 @@ diffuse table, plus the objects of the case. All of them use ``ndf = "ggx"`` and
 - ``glass_near_smooth``: a = 0.01, ior 1.5, Kt (0.7, 0.8, 0.9);
 - ``glass_smooth``: the same sphere at glasspt's smooth limit (alpha = 1e8, a = 1.4e-4)
   against Mitsuba's perfectly smooth ``dielectric``;
-- ``bunny``: the Stanford bunny (69,674 triangles after repair, smooth normals) as rough glass,
+- ``bunny``: the Stanford bunny (69,674 triangles after repair, flat shaded) as rough glass,
   a = 0.1, ior 1.4, Kt (0.9, 0.5, 0.6).
+
+:data:`MODEL_CASES` holds the scenes whose models differ on purpose: glasspt's Phong NDF and
+Schlick Fresnel against Mitsuba's nearest, the same aligned, and the bunny with smooth shading
+normals (the two renderers treat a shading normal that disagrees with the geometric one
+differently).
 """
 
 from __future__ import annotations
@@ -133,16 +138,21 @@ CASES: dict[str, ReferenceCase] = {
                       **_glass_sphere({"alpha": phong_exponent(0.01), **_SMOOTH_GLASS})),
         ReferenceCase("glass_smooth", "glasspt's smooth limit (alpha = 1e8) against Mitsuba's smooth dielectric",
                       **_glass_sphere({"alpha": 1e8, **_SMOOTH_GLASS}), smooth_dielectric=True),
-        ReferenceCase(
-            "bunny", "glass bunny mesh (a = 0.1, ior 1.4, Kt (0.9, 0.5, 0.6), smooth normals)",
-            materials={"glass": {"Kd": 0.0, "Ks": 1.0, "alpha": phong_exponent(0.1), "ior": 1.4,
-                                 "Kt": [0.9, 0.5, 0.6]}},
-            shapes=[{"name": "bunny", "type": "mesh", "file": "stanford-bunny.obj", "material": "glass",
-                     "scale": 5.2, "translate": [0.1, 0.1785, -0.3], "normals": "vertex"}],
-            camera={"eye": [0.0, 0.8, 1.6], "target": [0.0, 0.6, -0.3], "up": [0.0, 1.0, 0.0], "fov": 32.0},
-        ),
     ]
 }
+
+BUNNY_CAMERA = {"eye": [0.0, 0.8, 1.6], "target": [0.0, 0.6, -0.3], "up": [0.0, 1.0, 0.0], "fov": 32.0}
+
+
+def _bunny(normals: str) -> dict[str, Any]:
+    mats = {"glass": {"Kd": 0.0, "Ks": 1.0, "alpha": phong_exponent(0.1), "ior": 1.4, "Kt": [0.9, 0.5, 0.6]}}
+    shapes = [{"name": "bunny", "type": "mesh", "file": "stanford-bunny.obj", "material": "glass", "scale": 5.2,
+               "translate": [0.1, 0.1785, -0.3], "normals": normals}]
+    return {"materials": mats, "shapes": shapes, "camera": BUNNY_CAMERA}
+
+
+CASES["bunny"] = ReferenceCase("bunny", "glass bunny mesh, flat shaded (a = 0.1, ior 1.4, Kt (0.9, 0.5, 0.6))",
+                               **_bunny("face"))
 
 _ROUGH = CASES["glass_rough"]
 MODEL_CASES: dict[str, ReferenceCase] = {
@@ -156,6 +166,8 @@ MODEL_CASES: dict[str, ReferenceCase] = {
         ReferenceCase("glass_rough_phong_exact", "the same with glasspt's exact Fresnel: Phong against Beckmann only",
                       _ROUGH.materials, _ROUGH.shapes, render={"ndf": "phong", "fresnel": "exact"}, aligned=False,
                       camera=CLOSE_UP),
+        ReferenceCase("bunny_smooth_normals", "the bunny with smooth shading (vertex normals): glasspt takes the "
+                      "side from the geometric normal, Mitsuba from the shading normal", **_bunny("vertex")),
         ReferenceCase("glass_rough_beckmann", "the same, aligned: Beckmann and exact Fresnel in both",
                       _ROUGH.materials, _ROUGH.shapes, render={"ndf": "beckmann", "fresnel": "exact"},
                       camera=CLOSE_UP),
