@@ -38,6 +38,23 @@ def versions() -> dict:
             "python": platform.python_version(), "machine": platform.machine()}
 
 
+CASE_HEADER = ("| case | tiles x channels | max abs z | threshold | failing | image z (R, G, B) | relMSE "
+               "| relMSE from noise | verdict |\n|---|---|---|---|---|---|---|---|---|")
+SPEED_HEADER = ("| scene | size | spp | max depth | glasspt samples/s | Mitsuba llvm_ad_rgb samples/s "
+                "| glasspt / Mitsuba |\n|---|---|---|---|---|---|---|")
+
+
+def case_row(s: dict) -> str:
+    iz = ", ".join(f"{x:+.2f}" for x in s["image_z"])
+    return (f"| `{s['case']}` | {s['tests']} | {s['max_abs_z']:.2f} | {s['z_threshold']:.2f} | {s['failing_tiles']} "
+            f"| {iz} | {s['rel_mse']:.4g} | {s['rel_mse_noise']:.4g} | {'agree' if s['agrees'] else 'DISAGREE'} |")
+
+
+def speed_row(r: dict) -> str:
+    return (f"| `{r['scene']}` | {r['size']}x{r['size']} | {r['spp']} | {r['max_depth']} "
+            f"| {r['glasspt']['samples_per_s']:,.0f} | {r['mitsuba']['samples_per_s']:,.0f} | {r['ratio']:.2f} |")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", default="all", help="comma-separated case names, or 'all'")
@@ -50,9 +67,15 @@ def main() -> int:
     ap.add_argument("--speed-spp", type=int, default=16)
     ap.add_argument("--no-speed", action="store_true")
     ap.add_argument("--out", default=str(ROOT / "docs" / "img" / "reference"))
+    ap.add_argument("--tables", action="store_true", help="only print the tables of the saved results.json")
     args = ap.parse_args()
 
     out = Path(args.out)
+    if args.tables:
+        saved = json.loads((out / "results.json").read_text())
+        print(CASE_HEADER, *map(case_row, saved["cases"]), "", SPEED_HEADER, *map(speed_row, saved["speed"]),
+              sep="\n")
+        return 0
     out.mkdir(parents=True, exist_ok=True)
     names = list(ALL_CASES) if args.cases == "all" else args.cases.split(",")
     results = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
@@ -63,9 +86,7 @@ def main() -> int:
         results["cases"] = [c for c in old.get("cases", []) if c["case"] not in names]
         results["speed"] = old.get("speed", []) if args.no_speed else []
 
-    print("| case | replicates x spp | tiles x channels | max abs z | threshold | failing | image z (R, G, B) "
-          "| relMSE | relMSE from noise | verdict |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print(CASE_HEADER)
     for name in names:
         r = run_case(name, size=args.size, spp=args.spp, replicates=args.replicates, variant=args.variant,
                      tile=args.tile)
@@ -75,15 +96,10 @@ def main() -> int:
         results["cases"].append(s)
         write_comparison_png(out / f"{name}.png", r.glasspt.images, r.mitsuba.images, r.comparison, name)
         write_json(out / "results.json", results)
-        iz = ", ".join(f"{x:+.2f}" for x in s["image_z"])
-        print(f"| `{name}` | {args.replicates} x {args.spp} | {s['tests']} | {s['max_abs_z']:.2f} "
-              f"| {s['z_threshold']:.2f} | {s['failing_tiles']} | {iz} | {s['rel_mse']:.4g} "
-              f"| {s['rel_mse_noise']:.4g} | {'agree' if s['agrees'] else 'DISAGREE'} |", flush=True)
+        print(case_row(s), flush=True)
 
     if not args.no_speed:
-        print("\n| scene | size | spp | max depth | glasspt samples/s | Mitsuba llvm_ad_rgb samples/s "
-              "| glasspt / Mitsuba |")
-        print("|---|---|---|---|---|---|---|")
+        print("\n" + SPEED_HEADER)
         for scene_name in ("scene1", "scene2"):
             scene = with_models(glasspt.load_scene(ROOT / "scenes" / f"{scene_name}.toml"), "beckmann", "exact")
             depth = scene.settings.max_depth
@@ -93,8 +109,7 @@ def main() -> int:
                    "glasspt": vars(g), "mitsuba": vars(m), "ratio": g.samples_per_s / m.samples_per_s}
             results["speed"].append(row)
             write_json(out / "results.json", results)
-            print(f"| `{scene_name}` | {args.speed_size}x{args.speed_size} | {args.speed_spp} | {depth} "
-                  f"| {g.samples_per_s:,.0f} | {m.samples_per_s:,.0f} | {row['ratio']:.2f} |", flush=True)
+            print(speed_row(row), flush=True)
     print(json.dumps(results["versions"]))
     return 0
 

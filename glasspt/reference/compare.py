@@ -69,6 +69,14 @@ class Comparison:
         return len(self.failing) == 0
 
     @property
+    def detectable(self) -> float:
+        """Median over tile-channels of the smallest relative difference the test would flag:
+        z_threshold combined standard errors over the Mitsuba (B) tile mean."""
+        se = np.sqrt(self.se_a**2 + self.se_b**2)
+        ok = self.mean_b > 0
+        return float(np.median(self.z_threshold * se[ok] / self.mean_b[ok])) if np.any(ok) else float("nan")
+
+    @property
     def max_abs_z(self) -> float:
         return float(np.max(np.abs(self.z)))
 
@@ -80,6 +88,7 @@ class Comparison:
             "z_threshold": round(self.z_threshold, 3),
             "max_abs_z": round(self.max_abs_z, 3),
             "failing_tiles": int(len(self.failing)),
+            "detectable_relative": round(self.detectable, 5),
             "min_p_bonferroni": float(min(1.0, np.min(self.p) * self.n_tests)),
             "image_z": [round(float(x), 3) for x in self.image_z],
             "image_mean_a": [float(x) for x in self.mean_a.mean(axis=(0, 1))],
