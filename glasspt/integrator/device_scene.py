@@ -1,7 +1,9 @@
 """A scene as device arrays: the material table (what gets differentiated) and the geometry.
 
 The two are separate pytrees so that a render can be differentiated in the materials while the
-geometry stays a constant argument.
+geometry stays a constant argument. The geometry also carries what light sampling needs beyond
+the shapes: the emissive triangles' indices and the environment map's sampling tables (None
+without one, so scenes without a sky compile no sky code).
 """
 
 from __future__ import annotations
@@ -9,8 +11,11 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
+from ..lights.environment import DeviceEnvironment, build_environment
+from ..scene.meshes import rotation_matrix
 from ..scene.types import Materials, Scene
 
 
@@ -37,6 +42,8 @@ class DeviceGeometry(NamedTuple):
     tri_normals: Array  # (T, 3, 3)
     tri_material: Array  # (T,) int32
     tri_smooth: Array  # (T,) bool
+    light_tris: Array  # (NT,) int32 triangles whose material emits (positive area)
+    env: DeviceEnvironment | None  # the environment light, or None
 
 
 def device_materials(materials: Materials) -> DeviceMaterials:
@@ -57,4 +64,43 @@ def device_geometry(scene: Scene) -> DeviceGeometry:
         i(q.material).reshape(-1),
         f(t.vertices).reshape(-1, 3, 3), f(t.normals).reshape(-1, 3, 3), i(t.material).reshape(-1),
         jnp.asarray(t.smooth, bool).reshape(-1),
+        i(emissive_triangles(scene)), _device_environment(scene),
     )
+
+
+def emissive_triangles(scene: Scene) -> np.ndarray:
+    """(NT,) int64 indices of the triangles that join the light: an emitting material (some
+    emission channel > 0) and a positive float32 area."""
+    t, em = scene.triangles, scene.materials.emission
+    if len(t.material) == 0 or len(em) == 0:
+        return np.zeros(0, np.int64)
+    v = t.vertices.astype(np.float32)
+    area2 = np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
+    return np.nonzero((np.max(em, axis=1)[t.material] > 0) & (area2 > 0))[0]
+
+
+def scene_bounding_radius(scene: Scene) -> float:
+    """Radius of a sphere around every shape (centred on their bounding box), scene units."""
+    lo, hi = [], []
+    s, q, t = scene.spheres, scene.quads, scene.triangles
+    if len(s.radius):
+        lo.append((s.center - s.radius[:, None]).min(0))
+        hi.append((s.center + s.radius[:, None]).max(0))
+    if len(q.corner):
+        pts = np.concatenate([q.corner, q.corner + q.edge1, q.corner + q.edge2, q.corner + q.edge1 + q.edge2])
+        lo.append(pts.min(0))
+        hi.append(pts.max(0))
+    if len(t.vertices):
+        lo.append(t.vertices.reshape(-1, 3).min(0))
+        hi.append(t.vertices.reshape(-1, 3).max(0))
+    if not lo:
+        return 1.0
+    a, b = np.min(lo, axis=0), np.max(hi, axis=0)
+    return float(max(0.5 * np.linalg.norm(b.astype(np.float64) - a), 1e-6))
+
+
+def _device_environment(scene: Scene) -> DeviceEnvironment | None:
+    e = scene.environment
+    if e is None:
+        return None
+    return build_environment(e.texture, rotation_matrix(e.rotate), e.material, scene_bounding_radius(scene))

@@ -27,11 +27,15 @@ import jax.numpy as jnp
 from jax import Array
 
 from .. import bsdf
-from ..lights import cone_pdf, sample_cone
-from ..mathutil import dot, luminance, max3, safe_div, safe_log
+from ..lights.table import (LightTable, emitter_pdf, environment_radiance, light_table, light_visible,
+                            sample_light)
+from ..mathutil import dot, max3, safe_div, safe_log
 from .device_scene import DeviceGeometry, DeviceMaterials
-from .intersect import SPHERE, closest_hit
+from .intersect import closest_hit
 from .rng import hash32, uniforms
+
+__all__ = ["LightTable", "PathState", "TraceConfig", "bounce", "light_table", "mis_weight",
+           "offset_origin", "start_state", "trace"]
 
 
 class TraceConfig(NamedTuple):
@@ -42,29 +46,11 @@ class TraceConfig(NamedTuple):
     mis: str = "power"  # power | balance | nee | bsdf
     ndf: str = "phong"
     fresnel: str = "schlick"
+    light_select: str = "power"  # power | uniform (see glasspt.lights.table)
 
     @property
     def bsdf(self) -> bsdf.BsdfConfig:
         return bsdf.BsdfConfig(self.ndf, self.fresnel)
-
-
-class LightTable(NamedTuple):
-    """Emissive spheres and their selection probabilities (stop-gradient, proportional to power)."""
-
-    sphere: Array  # (NL,) int32 sphere index of each light
-    prob: Array  # (NL,) selection probability
-    cdf: Array  # (NL,) cumulative of prob
-    sphere_prob: Array  # (S,) selection probability of each sphere (0 if not a light)
-
-
-def light_table(mats: DeviceMaterials, geo: DeviceGeometry, light_spheres: Array) -> LightTable:
-    em = mats.emission[geo.sphere_material[light_spheres]]
-    r = geo.sphere_radius[light_spheres]
-    power = jax.lax.stop_gradient(jnp.maximum(luminance(em), 0.0) * r * r)
-    prob = safe_div(power, jnp.sum(power))
-    cdf = jnp.cumsum(prob)
-    sphere_prob = jnp.zeros(geo.sphere_radius.shape[0], jnp.float32).at[light_spheres].set(prob)
-    return LightTable(light_spheres, prob, cdf, sphere_prob)
 
 
 def mis_weight(p_this: Array, p_other: Array, mode: str) -> Array:
@@ -75,6 +61,19 @@ def mis_weight(p_this: Array, p_other: Array, mode: str) -> Array:
         a, b = p_this * p_this, p_other * p_other
         return safe_div(a, a + b)
     return jnp.ones_like(p_this)
+
+
+def _bsdf_hit_weight(is_light: Array, prev_pdf: Array, p_light: Array, mode: str, i: Array) -> Array:
+    """MIS weight of emission reached by a BSDF-sampled ray (``prev_pdf``) on an emitter that
+    light sampling reaches with pdf ``p_light``; 1 for the camera ray (``i == 0``) and for
+    emitters that are no light."""
+    if mode == "nee":
+        w = jnp.where(is_light, 0.0, 1.0)
+    elif mode == "bsdf":
+        w = jnp.float32(1.0)
+    else:
+        w = jnp.where(is_light, mis_weight(prev_pdf, p_light, mode), 1.0)
+    return jnp.where(i == 0, 1.0, w)
 
 
 def _material(mats: DeviceMaterials, i: Array) -> bsdf.SurfaceMaterial:
@@ -111,15 +110,16 @@ def start_state(o: Array, d: Array) -> PathState:
 
 
 def _structure_code(hit_kind: Array, hit_index: Array, nee: Array, light_branch: Array,
-                    sample_structure: Array, alive: Array) -> Array:
-    """One vertex's discrete outcome as a uint32: which primitive was hit, whether the light
-    sample counted and which tangent frame mapped its uniforms to a direction, the BSDF sample's
-    outcome (``Sample.structure``), and whether the path goes on. Two parameter values give the
-    same code at a vertex exactly when nothing discrete changed there; :func:`bounce` hashes the
-    codes of a path into ``PathState.signature``."""
+                    sample_structure: Array, alive: Array, light_kind: Array) -> Array:
+    """One vertex's discrete outcome as a uint32: which primitive was hit (for a ray that
+    escaped into an environment map, which texel it saw), whether the light sample counted,
+    which kind of light it went to and which tangent frame mapped its uniforms to a direction,
+    the BSDF sample's outcome (``Sample.structure``, 4 bits), and whether the path goes on. Two
+    parameter values give the same code at a vertex exactly when nothing discrete changed there;
+    :func:`bounce` hashes the codes of a path into ``PathState.signature``."""
     u = lambda x: jnp.asarray(x).astype(jnp.uint32)  # noqa: E731
     return (u(hit_kind) | (u(nee) << 2) | (u(alive) << 3) | (u(light_branch) << 4)
-            | (u(sample_structure) << 5) | (u(hit_index + 1) << 10))
+            | (u(sample_structure) << 5) | (u(light_kind) << 10) | (u(hit_index + 1) << 12))
 
 
 def bounce(
@@ -145,7 +145,7 @@ def bounce(
     differences pass the weights the base point's path used, which is what the derivative holds
     fixed). The weights used are returned in ``lobe_w``.
     """
-    use_nee = cfg.mis != "bsdf" and lights.sphere.shape[0] > 0
+    use_nee = cfg.mis != "bsdf" and lights.count > 0
     bcfg = cfg.bsdf
 
     hit = closest_hit(geo, backend, s.o, s.d)
@@ -169,41 +169,37 @@ def bounce(
     beer = jnp.exp(jnp.where(alive, hit.t, 0.0) * safe_log(mat.Kt))  # t = inf on a miss
     beta = jnp.where(inside & dielectric & alive, s.beta * beer, s.beta)
 
-    # Emission found by the previous BSDF sample (or the camera ray).
-    sphere_i = jnp.maximum(hit.index, 0)
-    is_light = (hit.kind == SPHERE) & (lights.sphere_prob[sphere_i] > 0.0)
-    p_light = lights.sphere_prob[sphere_i] * cone_pdf(
-        s.prev_p, geo.sphere_center[sphere_i], geo.sphere_radius[sphere_i]
-    ) if geo.sphere_center.shape[0] > 0 else jnp.float32(0.0)
-    if cfg.mis == "nee":
-        w_emit = jnp.where(is_light, 0.0, 1.0)
-    elif cfg.mis == "bsdf":
-        w_emit = jnp.float32(1.0)
-    else:
-        w_emit = jnp.where(is_light, mis_weight(s.prev_pdf, p_light, cfg.mis), 1.0)
-    w_emit = jnp.where(i == 0, 1.0, w_emit)
+    # Emission found by the previous BSDF sample (or the camera ray), MIS-weighted against the
+    # light sample that could have found it; the camera ray's weight is 1.
+    is_light, p_light = emitter_pdf(lights, geo, s.prev_p, hit)
+    w_emit = _bsdf_hit_weight(is_light, s.prev_pdf, p_light, cfg.mis, i)
     emitted = mats.emission[hit.material]
     radiance = s.radiance + jnp.where(alive, beta * emitted * w_emit, 0.0)
+    hit_index = hit.index
+    if geo.env is not None:  # a ray that escaped sees the sky
+        le_env, p_env, texel = environment_radiance(lights, mats, geo, s.d)
+        escaped = s.alive & ~hit.found
+        w_env = _bsdf_hit_weight(jnp.asarray(True), s.prev_pdf, p_env, cfg.mis, i)
+        radiance = radiance + jnp.where(escaped, beta * le_env * w_env, 0.0)
+        hit_index = jnp.where(escaped, texel, hit_index)
 
     scatter = alive & (i < cfg.max_depth)
-    u = uniforms(key, 8 + 8 * i, 7)
+    u = uniforms(key, 8 + 8 * i, 8)
 
     nee_counts = light_branch = jnp.asarray(False)
+    light_kind = jnp.int32(0)
     if use_nee:
-        j = jnp.minimum(jnp.searchsorted(lights.cdf, u[0], side="right"), lights.sphere.shape[0] - 1)
-        li = lights.sphere[j]
-        c, r = geo.sphere_center[li], geo.sphere_radius[li]
-        wl, p_cone = sample_cone(hit.p, c, r, u[1:3])
-        light_branch = scatter & ((c - hit.p)[2] >= 0.0)  # the cone axis's tangent frame
+        ls = sample_light(lights, mats, geo, hit.p, jnp.stack([u[0], u[1], u[2], u[7]]))
+        light_branch = scatter & ls.frame_branch
+        light_kind = jnp.where(scatter, ls.kind, 0)
+        wl = ls.direction
         o_shadow = jnp.where(scatter, offset_origin(hit.p, hit.ng, wl), 0.0)
         shadow = closest_hit(geo, backend, o_shadow, jnp.where(scatter, wl, 0.0))
-        visible = (shadow.kind == SPHERE) & (shadow.index == li)
+        visible = light_visible(ls, shadow)
         f, p_bsdf = bsdf.eval_and_pdf(v, wl, hit.ng, hit.ns, mat, bcfg, lobe_w)
-        p_l = lights.prob[j] * p_cone
-        w = mis_weight(p_l, p_bsdf, cfg.mis)
-        le = mats.emission[geo.sphere_material[li]]
-        contrib = beta * f * jnp.abs(dot(wl, hit.ns)) * le * safe_div(w, p_l, eps=1e-30)
-        nee_on = scatter & visible & (p_l > 0.0)
+        w = mis_weight(ls.pdf, p_bsdf, cfg.mis)
+        contrib = beta * f * jnp.abs(dot(wl, hit.ns)) * ls.radiance * safe_div(w, ls.pdf, eps=1e-30)
+        nee_on = scatter & visible & (ls.pdf > 0.0)
         nee_counts = nee_on & (max3(f) > 0.0)
         radiance = radiance + jnp.where(nee_on, contrib, 0.0)
 
@@ -222,8 +218,8 @@ def bounce(
     # skip it at no cost, and no inf/NaN from a miss reaches later bounces or derivatives.
     o = jnp.where(alive, offset_origin(hit.p, hit.ng, smp.direction), 0.0)
     d = jnp.where(alive, smp.direction, 0.0)
-    code = _structure_code(hit.kind, hit.index, nee_counts, light_branch,
-                           jnp.where(scatter, smp.structure, 0), alive)
+    code = _structure_code(hit.kind, hit_index, nee_counts, light_branch,
+                           jnp.where(scatter, smp.structure, 0), alive, light_kind)
     signature = jnp.where(s.alive, hash32(s.signature ^ hash32(code)), s.signature)
     bit = jnp.left_shift(jnp.uint32(1), jnp.minimum(hit.material, 31).astype(jnp.uint32))
     touched = jnp.where(s.alive & hit.found, s.touched | bit, s.touched)

@@ -99,7 +99,7 @@ def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backe
     if lanes > 0:
 
         def fn_refill(frame, mats, geo, light_spheres, seed, first_sample):
-            lights = light_table(mats, geo, light_spheres)
+            lights = light_table(mats, geo, light_spheres, cfg.light_select)
             return render_paths(frame, mats, geo, lights, backend, cfg, seed, first_sample,
                                 width, height, passes * npix, lanes)
 
@@ -123,7 +123,7 @@ def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backe
     def fn(frame: CameraFrame, mats: DeviceMaterials, geo: DeviceGeometry, light_spheres: Array, seed,
            first_sample, sel: DeviceMaterials | None = None, frozen_w: Array | None = None,
            pixel_ids: Array | None = None, bits: Array | None = None):
-        lights = light_table(mats if sel is None else sel, geo, light_spheres)
+        lights = light_table(mats if sel is None else sel, geo, light_spheres, cfg.light_select)
         flat = jnp.arange(passes * npix, dtype=jnp.int32)
         w_axis = None if frozen_w is None else 0
         out = jax.vmap(one, in_axes=(None, None, None, None, None, None, 0, None, w_axis, None, None))(
@@ -188,6 +188,7 @@ class Renderer:
             mis=self.mis or st.mis,
             ndf=st.ndf,
             fresnel=st.fresnel,
+            light_select=st.light_select,
         )
         self.frame = camera_frame(self.scene.camera, self.width, self.height)
         self.geometry = device_geometry(self.scene)

@@ -21,6 +21,13 @@ File format (every key listed; any other key, anywhere, is an error)::
     ndf = "phong"                # "phong" | "beckmann" | "ggx"
     fresnel = "schlick"          # "schlick" | "exact"
     mesh_backend = "auto"        # "auto" | "brute" | "embree" | "bvh"
+    light_select = "power"       # "power" | "uniform": how a light sample picks its light
+
+    [environment]                # optional: a light at infinity (see glasspt.lights.environment)
+    file = "sky.exr"             # equirectangular EXR (width = 2 x height), texels >= 0, finite
+    radiance = [r, g, b]         # instead of file: a constant sky of this radiance
+    scale = 1.0                  # radiance scale (colour >= 0), the material row "environment"
+    rotate = [rx, ry, rz]        # degrees, X then Y then Z: d_world = R d_map
 
     [materials.NAME]             # every key optional
     Kd = [r, g, b]               # diffuse albedo, each channel in [0, 1], default 0
@@ -57,17 +64,21 @@ from typing import Any
 
 import numpy as np
 
-from glasspt.errors import SceneError
+from glasspt.errors import ImageError, SceneError
+from glasspt.io.exr import read_exr_rgb
 
 from .meshes import load_mesh, rotation_matrix
 from .types import (
     COLOUR_FIELDS,
     FRESNELS,
     MATERIAL_FIELDS,
+    ENVIRONMENT_MATERIAL,
+    LIGHT_SELECTIONS,
     MESH_BACKENDS,
     MIS_MODES,
     NDFS,
     Camera,
+    Environment,
     Film,
     Materials,
     MeshInfo,
@@ -80,10 +91,14 @@ from .types import (
 
 __all__ = ["load_scene", "parse_scene"]
 
-_TOP_KEYS = ("film", "camera", "render", "materials", "shapes")
+_TOP_KEYS = ("film", "camera", "render", "environment", "materials", "shapes")
 _FILM_KEYS = ("width", "height")
 _CAMERA_KEYS = ("eye", "target", "up", "fov")
-_RENDER_KEYS = ("spp", "max_depth", "seed", "mis", "rr_depth", "ndf", "fresnel", "mesh_backend")
+_RENDER_KEYS = ("spp", "max_depth", "seed", "mis", "rr_depth", "ndf", "fresnel", "mesh_backend",
+                "light_select")
+_ENVIRONMENT_KEYS = ("file", "radiance", "scale", "rotate")
+_CONSTANT_SKY_SHAPE = (8, 16)  # texels of a constant-colour sky: fine enough that sampling by
+# luminance x solid angle is uniform over the sphere
 _SHAPE_KEYS = {
     "sphere": ("center", "radius"),
     "quad": ("corner", "edge1", "edge2"),
@@ -295,7 +310,8 @@ def _parse_render(ck: _Checker, data: dict[str, Any]) -> RenderSettings:
         kw["seed"] = ck.integer(t["seed"], "render.seed", ge=0, lt=2**32)
     if "rr_depth" in t:
         kw["rr_depth"] = ck.integer(t["rr_depth"], "render.rr_depth", ge=0)
-    for key, options in (("mis", MIS_MODES), ("ndf", NDFS), ("fresnel", FRESNELS), ("mesh_backend", MESH_BACKENDS)):
+    for key, options in (("mis", MIS_MODES), ("ndf", NDFS), ("fresnel", FRESNELS), ("mesh_backend", MESH_BACKENDS),
+                         ("light_select", LIGHT_SELECTIONS)):
         if key in t:
             kw[key] = ck.choice(t[key], f"render.{key}", options)
     return RenderSettings(**kw)
@@ -341,6 +357,68 @@ def _parse_materials(ck: _Checker, data: dict[str, Any]) -> Materials:
         ior=scal("ior"),
         emission=col("emission"),
     )
+
+
+def _read_environment_map(ck: _Checker, fname: str, base: Path) -> np.ndarray:
+    """The (H, 2H, 3) texels of an environment EXR, checked: equirectangular, finite, >= 0,
+    some light."""
+    field = "environment.file"
+    path = Path(fname)
+    if not path.is_absolute():
+        path = base / path
+    try:
+        tex = read_exr_rgb(path)
+    except ImageError as e:
+        raise ck.fail(field, f"{path}: {e.message}") from None
+    h, w = tex.shape[:2]
+    if w != 2 * h:
+        raise ck.fail(field, f"{path}: not an equirectangular map: {w}x{h} pixels, width must be 2 x height")
+    negative = int(np.count_nonzero(tex < 0))
+    if negative:
+        raise ck.fail(field, f"{path}: {negative} negative texel values (radiance must be >= 0)")
+    if not np.any(tex > 0):
+        raise ck.fail(field, f"{path}: the map is black everywhere (it would emit nothing)")
+    return tex.astype(np.float32)
+
+
+def _parse_environment(ck: _Checker, data: dict[str, Any], materials: Materials,
+                       base: Path) -> tuple[Environment | None, Materials]:
+    """The [environment] table, and the material table with its scale appended as the row
+    named ENVIRONMENT_MATERIAL (the differentiable radiance scale)."""
+    if "environment" not in data:
+        return None, materials
+    t = ck.table(data["environment"], "environment", _ENVIRONMENT_KEYS)
+    if ("file" in t) == ("radiance" in t):
+        raise ck.fail("environment", "needs exactly one of file (an equirectangular EXR) or radiance (a colour)")
+    if ENVIRONMENT_MATERIAL in materials.names:
+        raise ck.fail(f"materials.{ENVIRONMENT_MATERIAL}",
+                      "this name is reserved for the [environment] table's radiance scale")
+    scale = ck.colour(t["scale"], "environment.scale", upper=None) if "scale" in t else np.ones(3)
+    rotate = ck.vec3(t["rotate"], "environment.rotate") if "rotate" in t else np.zeros(3)
+    if "file" in t:
+        fname = ck.string(t["file"], "environment.file")
+        if not fname:
+            raise ck.fail("environment.file", "must not be empty")
+        texture = _read_environment_map(ck, fname, base)
+        emission = scale
+    else:
+        radiance = ck.colour(t["radiance"], "environment.radiance", upper=None)
+        if not np.any(radiance > 0) or not np.any(scale > 0):
+            raise ck.fail("environment.radiance", "a constant sky must emit (some channel of radiance x scale > 0)")
+        texture = np.ones(_CONSTANT_SKY_SHAPE + (3,), np.float32)
+        emission = radiance * scale
+    if not np.all(np.isfinite(emission.astype(np.float32))):
+        raise ck.fail("environment.scale", "radiance x scale overflows float32")
+    m = materials
+    grow = lambda a, row: np.concatenate([a, np.asarray(row, np.float32).reshape((1,) + a.shape[1:])])  # noqa: E731
+    materials = Materials(
+        names=m.names + [ENVIRONMENT_MATERIAL],
+        Kd=grow(m.Kd, np.zeros(3)), Ks=grow(m.Ks, np.zeros(3)), alpha=grow(m.alpha, 1.0),
+        Kt=grow(m.Kt, np.zeros(3)), ior=grow(m.ior, 1.0), emission=grow(m.emission, emission),
+    )
+    env = Environment(texture=texture, rotate=rotate.astype(np.float32), material=len(m.names),
+                      file=str(t["file"]) if "file" in t else None)
+    return env, materials
 
 
 def _box_quads(lo: np.ndarray, hi: np.ndarray, rotate: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -442,6 +520,12 @@ def _parse_shapes(ck: _Checker, data: dict[str, Any], materials: Materials, base
             if not path.is_absolute():
                 path = base / path
             placed = load_mesh(path, ck.file, f"{field}.file", scale=scale, rotate=rot, translate=trans, normals=normals)
+            if np.max(materials.emission[mat]) > 0:
+                v = placed.vertices
+                area = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1).sum()
+                if not area > 0:
+                    raise ck.fail(f"{field}.file", f"emissive mesh {path.name} has zero area after scale "
+                                  "(it would emit nothing and cannot be light-sampled)")
             t_v.append(placed.vertices)
             t_n.append(placed.normals)
             t_m.append(np.full(len(placed.vertices), mat, dtype=np.int32))
@@ -501,6 +585,7 @@ def parse_scene(data: dict[str, Any], path: str | Path | None = None) -> Scene:
     materials = _parse_materials(ck, data)
     base = Path(path).parent if path is not None else Path(".")
     spheres, quads, triangles, infos = _parse_shapes(ck, data, materials, base)
+    environment, materials = _parse_environment(ck, data, materials, base)
     return Scene(
         path=Path(path) if path is not None else None,
         film=film,
@@ -511,6 +596,7 @@ def parse_scene(data: dict[str, Any], path: str | Path | None = None) -> Scene:
         quads=quads,
         triangles=triangles,
         meshes=infos,
+        environment=environment,
     )
 
 

@@ -27,6 +27,10 @@ MIS_MODES: tuple[str, ...] = ("power", "balance", "nee", "bsdf")
 NDFS: tuple[str, ...] = ("phong", "beckmann", "ggx")
 FRESNELS: tuple[str, ...] = ("schlick", "exact")
 MESH_BACKENDS: tuple[str, ...] = ("auto", "brute", "embree", "bvh")
+LIGHT_SELECTIONS: tuple[str, ...] = ("power", "uniform")
+ENVIRONMENT_MATERIAL = "environment"
+"""Name of the material row whose ``emission`` scales the environment map (its radiance scale,
+a differentiable parameter ``environment.emission`` like any other)."""
 
 
 @dataclass(frozen=True)
@@ -55,6 +59,7 @@ class RenderSettings:
     ndf: str = "phong"  # one of NDFS
     fresnel: str = "schlick"  # one of FRESNELS
     mesh_backend: str = "auto"  # one of MESH_BACKENDS
+    light_select: str = "power"  # one of LIGHT_SELECTIONS: how NEE chooses a light
 
 
 @dataclass
@@ -112,6 +117,19 @@ class MeshInfo:
 
 
 @dataclass
+class Environment:
+    """An equirectangular environment map (a light at infinity; see :mod:`glasspt.lights.environment`).
+
+    ``texture`` is radiance before the scale, which is the ``emission`` of material row
+    ``material`` (named :data:`ENVIRONMENT_MATERIAL`). A constant sky is a constant texture."""
+
+    texture: np.ndarray  # (H, 2H, 3) float32, >= 0, not all zero
+    rotate: np.ndarray  # (3,) degrees, X then Y then Z: d_world = R d_map
+    material: int
+    file: str | None  # the EXR it was read from (None for a constant colour)
+
+
+@dataclass
 class Scene:
     path: Path | None
     film: Film
@@ -122,3 +140,4 @@ class Scene:
     quads: Quads
     triangles: Triangles
     meshes: list[MeshInfo] = field(default_factory=list)
+    environment: Environment | None = None
