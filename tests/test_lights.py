@@ -139,6 +139,33 @@ def test_white_furnace_under_a_constant_sky(mis):
     assert np.all(np.isfinite(img))
 
 
+def test_sky_irradiance_on_a_plane_matches_the_map():
+    """One bounce off a huge Kd = 0.5 floor under the bundled sky: radiance Kd / pi times the
+    map's irradiance, which for texels of constant radiance is exact in closed form,
+    E = sum over upper-hemisphere texels of L (2 pi / W) (cos^2 theta_top - cos^2 theta_bottom) / 2.
+    Pixels are independent estimates of it; within 4.5 standard errors."""
+    from glasspt.io import read_exr_rgb
+
+    tex = read_exr_rgb(SCENES / "sky.exr").astype(np.float64)
+    h, w = tex.shape[:2]
+    c = np.clip(np.cos(np.pi * np.arange(h + 1) / h), 0.0, None)
+    band = (2 * np.pi / w) * 0.5 * (c[:-1] ** 2 - c[1:] ** 2)
+    expect = 0.5 / np.pi * (tex * band[:, None, None]).sum(axis=(0, 1))
+    scene = parse_scene({
+        "film": {"width": 8, "height": 8},
+        "camera": {"eye": [0, 1.0, 0], "target": [0, 0, 0], "up": [0, 0, -1], "fov": 10},
+        "render": {"max_depth": 1},
+        "environment": {"file": "sky.exr"},
+        "materials": {"floor": {"Kd": 0.5}},
+        "shapes": [{"type": "quad", "corner": [-500, 0, -500], "edge1": [0, 0, 1000], "edge2": [1000, 0, 0],
+                    "material": "floor"}],
+    }, SCENES / "irradiance.toml")
+    img, _ = Renderer(scene).render(512, seed=1)
+    px = img.reshape(-1, 3).astype(np.float64)
+    mean, se = px.mean(0), px.std(0, ddof=1) / math.sqrt(len(px))
+    assert np.all(np.abs(mean - expect) < Z * se + 1e-5), (mean, expect, se)
+
+
 def _panel_scene(tmp_path: Path) -> Path:
     """Triangles of unequal areas and emissions plus two sphere lamps."""
     obj = tmp_path / "tris.obj"
@@ -252,27 +279,42 @@ def _assert_strategies_agree(scene, modes, size, tile, reps, spp, max_depth=None
         assert z.max() < bound, (key, float(z.max()), bound)
 
 
-def _rough(path: Path, alpha: float = 40.0):
-    """A bundled scene with its near-smooth glass made rough (alpha 40): NEE alone cannot light
-    what is seen through smooth glass within any sensible number of samples."""
-    data = tomllib.loads(path.read_text())
-    for m in data["materials"].values():
+def _rough_materials(path: Path, alpha: float = 40.0) -> dict:
+    """A bundled scene's materials with its near-smooth glass made rough (alpha 40): NEE alone
+    cannot light what is seen through smooth glass within any sensible number of samples."""
+    mats = tomllib.loads(path.read_text())["materials"]
+    for m in mats.values():
         if "Kt" in m:
             m["alpha"] = alpha
-    return parse_scene(data, path)
+    return mats
+
+
+def _rough(path: Path):
+    return parse_scene({**tomllib.loads(path.read_text()), "materials": _rough_materials(path)}, path)
 
 
 @pytest.mark.slow
-def test_mis_strategies_agree_on_the_sky_scene():
-    _assert_strategies_agree(_rough(SCENES / "sky_glass.toml"), [("power", "power"), ("nee", "power"),
-                             ("bsdf", "power")], size=16, tile=4, reps=6, spp=16, max_depth=6)
+def test_mis_strategies_agree_on_the_sky_scene(tmp_path):
+    """sky_glass.toml (glass made rough, see _rough) under its own map with the sun's disc
+    clamped to radiance 20: BSDF sampling alone finds the unclamped sun (radiance 400 in 0.006
+    sr) about once per tile and replicate, a tail that 6 replicates cannot estimate the
+    variance of; the clamped map has the same structure (gradient, glow, bright disc)."""
+    from glasspt.io import read_exr_rgb
+
+    write_exr(tmp_path / "sky.exr", np.minimum(read_exr_rgb(SCENES / "sky.exr"), 20.0))
+    scene = parse_scene({**tomllib.loads((SCENES / "sky_glass.toml").read_text()),
+                         "materials": _rough_materials(SCENES / "sky_glass.toml")}, tmp_path / "sky_glass.toml")
+    _assert_strategies_agree(scene, [("power", "power"), ("nee", "power"), ("bsdf", "power")],
+                             size=16, tile=4, reps=6, spp=16, max_depth=6)
 
 
 @pytest.mark.slow
 def test_mis_strategies_agree_on_the_many_lights_room():
+    """lamps_room.toml (glass made rough): the panel's triangles and the 100 lamps, by NEE alone,
+    BSDF sampling alone and the power heuristic (uniform selection is compared in
+    test_triangle_lights_light_the_floor)."""
     _assert_strategies_agree(_rough(SCENES / "lamps_room.toml"), [("power", "power"), ("nee", "power"),
-                             ("bsdf", "power"), ("power", "uniform")], size=16, tile=4, reps=6, spp=16,
-                             max_depth=4)
+                             ("bsdf", "power")], size=16, tile=4, reps=6, spp=16, max_depth=4)
 
 
 def test_radiance_scales_are_differentiable(tmp_path):
