@@ -8,6 +8,10 @@ the next segment and Russian roulette.
 - ``max_depth`` counts scattering events: a path has at most ``max_depth + 1`` segments, and
   light sampling is done at every vertex that may still scatter (as in pbrt), so every light
   path length is reached by both strategies and MIS stays unbiased.
+- Lights (:mod:`glasspt.lights.table`): emissive spheres, emissive mesh triangles and an
+  environment map, one distribution for the light sample; emission that a BSDF-sampled ray
+  finds on any of them (for the sky: a ray that escapes) gets the matching MIS weight. Emissive
+  quads are seen by BSDF sampling only.
 - Shadow rays are blocked by everything, glass included; light through glass (caustics) is
   found by BSDF sampling.
 - Media: a segment that ends on the *back* of a dielectric surface (the ray travels along the

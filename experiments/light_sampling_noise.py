@@ -1,0 +1,106 @@
+"""Noise at equal time for the new lights, and the README's pictures of the two light scenes.
+
+    python experiments/light_sampling_noise.py [--reps 8] [--spp 16] [--out docs/img]
+
+Two comparisons, each between two estimators of the same image, rendered R times with
+independent seeds at the same spp:
+
+- ``lamps_room`` (a ceiling panel of 12 emissive triangles and 100 small lamps of unequal
+  power): next-event estimation choosing its light in proportion to power against choosing
+  uniformly (``render.light_select``), both with the power heuristic;
+- ``sky_glass`` (glass and a diffuse ground under the sun-and-sky map): importance sampling of
+  the map (NEE by luminance x solid angle, power heuristic) against cosine sampling (BSDF
+  sampling alone, which for the diffuse ground is the cosine-weighted hemisphere).
+
+For each: the mean over pixels of the per-pixel variance of the luminance across the replicates,
+and the render time per replicate (after compilation, same process). The variance ratio at
+equal time is ``(var_b * time_b) / (var_a * time_a)``: how many times more time b needs to reach
+a's noise. Writes ``light_sampling.json`` and the pictures ``sky_glass.png``,
+``lamps_room.png`` (+ EXR) under ``--out``.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("GLASSPT_JAX_CACHE", "off")  # report real compile times
+
+import argparse
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+import glasspt
+from glasspt.integrator.render import Renderer
+from glasspt.io import write_exr, write_png
+
+ROOT = Path(__file__).resolve().parent.parent
+LUM = np.array([0.2126, 0.7152, 0.0722])
+
+
+def replicates(scene, size: tuple[int, int], spp: int, reps: int, mis: str) -> dict:
+    r = Renderer(scene, width=size[0], height=size[1], mis=mis)
+    r.render(spp, seed=999)  # compile outside the timing
+    imgs, secs = [], []
+    for k in range(reps):
+        img, st = r.render(spp, seed=1000 + k)
+        imgs.append(img)
+        secs.append(st.render_s)
+    lum = np.stack(imgs) @ LUM
+    return {"mean_pixel_variance": float(lum.var(axis=0, ddof=1).mean()),
+            "render_s": float(np.median(secs)), "image_mean": float(lum.mean()), "first": imgs[0]}
+
+
+def compare(name: str, a: tuple[str, object, str], b: tuple[str, object, str], size, spp, reps, out) -> dict:
+    res = {"scene": name, "size": list(size), "spp": spp, "replicates": reps}
+    for label, scene, mis in (a, b):
+        row = replicates(scene, size, spp, reps, mis)
+        write_png(out / f"{name}_{label}_{spp}spp.png", row.pop("first"))
+        res[label] = row
+    va, vb = res[a[0]], res[b[0]]
+    res["variance_ratio_equal_spp"] = vb["mean_pixel_variance"] / va["mean_pixel_variance"]
+    res["time_ratio"] = vb["render_s"] / va["render_s"]
+    res["variance_ratio_equal_time"] = res["variance_ratio_equal_spp"] * res["time_ratio"]
+    print(json.dumps(res), flush=True)
+    return res
+
+
+def picture(name: str, size: tuple[int, int], spp: int, out: Path) -> dict:
+    scene = glasspt.load_scene(ROOT / "scenes" / f"{name}.toml")
+    r = Renderer(scene, width=size[0], height=size[1])
+    img, st = r.render(spp, 0)
+    write_exr(out / f"{name}.exr", img)
+    write_png(out / f"{name}.png", img)
+    row = {"scene": name, "size": list(size), "spp": spp, "compile_s": round(st.compile_s, 1),
+           "render_s": round(st.render_s, 1), "samples_per_s": round(st.samples_per_s)}
+    print(json.dumps(row), flush=True)
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--reps", type=int, default=8)
+    ap.add_argument("--spp", type=int, default=16)
+    ap.add_argument("--picture-spp", type=int, default=128)
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "img")
+    a = ap.parse_args()
+    a.out.mkdir(parents=True, exist_ok=True)
+
+    room = glasspt.load_scene(ROOT / "scenes" / "lamps_room.toml")
+    uniform = replace(room, settings=replace(room.settings, light_select="uniform"))
+    lamps = compare("lamps_room", ("power", room, "power"), ("uniform", uniform, "power"),
+                    (64, 64), a.spp, a.reps, a.out)
+    sky = glasspt.load_scene(ROOT / "scenes" / "sky_glass.toml")
+    skyres = compare("sky_glass", ("importance", sky, "power"), ("cosine", sky, "bsdf"),
+                     (96, 72), a.spp, a.reps, a.out)
+    pics = [picture("sky_glass", (256, 192), a.picture_spp, a.out),
+            picture("lamps_room", (192, 192), a.picture_spp // 2, a.out)]
+    (a.out / "light_sampling.json").write_text(json.dumps(
+        {"lamps_room_power_vs_uniform": lamps, "sky_glass_importance_vs_cosine": skyres, "pictures": pics},
+        indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
