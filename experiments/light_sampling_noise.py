@@ -12,10 +12,12 @@ independent seeds at the same spp:
   the map (NEE by luminance x solid angle, power heuristic) against cosine sampling (BSDF
   sampling alone, which for the diffuse ground is the cosine-weighted hemisphere).
 
-For each: the mean over pixels of the per-pixel variance of the luminance across the replicates,
-and the render time per replicate (after compilation, same process). The variance ratio at
-equal time is ``(var_b * time_b) / (var_a * time_a)``: how many times more time b needs to reach
-a's noise. Writes ``light_sampling.json`` and the pictures ``sky_glass.png``,
+For each: the per-pixel variance of the luminance across the replicates, summarised as its mean
+over pixels and as the median over pixels of the ratio var_b / var_a (the mean is dominated by
+the few pixels that see a small lamp or the sun directly, whose noise is the same for both),
+and the render time per replicate (after compilation, same process, the median of R). A
+variance ratio at equal time is the ratio at equal spp times ``time_b / time_a``: how many times
+more time b needs to reach a's noise. Writes ``light_sampling.json`` and the pictures ``sky_glass.png``,
 ``lamps_room.png`` (+ EXR) under ``--out``.
 """
 
@@ -49,8 +51,9 @@ def replicates(scene, size: tuple[int, int], spp: int, reps: int, mis: str) -> d
         imgs.append(img)
         secs.append(st.render_s)
     lum = np.stack(imgs) @ LUM
-    return {"mean_pixel_variance": float(lum.var(axis=0, ddof=1).mean()),
-            "render_s": float(np.median(secs)), "image_mean": float(lum.mean()), "first": imgs[0]}
+    var = lum.var(axis=0, ddof=1)
+    return {"mean_pixel_variance": float(var.mean()), "render_s": float(np.median(secs)),
+            "image_mean": float(lum.mean()), "first": imgs[0], "variance": var}
 
 
 def compare(name: str, a: tuple[str, object, str], b: tuple[str, object, str], size, spp, reps, out) -> dict:
@@ -60,9 +63,13 @@ def compare(name: str, a: tuple[str, object, str], b: tuple[str, object, str], s
         write_png(out / f"{name}_{label}_{spp}spp.png", row.pop("first"))
         res[label] = row
     va, vb = res[a[0]], res[b[0]]
-    res["variance_ratio_equal_spp"] = vb["mean_pixel_variance"] / va["mean_pixel_variance"]
+    var_a, var_b = va.pop("variance"), vb.pop("variance")
+    ok = var_a > 0
     res["time_ratio"] = vb["render_s"] / va["render_s"]
-    res["variance_ratio_equal_time"] = res["variance_ratio_equal_spp"] * res["time_ratio"]
+    res["mean_variance_ratio_equal_spp"] = vb["mean_pixel_variance"] / va["mean_pixel_variance"]
+    res["mean_variance_ratio_equal_time"] = res["mean_variance_ratio_equal_spp"] * res["time_ratio"]
+    res["median_pixel_ratio_equal_spp"] = float(np.median(var_b[ok] / var_a[ok]))
+    res["median_pixel_ratio_equal_time"] = res["median_pixel_ratio_equal_spp"] * res["time_ratio"]
     print(json.dumps(res), flush=True)
     return res
 
@@ -84,6 +91,7 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=8)
     ap.add_argument("--spp", type=int, default=16)
     ap.add_argument("--picture-spp", type=int, default=128)
+    ap.add_argument("--no-pictures", action="store_true", help="only the noise comparisons")
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "img")
     a = ap.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)
@@ -95,8 +103,8 @@ def main() -> None:
     sky = glasspt.load_scene(ROOT / "scenes" / "sky_glass.toml")
     skyres = compare("sky_glass", ("importance", sky, "power"), ("cosine", sky, "bsdf"),
                      (96, 72), a.spp, a.reps, a.out)
-    pics = [picture("sky_glass", (256, 192), a.picture_spp, a.out),
-            picture("lamps_room", (192, 192), a.picture_spp // 2, a.out)]
+    pics = [] if a.no_pictures else [picture("sky_glass", (256, 192), a.picture_spp, a.out),
+                                     picture("lamps_room", (192, 192), a.picture_spp // 2, a.out)]
     (a.out / "light_sampling.json").write_text(json.dumps(
         {"lamps_room_power_vs_uniform": lamps, "sky_glass_importance_vs_cosine": skyres, "pictures": pics},
         indent=2) + "\n")
