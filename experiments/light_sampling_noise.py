@@ -1,6 +1,6 @@
 """Noise at equal time for the new lights, and the README's pictures of the two light scenes.
 
-    python experiments/light_sampling_noise.py [--reps 8] [--spp 16] [--out docs/img]
+    python experiments/light_sampling_noise.py [--reps 8] [--spp 32] [--out docs/img]
 
 Two comparisons, each between two estimators of the same image, rendered R times with
 independent seeds at the same spp:
@@ -12,12 +12,14 @@ independent seeds at the same spp:
   the map (NEE by luminance x solid angle, power heuristic) against cosine sampling (BSDF
   sampling alone, which for the diffuse ground is the cosine-weighted hemisphere).
 
-For each: the per-pixel variance of the luminance across the replicates, summarised as its mean
-over pixels and as the median over pixels of the ratio var_b / var_a (the mean is dominated by
-the few pixels that see a small lamp or the sun directly, whose noise is the same for both),
-and the render time per replicate (after compilation, same process, the median of R). A
-variance ratio at equal time is the ratio at equal spp times ``time_b / time_a``: how many times
-more time b needs to reach a's noise. Writes ``light_sampling.json`` and the pictures ``sky_glass.png``,
+For each: the per-pixel variance of the luminance across the replicates, averaged over all
+pixels and over the "lit" pixels only: those whose camera rays (32 per pixel) see no emitter
+and no sky directly (found by a render with max_depth 0). Pixels that see a sub-pixel lamp or
+the sky directly have the same noise under both estimators (same seeds, same camera rays) and,
+for the lamps, far more of it (their antialiasing), so they would hide the difference. Render
+time: the sum over the R replicates (after compilation, same process). A variance ratio at
+equal time is the ratio at equal spp times ``time_b / time_a``: how many times more time b
+needs to reach a's noise. Writes ``light_sampling.json`` and the pictures ``sky_glass.png``,
 ``lamps_room.png`` (+ EXR) under ``--out``.
 """
 
@@ -42,7 +44,13 @@ ROOT = Path(__file__).resolve().parent.parent
 LUM = np.array([0.2126, 0.7152, 0.0722])
 
 
-def replicates(scene, size: tuple[int, int], spp: int, reps: int, mis: str) -> dict:
+def lit_pixels(scene, size: tuple[int, int]) -> np.ndarray:
+    """(H, W) bool: pixels none of whose 32 camera rays sees an emitter or the sky."""
+    direct, _ = Renderer(scene, width=size[0], height=size[1], max_depth=0).render(32, seed=7)
+    return np.max(direct, axis=-1) == 0.0
+
+
+def replicates(scene, size: tuple[int, int], spp: int, reps: int, mis: str, lit: np.ndarray) -> dict:
     r = Renderer(scene, width=size[0], height=size[1], mis=mis)
     r.render(spp, seed=999)  # compile outside the timing
     imgs, secs = [], []
@@ -52,24 +60,24 @@ def replicates(scene, size: tuple[int, int], spp: int, reps: int, mis: str) -> d
         secs.append(st.render_s)
     lum = np.stack(imgs) @ LUM
     var = lum.var(axis=0, ddof=1)
-    return {"mean_pixel_variance": float(var.mean()), "render_s": float(np.median(secs)),
-            "image_mean": float(lum.mean()), "first": imgs[0], "variance": var}
+    return {"mean_pixel_variance": float(var.mean()), "lit_mean_pixel_variance": float(var[lit].mean()),
+            "render_s": float(np.sum(secs)), "image_mean": float(lum.mean()), "first": imgs[0]}
 
 
 def compare(name: str, a: tuple[str, object, str], b: tuple[str, object, str], size, spp, reps, out) -> dict:
-    res = {"scene": name, "size": list(size), "spp": spp, "replicates": reps}
+    lit = lit_pixels(a[1], size)
+    res = {"scene": name, "size": list(size), "spp": spp, "replicates": reps,
+           "lit_pixels": int(lit.sum()), "pixels": int(lit.size)}
     for label, scene, mis in (a, b):
-        row = replicates(scene, size, spp, reps, mis)
+        row = replicates(scene, size, spp, reps, mis, lit)
         write_png(out / f"{name}_{label}_{spp}spp.png", row.pop("first"))
         res[label] = row
     va, vb = res[a[0]], res[b[0]]
-    var_a, var_b = va.pop("variance"), vb.pop("variance")
-    ok = var_a > 0
     res["time_ratio"] = vb["render_s"] / va["render_s"]
-    res["mean_variance_ratio_equal_spp"] = vb["mean_pixel_variance"] / va["mean_pixel_variance"]
-    res["mean_variance_ratio_equal_time"] = res["mean_variance_ratio_equal_spp"] * res["time_ratio"]
-    res["median_pixel_ratio_equal_spp"] = float(np.median(var_b[ok] / var_a[ok]))
-    res["median_pixel_ratio_equal_time"] = res["median_pixel_ratio_equal_spp"] * res["time_ratio"]
+    for which in ("", "lit_"):
+        ratio = vb[f"{which}mean_pixel_variance"] / va[f"{which}mean_pixel_variance"]
+        res[f"{which}variance_ratio_equal_spp"] = ratio
+        res[f"{which}variance_ratio_equal_time"] = ratio * res["time_ratio"]
     print(json.dumps(res), flush=True)
     return res
 
@@ -89,7 +97,7 @@ def picture(name: str, size: tuple[int, int], spp: int, out: Path) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=8)
-    ap.add_argument("--spp", type=int, default=16)
+    ap.add_argument("--spp", type=int, default=32)
     ap.add_argument("--picture-spp", type=int, default=128)
     ap.add_argument("--no-pictures", action="store_true", help="only the noise comparisons")
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "img")
