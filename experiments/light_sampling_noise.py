@@ -17,9 +17,11 @@ pixels and over the "lit" pixels only: those whose camera rays (32 per pixel) se
 and no sky directly (found by a render with max_depth 0). Pixels that see a sub-pixel lamp or
 the sky directly have the same noise under both estimators (same seeds, same camera rays) and,
 for the lamps, far more of it (their antialiasing), so they would hide the difference. Render
-time: the sum over the R replicates (after compilation, same process). A variance ratio at
+time: per replicate, after compilation, in the same process. A variance ratio at
 equal time is the ratio at equal spp times ``time_b / time_a``: how many times more time b
-needs to reach a's noise. Writes ``light_sampling.json`` and the pictures ``sky_glass.png``,
+needs to reach a's noise. The replicates of a and b alternate (a, b, a, b, ...) so that load
+from other processes on a shared machine falls on both alike, and the time ratio is the ratio
+of their median replicate times. Writes ``light_sampling.json`` and the pictures ``sky_glass.png``,
 ``lamps_room.png`` (+ EXR) under ``--out``.
 """
 
@@ -50,30 +52,34 @@ def lit_pixels(scene, size: tuple[int, int]) -> np.ndarray:
     return np.max(direct, axis=-1) == 0.0
 
 
-def replicates(scene, size: tuple[int, int], spp: int, reps: int, mis: str, lit: np.ndarray) -> dict:
-    r = Renderer(scene, width=size[0], height=size[1], mis=mis)
-    r.render(spp, seed=999)  # compile outside the timing
-    imgs, secs = [], []
-    for k in range(reps):
-        img, st = r.render(spp, seed=1000 + k)
-        imgs.append(img)
-        secs.append(st.render_s)
+def _summary(imgs: list[np.ndarray], secs: list[float], lit: np.ndarray) -> dict:
     lum = np.stack(imgs) @ LUM
     var = lum.var(axis=0, ddof=1)
     return {"mean_pixel_variance": float(var.mean()), "lit_mean_pixel_variance": float(var[lit].mean()),
-            "render_s": float(np.sum(secs)), "image_mean": float(lum.mean()), "first": imgs[0]}
+            "median_render_s": float(np.median(secs)), "image_mean": float(lum.mean())}
 
 
 def compare(name: str, a: tuple[str, object, str], b: tuple[str, object, str], size, spp, reps, out) -> dict:
     lit = lit_pixels(a[1], size)
     res = {"scene": name, "size": list(size), "spp": spp, "replicates": reps,
            "lit_pixels": int(lit.sum()), "pixels": int(lit.size)}
+    runs = {}
     for label, scene, mis in (a, b):
-        row = replicates(scene, size, spp, reps, mis, lit)
-        write_png(out / f"{name}_{label}_{spp}spp.png", row.pop("first"))
-        res[label] = row
+        r = Renderer(scene, width=size[0], height=size[1], mis=mis)
+        r.render(spp, seed=999)  # compile outside the timing
+        runs[label] = (r, [], [])
+    for k in range(reps):
+        for label in (a[0], b[0]):
+            r, imgs, secs = runs[label]
+            img, st = r.render(spp, seed=1000 + k)
+            imgs.append(img)
+            secs.append(st.render_s)
+    for label in (a[0], b[0]):
+        _, imgs, secs = runs[label]
+        write_png(out / f"{name}_{label}_{spp}spp.png", imgs[0])
+        res[label] = _summary(imgs, secs, lit)
     va, vb = res[a[0]], res[b[0]]
-    res["time_ratio"] = vb["render_s"] / va["render_s"]
+    res["time_ratio"] = vb["median_render_s"] / va["median_render_s"]
     for which in ("", "lit_"):
         ratio = vb[f"{which}mean_pixel_variance"] / va[f"{which}mean_pixel_variance"]
         res[f"{which}variance_ratio_equal_spp"] = ratio

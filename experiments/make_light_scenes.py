@@ -86,7 +86,7 @@ ROOM_HEAD = """# lamps_room.toml: a room lit by a ceiling panel of emissive tria
 #
 # The room of room.toml (x in [-1, 1], y in [0, 2], z in [-1, 1], open front), with a glass
 # sphere and a diffuse sphere. The lamps hang in a garland along the back and side walls; their
-# powers differ by up to 20x, and together they give about as much light as the panel.
+# powers are log-uniform over a factor of 200, and together they give about as much light as the panel.
 
 [film]
 width = 128
@@ -213,7 +213,7 @@ def lamps_room(n: int = 100, seed: int = 7) -> str:
     parts = [ROOM_HEAD]
     colours = np.array([[1.0, 0.75, 0.45], [1.0, 0.55, 0.35], [0.6, 0.8, 1.0], [1.0, 0.95, 0.8]])
     for k, p in enumerate(lamp_positions(n)):
-        c = colours[k % len(colours)] * float(rng.uniform(4.0, 80.0))
+        c = colours[k % len(colours)] * float(np.exp(rng.uniform(0.0, math.log(200.0))))
         parts.append(f"""
 [materials.lamp{k}]
 emission = [{c[0]:.3f}, {c[1]:.3f}, {c[2]:.3f}]
