@@ -8,6 +8,7 @@ configuration, so repeated renders (other seeds, other materials, gradients) reu
 
 from __future__ import annotations
 
+import hashlib
 import os
 import time
 from dataclasses import dataclass
@@ -20,8 +21,10 @@ from jax import Array
 
 from ..geometry.backend import make_backend
 from ..scene.types import Scene
+from .accumulator import Accumulator, to_fixed
 from .camera import CameraFrame, camera_frame, primary_ray
 from .device_scene import DeviceGeometry, DeviceMaterials, device_geometry, device_materials
+from .devices import DevicePlan, select_devices
 from .path import TraceConfig, light_table, trace
 from .refill import render_paths
 from .rng import hash32, path_key, uniforms
@@ -61,6 +64,18 @@ class RenderStats:
     @property
     def samples_per_s(self) -> float:
         return self.paths / self.render_s if self.render_s > 0 else float("nan")
+
+
+@dataclass
+class ProgressiveResult:
+    """What :meth:`Renderer.render_progressive` returns: the (H, W, 3) float32 mean of the
+    samples done, the accumulator (summed over processes: a checkpoint), this process's stats,
+    and why it stopped early (None: every sample was rendered)."""
+
+    image: np.ndarray
+    accumulator: Accumulator
+    stats: RenderStats
+    stopped: str | None
 
 
 _PASS_FUNCTIONS: dict = {}
@@ -166,6 +181,9 @@ class Renderer:
     ``lanes`` is the number of paths in flight in :meth:`render` (lane refill, see
     :mod:`glasspt.integrator.refill`); 0 uses the fixed-length loop there too.
     :meth:`render_jax` always uses the fixed-length loop, which has reverse-mode derivatives.
+    ``devices`` (``None``: the default device, ``"all"``, a count, or a list of ``jax.Device``)
+    are the local devices :meth:`render` deals batches to (see :mod:`.devices`); the other
+    methods run on the default device.
     """
 
     scene: Scene
@@ -177,6 +195,7 @@ class Renderer:
     rr_depth: int | None = None
     batch_paths: int | None = None
     lanes: int = DEFAULT_LANES
+    devices: object = None
 
     def __post_init__(self) -> None:
         st = self.scene.settings
@@ -202,6 +221,9 @@ class Renderer:
         self.backend_name = self.mesh_backend.name if self.mesh_backend is not None else "none"
         if self.batch_paths is None:
             self.batch_paths = DEFAULT_REFILL_BATCH_PATHS if self.lanes > 0 else DEFAULT_BATCH_PATHS
+        devs = self.devices if isinstance(self.devices, (list, tuple)) else select_devices(self.devices)
+        self.device_plan = DevicePlan.for_devices(devs)
+        self._replicas: dict = {}
 
     @property
     def npix(self) -> int:
@@ -236,35 +258,128 @@ class Renderer:
     ) -> tuple[np.ndarray, RenderStats]:
         """Render ``spp`` samples per pixel; returns the (H, W, 3) float32 mean and the stats.
 
-        ``progress(done_spp, spp)`` is called after each batch. The compile time of the first
-        batch (and of a shorter last batch) is reported separately from the render time.
+        ``progress(done_spp, spp)`` is called after each round of batches. The compile time of
+        the first batch (and of a shorter last batch) is reported separately from the render
+        time. Ctrl-C raises ``KeyboardInterrupt`` here; :meth:`render_progressive` keeps the
+        finished batches instead.
+        """
+        res = self.render_progressive(spp, seed, materials=materials, progress=progress)
+        if res.stopped == "interrupted":
+            raise KeyboardInterrupt
+        return res.image, res.stats
+
+    def config_fingerprint(self, materials: DeviceMaterials | None = None) -> str:
+        """sha256 of everything besides seed and spp that decides a render's bits: camera,
+        materials, geometry, tracer settings, film, lanes and batch size, mesh backend."""
+        mats = self.materials if materials is None else materials
+        h = hashlib.sha256()
+        h.update(repr((self.cfg, self.width, self.height, self.lanes, self.batch_paths,
+                       self.backend_name)).encode())
+        for leaf in jax.tree_util.tree_leaves((self.frame, mats, self.geometry, self.light_spheres)):
+            a = np.asarray(leaf)
+            h.update(repr((a.shape, a.dtype.str)).encode())
+            h.update(np.ascontiguousarray(a).tobytes())
+        return h.hexdigest()
+
+    def _device_inputs(self, device, mats: DeviceMaterials) -> tuple:
+        """(frame, mats, geometry, light_spheres) on ``device``; all but mats are kept."""
+        key = device.id
+        if key not in self._replicas:
+            self._replicas[key] = jax.device_put((self.frame, self.geometry, self.light_spheres), device)
+        frame, geo, ls = self._replicas[key]
+        return frame, jax.device_put(mats, device), geo, ls
+
+    def _executable(self, fn: Callable, args: tuple, device) -> tuple[Callable, float]:
+        """The compiled ``fn`` for these argument shapes on ``device``, and its compile time (0
+        when it was compiled before)."""
+        leaves, tree = jax.tree_util.tree_flatten(args)
+        sig = (id(fn), device.id, tree, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves))
+        if sig in _COMPILED:
+            return _COMPILED[sig], 0.0
+        t0 = time.perf_counter()
+        _COMPILED[sig] = fn.lower(*args).compile()
+        return _COMPILED[sig], time.perf_counter() - t0
+
+    def render_progressive(
+        self,
+        spp: int,
+        seed: int = 0,
+        *,
+        materials: DeviceMaterials | None = None,
+        resume: Accumulator | None = None,
+        progress: Callable[[int, int], None] | None = None,
+        should_stop: Callable[[], bool] | None = None,
+        want_snapshot: Callable[[], bool] | None = None,
+        on_snapshot: Callable[[Accumulator], None] | None = None,
+    ) -> "ProgressiveResult":
+        """Render batches in rounds over :attr:`devices` (and every process), keeping each
+        finished round.
+
+        Round r gives batch ``r * G + k`` of :meth:`batches` to global device slot k (see
+        :mod:`glasspt.integrator.devices`). After each round every process agrees whether all
+        finished it (a round cut by Ctrl-C is dropped everywhere), whether to stop
+        (``should_stop()`` true anywhere: a deadline), and whether to take a snapshot
+        (``want_snapshot()``: then ``on_snapshot`` gets the accumulator summed over processes, on
+        every process). ``resume`` continues a checkpoint (it must match, see
+        :meth:`Accumulator.check_matches`); the result then has the same bits as an
+        uninterrupted render. ``stopped`` is None, ``"time limit"`` or ``"interrupted"``.
         """
         mats = self.materials if materials is None else materials
-        acc = np.zeros((self.npix, 3), np.float64)
+        passes = self.passes_per_batch(spp)
+        plan = self.device_plan
+        if resume is None:
+            local = Accumulator.empty(self.npix, passes, seed, self.config_fingerprint(mats))
+        else:
+            local = Accumulator(resume.total if plan.process_index == 0 else np.zeros_like(resume.total),
+                                resume.samples_done, resume.passes, resume.seed, resume.config)
+        todo = [b for b in self.batches(spp) if b[0] >= local.samples_done]
         compile_s = render_s = 0.0
-        timed_paths = 0
-        done = 0
-        batches = self.batches(spp)
-        for first, n in batches:
-            args = (self.frame, mats, self.geometry, self.light_spheres, jnp.uint32(seed), jnp.int32(first))
-            fn = self.pass_fn(n, self.lanes)
-            leaves, tree = jax.tree_util.tree_flatten(args)
-            sig = (id(fn), tree, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves))
-            if sig not in _COMPILED:
+        timed_paths = rounds = 0
+        stopped = None
+
+        def snapshot() -> Accumulator:
+            return Accumulator(plan.sum_over_processes(local.total), local.samples_done, local.passes,
+                               local.seed, local.config)
+
+        for r0 in range(0, len(todo), plan.global_slots):
+            round_batches = todo[r0:r0 + plan.global_slots]
+            ok, fixed = True, None
+            try:
+                calls = []
+                for slot, dev in plan.my_slots(len(round_batches)):
+                    first, n = round_batches[slot]
+                    args = self._device_inputs(dev, mats) + tuple(
+                        jax.device_put((np.uint32(seed), np.int32(first)), dev))
+                    exe, c = self._executable(self.pass_fn(n, self.lanes), args, dev)
+                    compile_s += c
+                    calls.append((exe, args, n))
                 t0 = time.perf_counter()
-                _COMPILED[sig] = fn.lower(*args).compile()
-                compile_s += time.perf_counter() - t0
-            t0 = time.perf_counter()
-            out = np.asarray(jax.block_until_ready(_COMPILED[sig](*args)))
-            render_s += time.perf_counter() - t0
-            timed_paths += n * self.npix
-            acc += out
-            done += n
-            if progress is not None:
-                progress(done, spp)
-        img = (acc / spp).astype(np.float32).reshape(self.height, self.width, 3)
-        stats = RenderStats(spp, timed_paths, compile_s, render_s, len(batches))
-        return img, stats
+                outs = [exe(*args) for exe, args, _ in calls]  # dispatched to all devices at once
+                fixed = sum((to_fixed(np.asarray(o)) for o in outs), np.zeros_like(local.total))
+                render_s += time.perf_counter() - t0
+                timed_paths += sum(n for _, _, n in calls) * self.npix
+            except KeyboardInterrupt:
+                ok = False
+            stop = (not ok) or (should_stop is not None and should_stop())
+            snap = want_snapshot is not None and want_snapshot()
+            ok, stop, snap = plan.agree(ok, stop, snap)
+            if ok:
+                local.add(fixed, sum(n for _, n in round_batches))
+                rounds += 1
+                if progress is not None:
+                    progress(local.samples_done, spp)
+            else:
+                stopped = "interrupted"
+            if stopped is None and stop and local.samples_done < spp:
+                stopped = "time limit"
+            if stop or snap:
+                if on_snapshot is not None and (snap or stopped is not None):
+                    on_snapshot(snapshot())
+                if stop:
+                    break
+        total = snapshot()
+        stats = RenderStats(total.samples_done, timed_paths, compile_s, render_s, rounds)
+        return ProgressiveResult(total.image(self.height, self.width), total, stats, stopped)
 
     def image_vjp(self, materials: DeviceMaterials, cotangent: Array, spp: int, seed: int = 0,
                   select: DeviceMaterials | None = None) -> DeviceMaterials:
