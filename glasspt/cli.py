@@ -53,10 +53,28 @@ def _progress_bar(total: int, desc: str):
     return bar, update
 
 
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}") from None
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}")
+    return v
+
+
 def cmd_render(args: argparse.Namespace) -> int:
+    distributed = (args.coordinator, args.num_processes, args.process_id)
+    if any(x is not None for x in distributed):
+        if any(x is None for x in distributed):
+            raise UsageError("--coordinator, --num-processes and --process-id go together")
+        from .integrator.devices import initialize_distributed
+
+        initialize_distributed(args.coordinator, args.num_processes, args.process_id)
+
     from .api import load_scene
     from .integrator.render import Renderer
-    from .io import write_exr, write_png
+    from .render_job import RenderJob, default_checkpoint_path, run_render_job
 
     scene = load_scene(args.scene)
     out = Path(args.output) if args.output else Path("out") / (Path(args.scene).stem + ".exr")
@@ -65,22 +83,40 @@ def cmd_render(args: argparse.Namespace) -> int:
     spp = args.spp or scene.settings.spp
     seed = scene.settings.seed if args.seed is None else args.seed
     r = Renderer(scene, width=args.width, height=args.height, max_depth=args.max_depth,
-                 mis=args.mis, backend=args.backend)
-    bar, update = _progress_bar(spp, f"render {Path(args.scene).name}")
-    try:
-        img, stats = r.render(spp, seed, progress=update)
-    finally:
-        bar.close()
+                 mis=args.mis, backend=args.backend, devices=args.devices, batch_paths=args.batch_paths)
+    keep_checkpoint = args.checkpoint or args.resume or args.time_limit or args.preview_every
+    checkpoint = Path(args.checkpoint) if args.checkpoint else (default_checkpoint_path(out) if keep_checkpoint else None)
     out.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"glasspt_scene": str(args.scene), "glasspt_spp": str(spp), "glasspt_seed": str(seed)}
-    write_exr(out, img, extra_header=meta)
-    png = out.with_suffix(".png")
-    write_png(png, img, exposure=args.exposure)
+    job = RenderJob(r, spp, seed, out, exposure=args.exposure, time_limit=args.time_limit,
+                    preview_every=args.preview_every, checkpoint=checkpoint, resume=args.resume,
+                    header={"glasspt_scene": str(args.scene)})
+    lead = r.device_plan.process_index == 0
+    bar, update = _progress_bar(spp, f"render {Path(args.scene).name}") if lead else (None, None)
+    try:
+        res = run_render_job(job, progress=update)
+    finally:
+        if bar is not None:
+            bar.close()
+    if not lead:
+        return 130 if res.stopped == "interrupted" else 0
+    done = res.accumulator.samples_done
+    plan = r.device_plan
+    where = f"{len(plan.devices)} device(s)" + (f" x {plan.process_count} processes" if plan.process_count > 1 else "")
+    stats = res.stats
+    if done == 0:
+        print("glasspt: interrupted before the first batch finished; nothing written", file=sys.stderr)
+        return 130
+    wrote = f"{out} and {out.with_suffix('.png')}" + (f" (checkpoint {job.checkpoint})" if job.checkpoint else "")
     print(
-        f"wrote {out} and {png}: {r.width}x{r.height}, {spp} spp, backend {r.backend_name}; "
+        f"wrote {wrote}: {r.width}x{r.height}, {done} of {spp} spp, backend {r.backend_name}, {where}; "
         f"compile {stats.compile_s:.1f} s, render {stats.render_s:.2f} s, "
-        f"{stats.samples_per_s:,.0f} samples/s"
+        f"{stats.samples_per_s:,.0f} samples/s" + (f" on this process" if plan.process_count > 1 else "")
     )
+    if res.stopped == "time limit":
+        print(f"stopped at the time limit after {done} of {spp} spp; --resume continues", file=sys.stderr)
+    if res.stopped == "interrupted":
+        print(f"glasspt: interrupted; kept {done} of {spp} spp, --resume continues", file=sys.stderr)
+        return 130
     return 0
 
 
@@ -101,6 +137,23 @@ def build_parser() -> argparse.ArgumentParser:
     _add_film_args(r)
     r.add_argument("--mis", choices=("power", "balance", "nee", "bsdf"), help="light transport strategy")
     r.add_argument("--exposure", type=float, default=0.0, help="PNG preview exposure in stops")
+    r.add_argument("--time-limit", type=_positive_float, metavar="SECONDS",
+                   help="stop after the batch that passes this many seconds, keeping the samples done")
+    r.add_argument("--preview-every", type=_positive_float, metavar="SECONDS",
+                   help="write the EXR, PNG and checkpoint of the samples so far at this interval")
+    r.add_argument("--checkpoint", metavar="PATH",
+                   help="checkpoint file (default OUT.ckpt.npz; written with --time-limit, --preview-every, "
+                        "--resume, or when a render is cut short)")
+    r.add_argument("--resume", action="store_true",
+                   help="continue from the checkpoint to exactly the image of an uninterrupted render")
+    r.add_argument("--batch-paths", type=_positive_int, metavar="N",
+                   help="camera paths per batch (whole passes; default 524,288): smaller batches make "
+                        "previews, stops and device rounds finer")
+    r.add_argument("--devices", default=None, metavar="all|N",
+                   help="local devices to deal sample batches to (default: one)")
+    r.add_argument("--coordinator", metavar="HOST:PORT", help="multi-process render: process 0's address")
+    r.add_argument("--num-processes", type=_positive_int, help="multi-process render: number of processes")
+    r.add_argument("--process-id", type=_nonneg_int, help="multi-process render: this process's index")
     r.set_defaults(func=cmd_render)
 
     b = sub.add_parser("bench", help="samples/s, compile time and peak memory per mesh backend")

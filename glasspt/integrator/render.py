@@ -320,7 +320,7 @@ class Renderer:
         finished it (a round cut by Ctrl-C is dropped everywhere), whether to stop
         (``should_stop()`` true anywhere: a deadline), and whether to take a snapshot
         (``want_snapshot()``: then ``on_snapshot`` gets the accumulator summed over processes, on
-        every process). ``resume`` continues a checkpoint (it must match, see
+        every process; not on the round that stops, whose result is returned). ``resume`` continues a checkpoint (it must match, see
         :meth:`Accumulator.check_matches`); the result then has the same bits as an
         uninterrupted render. ``stopped`` is None, ``"time limit"`` or ``"interrupted"``.
         """
@@ -372,11 +372,10 @@ class Renderer:
                 stopped = "interrupted"
             if stopped is None and stop and local.samples_done < spp:
                 stopped = "time limit"
-            if stop or snap:
-                if on_snapshot is not None and (snap or stopped is not None):
-                    on_snapshot(snapshot())
-                if stop:
-                    break
+            if stop:
+                break
+            if snap and on_snapshot is not None:
+                on_snapshot(snapshot())
         total = snapshot()
         stats = RenderStats(total.samples_done, timed_paths, compile_s, render_s, rounds)
         return ProgressiveResult(total.image(self.height, self.width), total, stats, stopped)
