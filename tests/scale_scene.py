@@ -1,6 +1,6 @@
-"""A small scene file with a mesh (80 triangles: above brute force's 64, so "auto" picks Embree),
-a glass sphere and a light, written into a test's folder for the CLI and subprocess tests of
-progressive, multi-device and multi-process rendering."""
+"""A small scene file (a floor, a glass sphere, a light, and optionally a mesh of 80 triangles:
+above brute force's 64, so "auto" picks Embree), written into a test's folder for the CLI and
+subprocess tests of progressive, multi-device and multi-process rendering."""
 
 from __future__ import annotations
 
@@ -41,13 +41,6 @@ edge2 = [2.0, 0.0, 0.0]
 material = "white"
 
 [[shapes]]
-type = "mesh"
-file = "ico.obj"
-scale = 0.35
-translate = [-0.3, 0.4, 0.0]
-material = "white"
-
-[[shapes]]
 type = "sphere"
 center = [0.35, 0.3, 0.1]
 radius = 0.3
@@ -60,10 +53,20 @@ radius = 0.4
 material = "light"
 """
 
+MESH = """
+[[shapes]]
+type = "mesh"
+file = "ico.obj"
+scale = 0.35
+translate = [-0.3, 0.4, 0.0]
+material = "white"
+"""
 
-def write_scale_scene(folder: Path) -> Path:
-    """Write ``scene.toml`` and its ``ico.obj`` into ``folder``; returns the scene path."""
-    trimesh.creation.icosphere(subdivisions=1).export(folder / "ico.obj")
+
+def write_scale_scene(folder: Path, mesh: bool = False) -> Path:
+    """Write ``scene.toml`` (and with ``mesh``, its ``ico.obj``) into ``folder``; returns its path."""
+    if mesh:
+        trimesh.creation.icosphere(subdivisions=1).export(folder / "ico.obj")
     path = folder / "scene.toml"
-    path.write_text(SCENE)
+    path.write_text(SCENE + (MESH if mesh else ""))
     return path

@@ -8,6 +8,7 @@ configuration, so repeated renders (other seeds, other materials, gradients) reu
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import os
 import time
@@ -224,6 +225,15 @@ class Renderer:
         devs = self.devices if isinstance(self.devices, (list, tuple)) else select_devices(self.devices)
         self.device_plan = DevicePlan.for_devices(devs)
         self._replicas: dict = {}
+
+    def with_devices(self, devices) -> "Renderer":
+        """This renderer (same mesh backend, same compiled functions) dealing its batches to
+        other local ``devices`` (as the ``devices`` field)."""
+        other = copy.copy(self)
+        other.devices = devices
+        devs = devices if isinstance(devices, (list, tuple)) else select_devices(devices)
+        other.device_plan = DevicePlan.for_devices(devs)
+        return other
 
     @property
     def npix(self) -> int:

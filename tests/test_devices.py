@@ -1,0 +1,91 @@
+"""Sample batches dealt to 2 host devices, and to 2 processes joined by jax.distributed on
+127.0.0.1, give exactly (``array_equal``) the single-device image for the same seed: every batch
+runs the same compiled function wherever it runs and the accumulator's integer sum does not
+depend on the order (see glasspt/integrator/devices.py).
+
+Host devices come from ``XLA_FLAGS=--xla_force_host_platform_device_count=2``, which only acts
+before JAX starts (and glasspt edits XLA_FLAGS at import), so those renders run in a subprocess.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from glasspt.cli import main
+from glasspt.io import read_exr_rgb
+from scale_scene import write_scale_scene
+
+ROOT = Path(__file__).resolve().parent.parent
+
+TWO_DEVICES = r"""
+import json, sys
+import numpy as np
+import glasspt, jax
+from glasspt.integrator.render import Renderer
+scene = glasspt.load_scene(sys.argv[1])
+out = {"devices": len(jax.devices())}
+for backend in ("embree", "bvh"):
+    one = Renderer(scene, width=8, height=8, backend=backend, batch_paths=64 * 2)
+    two = one.with_devices("all")  # same backend: device 0's executable is shared
+    a, _ = one.render(6, 11)
+    b, st = two.render(6, 11)
+    out[backend] = {"equal": bool(np.array_equal(a, b)), "rounds": st.batches,
+                    "used": len(two.device_plan.devices), "mean": float(a.mean())}
+print(json.dumps(out))
+"""
+
+
+def _env(extra_flags: str = "") -> dict:
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + extra_flags).strip()
+    return env
+
+
+@pytest.mark.slow
+def test_two_host_devices_equal_one(tmp_path):
+    scene = write_scale_scene(tmp_path, mesh=True)
+    res = subprocess.run([sys.executable, "-c", TWO_DEVICES, str(scene)], cwd=ROOT, capture_output=True,
+                         text=True, timeout=600, env=_env("--xla_force_host_platform_device_count=2"))
+    assert res.returncode == 0, res.stderr[-2000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert out["devices"] == 2
+    for backend in ("embree", "bvh"):
+        r = out[backend]
+        # 3 batches of 2 passes on 2 devices: 2 rounds, and the image is not empty
+        assert r["used"] == 2 and r["rounds"] == 2 and r["mean"] > 0, r
+        assert r["equal"], backend
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_two_processes_equal_one(tmp_path):
+    scene = write_scale_scene(tmp_path, mesh=True)
+    common = [str(scene), "--width", "8", "--height", "8", "--spp", "6", "--batch-paths", "64"]
+    port = _free_port()
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-m", "glasspt.cli", "render", *common, "-o", str(tmp_path / f"p{i}.exr"),
+             "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)],
+            cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for i in range(2)
+    ]
+    logs = [p.communicate(timeout=600) for p in procs]
+    for p, (_, err) in zip(procs, logs):
+        assert p.returncode == 0, err[-2000:]
+    assert "x 2 processes" in logs[0][0]
+    assert not (tmp_path / "p1.exr").exists()  # only process 0 writes
+    assert main(["render", *common, "-o", str(tmp_path / "single.exr")]) == 0
+    assert np.array_equal(read_exr_rgb(tmp_path / "p0.exr"), read_exr_rgb(tmp_path / "single.exr"))
