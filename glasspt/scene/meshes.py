@@ -202,8 +202,9 @@ def close_holes(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, i
     Returns (vertices, faces, number of holes closed); the input faces come first, in order.
     """
     edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])  # directed
-    key = np.sort(edges, axis=1)
-    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    lo_hi = np.sort(edges, axis=1)
+    key = lo_hi[:, 0] * np.int64(len(v)) + lo_hi[:, 1]  # one int64 per undirected edge (V < 3e9)
+    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
     boundary = edges[counts[inverse.reshape(-1)] == 1]
     if len(boundary) == 0:
         return v, f, 0
@@ -290,6 +291,7 @@ def read_and_repair(file: Path, scene_file: str = "<scene>", field: str = "file"
 # A few repaired meshes, keyed by (resolved path, mtime, size): scenes often share one mesh.
 _CACHE: OrderedDict[tuple[str, int, int], RepairedMesh] = OrderedDict()
 _CACHE_SIZE = 4
+_CACHE_MAX_FACES = 500_000
 
 
 def _read_and_repair_cached(file: Path, scene_file: str, field: str) -> RepairedMesh:
@@ -303,6 +305,8 @@ def _read_and_repair_cached(file: Path, scene_file: str, field: str) -> Repaired
         _CACHE.move_to_end(key)
         return hit
     mesh = read_and_repair(file, scene_file, field)
+    if len(mesh.faces) > _CACHE_MAX_FACES:  # a float64 copy of a huge mesh is not worth keeping
+        return mesh
     _CACHE[key] = mesh
     while len(_CACHE) > _CACHE_SIZE:
         _CACHE.popitem(last=False)
