@@ -73,6 +73,10 @@ def test_resume_after_k_rounds_is_bit_for_bit(renderer, tmp_path):
     assert rest.stopped is None and rest.accumulator.samples_done == 8
     assert np.array_equal(rest.image, full)
     assert not np.array_equal(part.image, full)  # the half render really was half
+    # a finished 4 spp render continued to 8 spp is the 8 spp render
+    four = fresh.render_progressive(4, 5).accumulator
+    four.check_matches(ckpt, fresh.npix, fresh.passes_per_batch(8), 5, fresh.config_fingerprint(), 8)
+    assert np.array_equal(fresh.render_progressive(8, 5, resume=four).image, full)
 
 
 def test_interrupt_keeps_finished_batches(renderer, monkeypatch):

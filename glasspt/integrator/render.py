@@ -84,7 +84,7 @@ _COMPILED: dict = {}  # executables by (pass function, argument shapes): compile
 
 
 def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backend, lanes: int = 0,
-                   output: str = "radiance", roi: int = 0) -> Callable:
+                   output: str = "radiance", roi: int = 0) -> "PassFunction":
     """fn(frame, mats, geo, light_spheres, seed, first_sample[, sel, frozen_w, pixel_ids, bits])
     -> per pixel sums.
 
@@ -109,41 +109,43 @@ def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backe
     """
     key = (cfg, width, height, passes, id(backend) if backend is not None else None, lanes, output, roi)
     if key in _PASS_FUNCTIONS:
-        return _PASS_FUNCTIONS[key][0]
+        return _PASS_FUNCTIONS[key]
     npix = roi if roi > 0 else width * height
+    mesh_tree = jax.tree_util.tree_structure(backend)
 
     if lanes > 0:
 
-        def fn_refill(frame, mats, geo, light_spheres, seed, first_sample):
+        def fn_refill(mesh_leaves, frame, mats, geo, light_spheres, seed, first_sample):
+            mesh = jax.tree_util.tree_unflatten(mesh_tree, mesh_leaves)
             lights = light_table(mats, geo, light_spheres)
-            return render_paths(frame, mats, geo, lights, backend, cfg, seed, first_sample,
+            return render_paths(frame, mats, geo, lights, mesh, cfg, seed, first_sample,
                                 width, height, passes * npix, lanes)
 
-        jitted = jax.jit(fn_refill)
-        _PASS_FUNCTIONS[key] = (jitted, backend)
-        return jitted
+        _PASS_FUNCTIONS[key] = PassFunction(jax.jit(fn_refill), backend)
+        return _PASS_FUNCTIONS[key]
 
-    def one(frame, mats, geo, lights, seed, first_sample, flat, sel, frozen_w, pixel_ids, bits):
+    def one(mesh, frame, mats, geo, lights, seed, first_sample, flat, sel, frozen_w, pixel_ids, bits):
         pixel = flat % npix if pixel_ids is None else pixel_ids[flat % npix]
         sample = first_sample + flat // npix
         key = path_key(seed, pixel, sample)
         jitter = uniforms(key, 0, 2)
         o, d = primary_ray(frame, pixel % width, pixel // width, jitter, width, height)
-        end, w = trace(mats, geo, lights, backend, cfg, key, o, d, sel, frozen_w, output == "weights")
+        end, w = trace(mats, geo, lights, mesh, cfg, key, o, d, sel, frozen_w, output == "weights")
         if output == "weights":
             return w
         if output == "touch":
             return ((end.touched & bits) != 0).astype(jnp.int32)
         return hash32(end.signature ^ key) if output == "signature" else end.radiance
 
-    def fn(frame: CameraFrame, mats: DeviceMaterials, geo: DeviceGeometry, light_spheres: Array, seed,
-           first_sample, sel: DeviceMaterials | None = None, frozen_w: Array | None = None,
+    def fn(mesh_leaves, frame: CameraFrame, mats: DeviceMaterials, geo: DeviceGeometry, light_spheres: Array,
+           seed, first_sample, sel: DeviceMaterials | None = None, frozen_w: Array | None = None,
            pixel_ids: Array | None = None, bits: Array | None = None):
+        mesh = jax.tree_util.tree_unflatten(mesh_tree, mesh_leaves)
         lights = light_table(mats if sel is None else sel, geo, light_spheres)
         flat = jnp.arange(passes * npix, dtype=jnp.int32)
         w_axis = None if frozen_w is None else 0
-        out = jax.vmap(one, in_axes=(None, None, None, None, None, None, 0, None, w_axis, None, None))(
-            frame, mats, geo, lights, seed, first_sample, flat, sel, frozen_w, pixel_ids, bits
+        out = jax.vmap(one, in_axes=(None, None, None, None, None, None, None, 0, None, w_axis, None, None))(
+            mesh, frame, mats, geo, lights, seed, first_sample, flat, sel, frozen_w, pixel_ids, bits
         )
         if output == "weights":
             return out
@@ -153,23 +155,49 @@ def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backe
             return out.reshape(passes, npix).sum(axis=0, dtype=jnp.uint32)
         return out.reshape(passes, npix, 3).sum(axis=0)
 
-    jitted = jax.jit(fn)
-    _PASS_FUNCTIONS[key] = (jitted, backend)  # keeps the backend alive, so its id stays unique
-    return jitted
+    _PASS_FUNCTIONS[key] = PassFunction(jax.jit(fn), backend)  # keeps the backend alive: its id stays unique
+    return _PASS_FUNCTIONS[key]
+
+
+class PassFunction:
+    """A jitted pass function whose first argument is the mesh backend's arrays.
+
+    Called as ``f(frame, mats, geo, light_spheres, seed, first_sample, ...)``; the backend's
+    arrays are passed in, not closed over, because XLA embeds closed-over arrays in the
+    executable as constants: on a 1.1M-triangle BVH (68 MiB of arrays) compiling one closed-over
+    query added 310 MiB of resident memory, against 80 MiB with the arrays as an argument.
+    """
+
+    def __init__(self, jitted: Callable, backend):
+        self.jitted = jitted
+        self.backend = backend
+        self.mesh_leaves = jax.tree_util.tree_leaves(backend)
+        self._on_device: dict = {}
+
+    def leaves_on(self, device) -> list:
+        """The backend's arrays on ``device`` (one copy per device, kept)."""
+        if device.id not in self._on_device:
+            self._on_device[device.id] = jax.device_put(self.mesh_leaves, device)
+        return self._on_device[device.id]
+
+    def __call__(self, *args):
+        return self.jitted(self.mesh_leaves, *args)
 
 
 _VJP_FUNCTIONS: dict = {}
 
 
-def _vjp_function(pass_fn: Callable) -> Callable:
+def _vjp_function(pass_fn: PassFunction) -> Callable:
     """jit(materials, cotangent -> cotangent of the materials) for one pass function."""
     if id(pass_fn) not in _VJP_FUNCTIONS:
 
-        def vjp(frame, mats, geo, light_spheres, seed, first, sel, cot):
-            _, pull = jax.vjp(lambda m: pass_fn(frame, m, geo, light_spheres, seed, first, sel), mats)
+        def vjp(mesh_leaves, frame, mats, geo, light_spheres, seed, first, sel, cot):
+            _, pull = jax.vjp(lambda m: pass_fn.jitted(mesh_leaves, frame, m, geo, light_spheres, seed, first, sel),
+                              mats)
             return pull(cot)[0]
 
-        _VJP_FUNCTIONS[id(pass_fn)] = (jax.jit(vjp), pass_fn)
+        jitted = jax.jit(vjp)
+        _VJP_FUNCTIONS[id(pass_fn)] = (lambda *args: jitted(pass_fn.mesh_leaves, *args), pass_fn)
     return _VJP_FUNCTIONS[id(pass_fn)][0]
 
 
@@ -242,7 +270,7 @@ class Renderer:
     def passes_per_batch(self, spp: int, batch_paths: int | None = None) -> int:
         return int(max(1, min(spp, (batch_paths or self.batch_paths) // self.npix)))
 
-    def pass_fn(self, passes: int, lanes: int = 0, output: str = "radiance", roi: int = 0) -> Callable:
+    def pass_fn(self, passes: int, lanes: int = 0, output: str = "radiance", roi: int = 0) -> "PassFunction":
         """The jitted function tracing ``passes`` samples per pixel (shared, see _pass_function)."""
         return _pass_function(self.cfg, self.width, self.height, passes, self.mesh_backend, lanes,
                               output, roi)
@@ -299,16 +327,18 @@ class Renderer:
         frame, geo, ls = self._replicas[key]
         return frame, jax.device_put(mats, device), geo, ls
 
-    def _executable(self, fn: Callable, args: tuple, device) -> tuple[Callable, float]:
+    def _executable(self, fn: PassFunction, args: tuple, device) -> tuple[Callable, float]:
         """The compiled ``fn`` for these argument shapes on ``device``, and its compile time (0
         when it was compiled before)."""
         leaves, tree = jax.tree_util.tree_flatten(args)
         sig = (id(fn), device.id, tree, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves))
-        if sig in _COMPILED:
-            return _COMPILED[sig], 0.0
-        t0 = time.perf_counter()
-        _COMPILED[sig] = fn.lower(*args).compile()
-        return _COMPILED[sig], time.perf_counter() - t0
+        compile_s = 0.0
+        if sig not in _COMPILED:
+            t0 = time.perf_counter()
+            _COMPILED[sig] = fn.jitted.lower(fn.leaves_on(device), *args).compile()
+            compile_s = time.perf_counter() - t0
+        exe, mesh = _COMPILED[sig], fn.leaves_on(device)
+        return (lambda *a: exe(mesh, *a)), compile_s
 
     def render_progressive(
         self,
