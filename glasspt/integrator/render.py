@@ -80,6 +80,7 @@ class ProgressiveResult:
 
 
 _PASS_FUNCTIONS: dict = {}
+_MESH_ON_DEVICE: dict = {}  # (id(backend), device id) -> the backend's arrays there
 _COMPILED: dict = {}  # executables by (pass function, argument shapes): compile time is measured
 
 
@@ -172,13 +173,14 @@ class PassFunction:
         self.jitted = jitted
         self.backend = backend
         self.mesh_leaves = jax.tree_util.tree_leaves(backend)
-        self._on_device: dict = {}
 
     def leaves_on(self, device) -> list:
-        """The backend's arrays on ``device`` (one copy per device, kept)."""
-        if device.id not in self._on_device:
-            self._on_device[device.id] = jax.device_put(self.mesh_leaves, device)
-        return self._on_device[device.id]
+        """The backend's arrays on ``device``: one copy per backend and device, shared by every
+        pass function of that backend (an array already there is not copied)."""
+        key = (id(self.backend), device.id)
+        if key not in _MESH_ON_DEVICE:
+            _MESH_ON_DEVICE[key] = jax.device_put(self.mesh_leaves, device)
+        return _MESH_ON_DEVICE[key]
 
     def __call__(self, *args):
         return self.jitted(self.mesh_leaves, *args)
