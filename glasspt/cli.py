@@ -110,7 +110,7 @@ def cmd_render(args: argparse.Namespace) -> int:
     print(
         f"wrote {wrote}: {r.width}x{r.height}, {done} of {spp} spp, backend {r.backend_name}, {where}; "
         f"compile {stats.compile_s:.1f} s, render {stats.render_s:.2f} s, "
-        f"{stats.samples_per_s:,.0f} samples/s" + (f" on this process" if plan.process_count > 1 else "")
+        f"{stats.samples_per_s:,.0f} samples/s" + (" on this process" if plan.process_count > 1 else "")
     )
     if res.stopped == "time limit":
         print(f"stopped at the time limit after {done} of {spp} spp; --resume continues", file=sys.stderr)

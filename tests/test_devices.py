@@ -89,3 +89,20 @@ def test_two_processes_equal_one(tmp_path):
     assert not (tmp_path / "p1.exr").exists()  # only process 0 writes
     assert main(["render", *common, "-o", str(tmp_path / "single.exr")]) == 0
     assert np.array_equal(read_exr_rgb(tmp_path / "p0.exr"), read_exr_rgb(tmp_path / "single.exr"))
+
+
+def test_device_and_process_arguments_are_one_line_errors(tmp_path, capsys):
+    scene = write_scale_scene(tmp_path)
+    cases = [
+        (["--devices", "3"], "--devices: 3 requested, 1 local device(s) available"),
+        (["--devices", "many"], "--devices: expected 'all' or a positive integer, got 'many'"),
+        (["--coordinator", "nohost"], "--coordinator, --num-processes and --process-id go together"),
+        (["--coordinator", "bad", "--num-processes", "2", "--process-id", "0"], "--coordinator: expected HOST:PORT"),
+        (["--coordinator", "127.0.0.1:1", "--num-processes", "2", "--process-id", "2"],
+         "--process-id: must be in 0..1 (got 2)"),
+    ]
+    for extra, message in cases:
+        assert main(["render", str(scene), "-o", str(tmp_path / "x.exr"), *extra]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("glasspt: error: ") and message in err[0], (extra, err)
+    assert not (tmp_path / "x.exr").exists()

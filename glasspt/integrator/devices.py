@@ -34,8 +34,12 @@ def initialize_distributed(coordinator: str, num_processes: int, process_id: int
     host, _, port = coordinator.rpartition(":")
     if not host or not port.isdigit():
         raise UsageError(f"--coordinator: expected HOST:PORT, got {coordinator!r}")
-    jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes,
-                               process_id=process_id)
+    try:
+        jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes,
+                                   process_id=process_id)
+    except Exception as e:  # noqa: BLE001 - JAX raises runtime errors of several types here
+        msg = " ".join(str(e).split())[:300] or type(e).__name__
+        raise UsageError(f"--coordinator: cannot join the render at {coordinator}: {msg}") from None
 
 
 def select_devices(spec: str | int | None) -> list:
