@@ -203,6 +203,16 @@ def _vjp_function(pass_fn: PassFunction) -> Callable:
     return _VJP_FUNCTIONS[id(pass_fn)][0]
 
 
+def _digest(tree) -> str:
+    """sha256 of a pytree of arrays: shapes, dtypes and bytes."""
+    h = hashlib.sha256()
+    for leaf in jax.tree_util.tree_leaves(tree):
+        a = np.asarray(leaf)
+        h.update(repr((a.shape, a.dtype.str)).encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
 @dataclass
 class Renderer:
     """A scene prepared for rendering: device arrays, mesh backend and compiled pass functions.
@@ -312,13 +322,11 @@ class Renderer:
         """sha256 of everything besides seed and spp that decides a render's bits: camera,
         materials, geometry, tracer settings, film, lanes and batch size, mesh backend."""
         mats = self.materials if materials is None else materials
+        if getattr(self, "_scene_digest", None) is None:  # the geometry is fixed: hash it once
+            self._scene_digest = _digest((self.frame, self.geometry, self.light_spheres))
         h = hashlib.sha256()
         h.update(repr((self.cfg, self.width, self.height, self.lanes, self.batch_paths,
-                       self.backend_name)).encode())
-        for leaf in jax.tree_util.tree_leaves((self.frame, mats, self.geometry, self.light_spheres)):
-            a = np.asarray(leaf)
-            h.update(repr((a.shape, a.dtype.str)).encode())
-            h.update(np.ascontiguousarray(a).tobytes())
+                       self.backend_name, self._scene_digest, _digest(mats))).encode())
         return h.hexdigest()
 
     def _device_inputs(self, device, mats: DeviceMaterials) -> tuple:
@@ -362,9 +370,10 @@ class Renderer:
         finished it (a round cut by Ctrl-C is dropped everywhere), whether to stop
         (``should_stop()`` true anywhere: a deadline), and whether to take a snapshot
         (``want_snapshot()``: then ``on_snapshot`` gets the accumulator summed over processes, on
-        every process; not on the round that stops, whose result is returned). ``resume`` continues a checkpoint (it must match, see
-        :meth:`Accumulator.check_matches`); the result then has the same bits as an
-        uninterrupted render. ``stopped`` is None, ``"time limit"`` or ``"interrupted"``.
+        every process; not on the round that stops, whose result is returned). ``resume``
+        continues a checkpoint (it must match, see :meth:`Accumulator.check_matches`); the
+        result then has the same bits as an uninterrupted render. ``stopped`` is None,
+        ``"time limit"`` or ``"interrupted"``.
         """
         mats = self.materials if materials is None else materials
         passes = self.passes_per_batch(spp)
