@@ -1,7 +1,9 @@
 """Sample batches dealt to 2 host devices, and to 2 processes joined by jax.distributed on
 127.0.0.1, give exactly (``array_equal``) the single-device image for the same seed: every batch
 runs the same compiled function wherever it runs and the accumulator's integer sum does not
-depend on the order (see glasspt/integrator/devices.py).
+depend on the order (see glasspt/integrator/devices.py). The differentiable pixel render the
+fit uses, sharded over 2 devices, agrees with one device up to float32 rounding, values and
+forward-mode tangents.
 
 Host devices come from ``XLA_FLAGS=--xla_force_host_platform_device_count=2``, which only acts
 before JAX starts (and glasspt edits XLA_FLAGS at import), so those renders run in a subprocess.
@@ -39,6 +41,19 @@ for backend in ("embree", "bvh"):
     b, st = two.render(6, 11)
     out[backend] = {"equal": bool(np.array_equal(a, b)), "rounds": st.batches,
                     "used": len(two.device_plan.devices), "mean": float(a.mean())}
+# the fit's path: render_pixels_jax splits each batch's passes over the devices (shard_map) under
+# jit, jvp and vmap; the same paths summed in another order, so equal up to float32 rounding
+import jax.numpy as jnp
+r1 = Renderer(scene, width=8, height=8, backend="embree", max_depth=3, rr_depth=4)
+r2 = r1.with_devices("all")
+ids = jnp.arange(0, 64, 2, dtype=jnp.int32)
+sel = jax.lax.stop_gradient(r1.materials)
+def px(r, kt):
+    return r.render_pixels_jax(r1.materials._replace(Kt=r1.materials.Kt * kt), ids, 6, 2, select=sel)
+cols = [jax.jit(jax.vmap(lambda t, r=r: jax.jvp(lambda k: px(r, k), (jnp.float32(1.0),), (t,))))(jnp.ones(2))
+        for r in (r1, r2)]
+out["pixels"] = [np.asarray(c[0][0]).tolist() for c in cols]
+out["tangents"] = [np.asarray(c[1][0]).tolist() for c in cols]
 print(json.dumps(out))
 """
 
@@ -62,6 +77,14 @@ def test_two_host_devices_equal_one(tmp_path):
         # 3 batches of 2 passes on 2 devices: 2 rounds, and the image is not empty
         assert r["used"] == 2 and r["rounds"] == 2 and r["mean"] > 0, r
         assert r["equal"], backend
+    # 6 passes over 2 devices: 3 each. Each pixel sums 6 float32 path values in another order:
+    # the difference is below 6 * 2^-24 of the sum of |values|; rtol 1e-5 is 20x that bound.
+    a, b = (np.array(x) for x in out["pixels"])
+    assert np.abs(a).max() > 0
+    np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
+    ta, tb = (np.array(x) for x in out["tangents"])
+    assert np.abs(ta).max() > 0
+    np.testing.assert_allclose(tb, ta, rtol=1e-5, atol=1e-6)
 
 
 def _free_port() -> int:

@@ -18,6 +18,7 @@ executable everywhere keeps every batch's bits the same wherever it runs, which 
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import jax
@@ -43,9 +44,13 @@ def initialize_distributed(coordinator: str, num_processes: int, process_id: int
 
 
 def select_devices(spec: str | int | None) -> list:
-    """Local devices to render on: ``None`` or ``1`` the default device, ``"all"`` every local
-    device of the default platform, an integer N the first N of them."""
+    """Local devices to render on: ``"all"`` every local device of the default platform, an
+    integer N the first N of them; ``None`` the environment variable ``GLASSPT_DEVICES`` (same
+    values) if it is set, else the default device alone. The variable is how ``glasspt fit``,
+    whose renderer is built inside the fit, is put on several devices."""
     local = jax.local_devices()
+    if spec is None:
+        spec = os.environ.get("GLASSPT_DEVICES") or None
     if spec is None:
         return local[:1]
     if spec == "all":

@@ -521,12 +521,47 @@ class Renderer:
     def render_pixels_jax(self, materials: DeviceMaterials, pixel_ids: Array, spp: int, seed: int | Array = 0,
                           select: DeviceMaterials | None = None) -> Array:
         """Differentiable render of the pixels ``pixel_ids`` (K,) only (flat indices y * W + x):
-        (K, 3), each pixel the same mean of ``spp`` samples that :meth:`render_jax` gives it."""
+        (K, 3), each pixel the same mean of ``spp`` samples that :meth:`render_jax` gives it.
+
+        With several local :attr:`devices` (one process), each batch's passes are split evenly
+        over them with ``shard_map`` (device d traces passes ``first + d * m ...``; the
+        ``n mod D`` left over run on the default device) and summed with ``psum``: the same
+        paths, so the same estimator, up to the order of float additions. This is what the fit
+        (renders and forward-mode Jacobians) runs on, and it composes with ``jit``, ``jvp`` and
+        ``vmap``.
+        """
         ids = jnp.asarray(pixel_ids, jnp.int32)
         k = int(ids.shape[0])
+        devs = self.device_plan.devices
         total = jnp.zeros((k, 3), jnp.float32)
         for first, n in self.batches(spp, min(self.batch_paths, DEFAULT_BATCH_PATHS), npix=k):
-            fn = self.pass_fn(n, roi=k)
-            total = total + fn(self.frame, materials, self.geometry, self.light_spheres, jnp.uint32(seed),
-                               jnp.int32(first), select, None, ids)
+            per_device = n // len(devs) if self.device_plan.process_count == 1 else 0
+            if len(devs) > 1 and per_device > 0:
+                total = total + self._sharded_pixels(materials, ids, seed, first, per_device, select)
+                first, n = first + per_device * len(devs), n - per_device * len(devs)
+            if n > 0:
+                fn = self.pass_fn(n, roi=k)
+                total = total + fn(self.frame, materials, self.geometry, self.light_spheres, jnp.uint32(seed),
+                                   jnp.int32(first), select, None, ids)
         return total / spp
+
+    def _sharded_pixels(self, materials: DeviceMaterials, ids: Array, seed, first: int, per_device: int,
+                        select: DeviceMaterials | None) -> Array:
+        """(K, 3) sum of passes ``first .. first + D * per_device`` of the pixels ``ids``, device d
+        of the D local devices tracing ``per_device`` of them."""
+        from jax.sharding import Mesh, PartitionSpec
+
+        devs = self.device_plan.devices
+        fn = self.pass_fn(per_device, roi=int(ids.shape[0]))
+        mesh = Mesh(np.array(devs), ("batch",))
+
+        def body(firsts, mesh_leaves, frame, mats, geo, light_spheres, seed_, sel, pixel_ids):
+            out = fn.jitted(mesh_leaves, frame, mats, geo, light_spheres, seed_, firsts[0], sel, None, pixel_ids)
+            return jax.lax.psum(out, "batch")
+
+        rep = PartitionSpec()
+        sharded = jax.shard_map(body, mesh=mesh, in_specs=(PartitionSpec("batch"),) + (rep,) * 8, out_specs=rep,
+                                check_vma=False)
+        firsts = jnp.int32(first) + jnp.int32(per_device) * jnp.arange(len(devs), dtype=jnp.int32)
+        return sharded(firsts, fn.mesh_leaves, self.frame, materials, self.geometry, self.light_spheres,
+                       jnp.uint32(seed), select, ids)
