@@ -44,7 +44,7 @@ for backend in ("embree", "bvh"):
 # the fit's path: render_pixels_jax splits each batch's passes over the devices (shard_map) under
 # jit, jvp and vmap; the same paths summed in another order, so equal up to float32 rounding
 import jax.numpy as jnp
-r1 = Renderer(scene, width=8, height=8, backend="embree", max_depth=3, rr_depth=4)
+r1 = Renderer(glasspt.load_scene(sys.argv[2]), width=8, height=8, max_depth=3, rr_depth=4)  # no mesh
 r2 = r1.with_devices("all")
 ids = jnp.arange(0, 64, 2, dtype=jnp.int32)
 sel = jax.lax.stop_gradient(r1.materials)
@@ -66,8 +66,10 @@ def _env(extra_flags: str = "") -> dict:
 
 @pytest.mark.slow
 def test_two_host_devices_equal_one(tmp_path):
-    scene = write_scale_scene(tmp_path, mesh=True)
-    res = subprocess.run([sys.executable, "-c", TWO_DEVICES, str(scene)], cwd=ROOT, capture_output=True,
+    (tmp_path / "mesh").mkdir()
+    scene = write_scale_scene(tmp_path / "mesh", mesh=True)
+    plain = write_scale_scene(tmp_path)
+    res = subprocess.run([sys.executable, "-c", TWO_DEVICES, str(scene), str(plain)], cwd=ROOT, capture_output=True,
                          text=True, timeout=600, env=_env("--xla_force_host_platform_device_count=2"))
     assert res.returncode == 0, res.stderr[-2000:]
     out = json.loads(res.stdout.strip().splitlines()[-1])
@@ -95,8 +97,10 @@ def _free_port() -> int:
 
 @pytest.mark.slow
 def test_two_processes_equal_one(tmp_path):
-    scene = write_scale_scene(tmp_path, mesh=True)
-    common = [str(scene), "--width", "8", "--height", "8", "--spp", "6", "--batch-paths", "64"]
+    # the settings of test_progressive's CLI test, so that the single-process render below shares
+    # its compiled function (Embree and the BVH on several devices are covered above)
+    scene = write_scale_scene(tmp_path)
+    common = [str(scene), "--batch-paths", "512"]
     port = _free_port()
     procs = [
         subprocess.Popen(
