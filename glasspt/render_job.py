@@ -21,12 +21,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
-
 from .integrator.accumulator import Accumulator
 from .integrator.render import ProgressiveResult, Renderer
 from .io import write_exr, write_png
-
 
 @dataclass
 class RenderJob:
@@ -43,11 +40,9 @@ class RenderJob:
     resume: bool = False
     header: dict | None = None
 
-
 def default_checkpoint_path(out: Path) -> Path:
     """``out/scene.exr`` -> ``out/scene.ckpt.npz``."""
     return out.with_suffix(".ckpt.npz")
-
 
 def write_outputs(job: RenderJob, acc: Accumulator) -> None:
     """EXR + PNG of the accumulator's mean, and the checkpoint if the job keeps one (process 0
@@ -63,7 +58,6 @@ def write_outputs(job: RenderJob, acc: Accumulator) -> None:
     write_png(job.out.with_suffix(".png"), img, exposure=job.exposure)
     if job.checkpoint is not None:
         acc.save(job.checkpoint)
-
 
 def run_render_job(job: RenderJob, progress: Callable[[int, int], None] | None = None) -> ProgressiveResult:
     """Render, write previews at the interval, stop at the deadline; returns the result (its
