@@ -8,6 +8,8 @@ configuration, so repeated renders (other seeds, other materials, gradients) reu
 
 from __future__ import annotations
 
+import copy
+import hashlib
 import os
 import time
 from dataclasses import dataclass
@@ -20,8 +22,10 @@ from jax import Array
 
 from ..geometry.backend import make_backend
 from ..scene.types import Scene
+from .accumulator import Accumulator, to_fixed
 from .camera import CameraFrame, camera_frame, primary_ray
 from .device_scene import DeviceGeometry, DeviceMaterials, device_geometry, device_materials
+from .devices import DevicePlan, select_devices
 from .path import TraceConfig, light_table, trace
 from .refill import render_paths
 from .rng import hash32, path_key, uniforms
@@ -63,12 +67,25 @@ class RenderStats:
         return self.paths / self.render_s if self.render_s > 0 else float("nan")
 
 
+@dataclass
+class ProgressiveResult:
+    """What :meth:`Renderer.render_progressive` returns: the (H, W, 3) float32 mean of the
+    samples done, the accumulator (summed over processes: a checkpoint), this process's stats,
+    and why it stopped early (None: every sample was rendered)."""
+
+    image: np.ndarray
+    accumulator: Accumulator
+    stats: RenderStats
+    stopped: str | None
+
+
 _PASS_FUNCTIONS: dict = {}
+_MESH_ON_DEVICE: dict = {}  # (id(backend), device id) -> the backend's arrays there
 _COMPILED: dict = {}  # executables by (pass function, argument shapes): compile time is measured
 
 
 def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backend, lanes: int = 0,
-                   output: str = "radiance", roi: int = 0) -> Callable:
+                   output: str = "radiance", roi: int = 0) -> "PassFunction":
     """fn(frame, mats, geo, light_spheres, seed, first_sample[, sel, frozen_w, pixel_ids, bits])
     -> per pixel sums.
 
@@ -93,41 +110,43 @@ def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backe
     """
     key = (cfg, width, height, passes, id(backend) if backend is not None else None, lanes, output, roi)
     if key in _PASS_FUNCTIONS:
-        return _PASS_FUNCTIONS[key][0]
+        return _PASS_FUNCTIONS[key]
     npix = roi if roi > 0 else width * height
+    mesh_tree = jax.tree_util.tree_structure(backend)
 
     if lanes > 0:
 
-        def fn_refill(frame, mats, geo, light_spheres, seed, first_sample):
+        def fn_refill(mesh_leaves, frame, mats, geo, light_spheres, seed, first_sample):
+            mesh = jax.tree_util.tree_unflatten(mesh_tree, mesh_leaves)
             lights = light_table(mats, geo, light_spheres, cfg.light_select)
-            return render_paths(frame, mats, geo, lights, backend, cfg, seed, first_sample,
+            return render_paths(frame, mats, geo, lights, mesh, cfg, seed, first_sample,
                                 width, height, passes * npix, lanes)
 
-        jitted = jax.jit(fn_refill)
-        _PASS_FUNCTIONS[key] = (jitted, backend)
-        return jitted
+        _PASS_FUNCTIONS[key] = PassFunction(jax.jit(fn_refill), backend)
+        return _PASS_FUNCTIONS[key]
 
-    def one(frame, mats, geo, lights, seed, first_sample, flat, sel, frozen_w, pixel_ids, bits):
+    def one(mesh, frame, mats, geo, lights, seed, first_sample, flat, sel, frozen_w, pixel_ids, bits):
         pixel = flat % npix if pixel_ids is None else pixel_ids[flat % npix]
         sample = first_sample + flat // npix
         key = path_key(seed, pixel, sample)
         jitter = uniforms(key, 0, 2)
         o, d = primary_ray(frame, pixel % width, pixel // width, jitter, width, height)
-        end, w = trace(mats, geo, lights, backend, cfg, key, o, d, sel, frozen_w, output == "weights")
+        end, w = trace(mats, geo, lights, mesh, cfg, key, o, d, sel, frozen_w, output == "weights")
         if output == "weights":
             return w
         if output == "touch":
             return ((end.touched & bits) != 0).astype(jnp.int32)
         return hash32(end.signature ^ key) if output == "signature" else end.radiance
 
-    def fn(frame: CameraFrame, mats: DeviceMaterials, geo: DeviceGeometry, light_spheres: Array, seed,
-           first_sample, sel: DeviceMaterials | None = None, frozen_w: Array | None = None,
+    def fn(mesh_leaves, frame: CameraFrame, mats: DeviceMaterials, geo: DeviceGeometry, light_spheres: Array,
+           seed, first_sample, sel: DeviceMaterials | None = None, frozen_w: Array | None = None,
            pixel_ids: Array | None = None, bits: Array | None = None):
+        mesh = jax.tree_util.tree_unflatten(mesh_tree, mesh_leaves)
         lights = light_table(mats if sel is None else sel, geo, light_spheres, cfg.light_select)
         flat = jnp.arange(passes * npix, dtype=jnp.int32)
         w_axis = None if frozen_w is None else 0
-        out = jax.vmap(one, in_axes=(None, None, None, None, None, None, 0, None, w_axis, None, None))(
-            frame, mats, geo, lights, seed, first_sample, flat, sel, frozen_w, pixel_ids, bits
+        out = jax.vmap(one, in_axes=(None, None, None, None, None, None, None, 0, None, w_axis, None, None))(
+            mesh, frame, mats, geo, lights, seed, first_sample, flat, sel, frozen_w, pixel_ids, bits
         )
         if output == "weights":
             return out
@@ -137,24 +156,61 @@ def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backe
             return out.reshape(passes, npix).sum(axis=0, dtype=jnp.uint32)
         return out.reshape(passes, npix, 3).sum(axis=0)
 
-    jitted = jax.jit(fn)
-    _PASS_FUNCTIONS[key] = (jitted, backend)  # keeps the backend alive, so its id stays unique
-    return jitted
+    _PASS_FUNCTIONS[key] = PassFunction(jax.jit(fn), backend)  # keeps the backend alive: its id stays unique
+    return _PASS_FUNCTIONS[key]
+
+
+class PassFunction:
+    """A jitted pass function whose first argument is the mesh backend's arrays.
+
+    Called as ``f(frame, mats, geo, light_spheres, seed, first_sample, ...)``; the backend's
+    arrays are passed in, not closed over, because XLA embeds closed-over arrays in the
+    executable as constants: on a 1.1M-triangle BVH (68 MiB of arrays) compiling one closed-over
+    query added 310 MiB of resident memory, against 80 MiB with the arrays as an argument.
+    """
+
+    def __init__(self, jitted: Callable, backend):
+        self.jitted = jitted
+        self.backend = backend
+        self.mesh_leaves = jax.tree_util.tree_leaves(backend)
+
+    def leaves_on(self, device) -> list:
+        """The backend's arrays on ``device``: one copy per backend and device, shared by every
+        pass function of that backend (an array already there is not copied)."""
+        key = (id(self.backend), device.id)
+        if key not in _MESH_ON_DEVICE:
+            _MESH_ON_DEVICE[key] = jax.device_put(self.mesh_leaves, device)
+        return _MESH_ON_DEVICE[key]
+
+    def __call__(self, *args):
+        return self.jitted(self.mesh_leaves, *args)
 
 
 _VJP_FUNCTIONS: dict = {}
 
 
-def _vjp_function(pass_fn: Callable) -> Callable:
+def _vjp_function(pass_fn: PassFunction) -> Callable:
     """jit(materials, cotangent -> cotangent of the materials) for one pass function."""
     if id(pass_fn) not in _VJP_FUNCTIONS:
 
-        def vjp(frame, mats, geo, light_spheres, seed, first, sel, cot):
-            _, pull = jax.vjp(lambda m: pass_fn(frame, m, geo, light_spheres, seed, first, sel), mats)
+        def vjp(mesh_leaves, frame, mats, geo, light_spheres, seed, first, sel, cot):
+            _, pull = jax.vjp(lambda m: pass_fn.jitted(mesh_leaves, frame, m, geo, light_spheres, seed, first, sel),
+                              mats)
             return pull(cot)[0]
 
-        _VJP_FUNCTIONS[id(pass_fn)] = (jax.jit(vjp), pass_fn)
+        jitted = jax.jit(vjp)
+        _VJP_FUNCTIONS[id(pass_fn)] = (lambda *args: jitted(pass_fn.mesh_leaves, *args), pass_fn)
     return _VJP_FUNCTIONS[id(pass_fn)][0]
+
+
+def _digest(tree) -> str:
+    """sha256 of a pytree of arrays: shapes, dtypes and bytes."""
+    h = hashlib.sha256()
+    for leaf in jax.tree_util.tree_leaves(tree):
+        a = np.asarray(leaf)
+        h.update(repr((a.shape, a.dtype.str)).encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
 
 
 @dataclass
@@ -166,6 +222,9 @@ class Renderer:
     ``lanes`` is the number of paths in flight in :meth:`render` (lane refill, see
     :mod:`glasspt.integrator.refill`); 0 uses the fixed-length loop there too.
     :meth:`render_jax` always uses the fixed-length loop, which has reverse-mode derivatives.
+    ``devices`` (``None``: the default device, ``"all"``, a count, or a list of ``jax.Device``)
+    are the local devices :meth:`render` deals batches to (see :mod:`.devices`); the other
+    methods run on the default device.
     """
 
     scene: Scene
@@ -177,6 +236,7 @@ class Renderer:
     rr_depth: int | None = None
     batch_paths: int | None = None
     lanes: int = DEFAULT_LANES
+    devices: object = None
 
     def __post_init__(self) -> None:
         st = self.scene.settings
@@ -203,6 +263,18 @@ class Renderer:
         self.backend_name = self.mesh_backend.name if self.mesh_backend is not None else "none"
         if self.batch_paths is None:
             self.batch_paths = DEFAULT_REFILL_BATCH_PATHS if self.lanes > 0 else DEFAULT_BATCH_PATHS
+        devs = self.devices if isinstance(self.devices, (list, tuple)) else select_devices(self.devices)
+        self.device_plan = DevicePlan.for_devices(devs)
+        self._replicas: dict = {}
+
+    def with_devices(self, devices) -> "Renderer":
+        """This renderer (same mesh backend, same compiled functions) dealing its batches to
+        other local ``devices`` (as the ``devices`` field)."""
+        other = copy.copy(self)
+        other.devices = devices
+        devs = devices if isinstance(devices, (list, tuple)) else select_devices(devices)
+        other.device_plan = DevicePlan.for_devices(devs)
+        return other
 
     @property
     def npix(self) -> int:
@@ -211,7 +283,7 @@ class Renderer:
     def passes_per_batch(self, spp: int, batch_paths: int | None = None) -> int:
         return int(max(1, min(spp, (batch_paths or self.batch_paths) // self.npix)))
 
-    def pass_fn(self, passes: int, lanes: int = 0, output: str = "radiance", roi: int = 0) -> Callable:
+    def pass_fn(self, passes: int, lanes: int = 0, output: str = "radiance", roi: int = 0) -> "PassFunction":
         """The jitted function tracing ``passes`` samples per pixel (shared, see _pass_function)."""
         return _pass_function(self.cfg, self.width, self.height, passes, self.mesh_backend, lanes,
                               output, roi)
@@ -237,35 +309,128 @@ class Renderer:
     ) -> tuple[np.ndarray, RenderStats]:
         """Render ``spp`` samples per pixel; returns the (H, W, 3) float32 mean and the stats.
 
-        ``progress(done_spp, spp)`` is called after each batch. The compile time of the first
-        batch (and of a shorter last batch) is reported separately from the render time.
+        ``progress(done_spp, spp)`` is called after each round of batches. The compile time of
+        the first batch (and of a shorter last batch) is reported separately from the render
+        time. Ctrl-C raises ``KeyboardInterrupt`` here; :meth:`render_progressive` keeps the
+        finished batches instead.
+        """
+        res = self.render_progressive(spp, seed, materials=materials, progress=progress)
+        if res.stopped == "interrupted":
+            raise KeyboardInterrupt
+        return res.image, res.stats
+
+    def config_fingerprint(self, materials: DeviceMaterials | None = None) -> str:
+        """sha256 of everything besides seed and spp that decides a render's bits: camera,
+        materials, geometry, tracer settings, film, lanes and batch size, mesh backend."""
+        mats = self.materials if materials is None else materials
+        if getattr(self, "_scene_digest", None) is None:  # the geometry is fixed: hash it once
+            self._scene_digest = _digest((self.frame, self.geometry, self.light_spheres))
+        h = hashlib.sha256()
+        h.update(repr((self.cfg, self.width, self.height, self.lanes, self.batch_paths,
+                       self.backend_name, self._scene_digest, _digest(mats))).encode())
+        return h.hexdigest()
+
+    def _device_inputs(self, device, mats: DeviceMaterials) -> tuple:
+        """(frame, mats, geometry, light_spheres) on ``device``; all but mats are kept."""
+        key = device.id
+        if key not in self._replicas:
+            self._replicas[key] = jax.device_put((self.frame, self.geometry, self.light_spheres), device)
+        frame, geo, ls = self._replicas[key]
+        return frame, jax.device_put(mats, device), geo, ls
+
+    def _executable(self, fn: PassFunction, args: tuple, device) -> tuple[Callable, float]:
+        """The compiled ``fn`` for these argument shapes on ``device``, and its compile time (0
+        when it was compiled before)."""
+        leaves, tree = jax.tree_util.tree_flatten(args)
+        sig = (id(fn), device.id, tree, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves))
+        compile_s = 0.0
+        if sig not in _COMPILED:
+            t0 = time.perf_counter()
+            _COMPILED[sig] = fn.jitted.lower(fn.leaves_on(device), *args).compile()
+            compile_s = time.perf_counter() - t0
+        exe, mesh = _COMPILED[sig], fn.leaves_on(device)
+        return (lambda *a: exe(mesh, *a)), compile_s
+
+    def render_progressive(
+        self,
+        spp: int,
+        seed: int = 0,
+        *,
+        materials: DeviceMaterials | None = None,
+        resume: Accumulator | None = None,
+        progress: Callable[[int, int], None] | None = None,
+        should_stop: Callable[[], bool] | None = None,
+        want_snapshot: Callable[[], bool] | None = None,
+        on_snapshot: Callable[[Accumulator], None] | None = None,
+    ) -> "ProgressiveResult":
+        """Render batches in rounds over :attr:`devices` (and every process), keeping each
+        finished round.
+
+        Round r gives batch ``r * G + k`` of :meth:`batches` to global device slot k (see
+        :mod:`glasspt.integrator.devices`). After each round every process agrees whether all
+        finished it (a round cut by Ctrl-C is dropped everywhere), whether to stop
+        (``should_stop()`` true anywhere: a deadline), and whether to take a snapshot
+        (``want_snapshot()``: then ``on_snapshot`` gets the accumulator summed over processes, on
+        every process; not on the round that stops, whose result is returned). ``resume``
+        continues a checkpoint (it must match, see :meth:`Accumulator.check_matches`); the
+        result then has the same bits as an uninterrupted render. ``stopped`` is None,
+        ``"time limit"`` or ``"interrupted"``.
         """
         mats = self.materials if materials is None else materials
-        acc = np.zeros((self.npix, 3), np.float64)
+        passes = self.passes_per_batch(spp)
+        plan = self.device_plan
+        if resume is None:
+            local = Accumulator.empty(self.npix, passes, seed, self.config_fingerprint(mats))
+        else:
+            local = Accumulator(resume.total if plan.process_index == 0 else np.zeros_like(resume.total),
+                                resume.samples_done, resume.passes, resume.seed, resume.config)
+        todo = [b for b in self.batches(spp) if b[0] >= local.samples_done]
         compile_s = render_s = 0.0
-        timed_paths = 0
-        done = 0
-        batches = self.batches(spp)
-        for first, n in batches:
-            args = (self.frame, mats, self.geometry, self.light_spheres, jnp.uint32(seed), jnp.int32(first))
-            fn = self.pass_fn(n, self.lanes)
-            leaves, tree = jax.tree_util.tree_flatten(args)
-            sig = (id(fn), tree, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves))
-            if sig not in _COMPILED:
+        timed_paths = rounds = 0
+        stopped = None
+
+        def snapshot() -> Accumulator:
+            return Accumulator(plan.sum_over_processes(local.total), local.samples_done, local.passes,
+                               local.seed, local.config)
+
+        for r0 in range(0, len(todo), plan.global_slots):
+            round_batches = todo[r0:r0 + plan.global_slots]
+            ok, fixed = True, None
+            try:
+                calls = []
+                for slot, dev in plan.my_slots(len(round_batches)):
+                    first, n = round_batches[slot]
+                    args = self._device_inputs(dev, mats) + tuple(
+                        jax.device_put((np.uint32(seed), np.int32(first)), dev))
+                    exe, c = self._executable(self.pass_fn(n, self.lanes), args, dev)
+                    compile_s += c
+                    calls.append((exe, args, n))
                 t0 = time.perf_counter()
-                _COMPILED[sig] = fn.lower(*args).compile()
-                compile_s += time.perf_counter() - t0
-            t0 = time.perf_counter()
-            out = np.asarray(jax.block_until_ready(_COMPILED[sig](*args)))
-            render_s += time.perf_counter() - t0
-            timed_paths += n * self.npix
-            acc += out
-            done += n
-            if progress is not None:
-                progress(done, spp)
-        img = (acc / spp).astype(np.float32).reshape(self.height, self.width, 3)
-        stats = RenderStats(spp, timed_paths, compile_s, render_s, len(batches))
-        return img, stats
+                outs = [exe(*args) for exe, args, _ in calls]  # dispatched to all devices at once
+                fixed = sum((to_fixed(np.asarray(o)) for o in outs), np.zeros_like(local.total))
+                render_s += time.perf_counter() - t0
+                timed_paths += sum(n for _, _, n in calls) * self.npix
+            except KeyboardInterrupt:
+                ok = False
+            stop = (not ok) or (should_stop is not None and should_stop())
+            snap = want_snapshot is not None and want_snapshot()
+            ok, stop, snap = plan.agree(ok, stop, snap)
+            if ok:
+                local.add(fixed, sum(n for _, n in round_batches))
+                rounds += 1
+                if progress is not None:
+                    progress(local.samples_done, spp)
+            else:
+                stopped = "interrupted"
+            if stopped is None and stop and local.samples_done < spp:
+                stopped = "time limit"
+            if stop:
+                break
+            if snap and on_snapshot is not None:
+                on_snapshot(snapshot())
+        total = snapshot()
+        stats = RenderStats(total.samples_done, timed_paths, compile_s, render_s, rounds)
+        return ProgressiveResult(total.image(self.height, self.width), total, stats, stopped)
 
     def image_vjp(self, materials: DeviceMaterials, cotangent: Array, spp: int, seed: int = 0,
                   select: DeviceMaterials | None = None) -> DeviceMaterials:
@@ -357,12 +522,47 @@ class Renderer:
     def render_pixels_jax(self, materials: DeviceMaterials, pixel_ids: Array, spp: int, seed: int | Array = 0,
                           select: DeviceMaterials | None = None) -> Array:
         """Differentiable render of the pixels ``pixel_ids`` (K,) only (flat indices y * W + x):
-        (K, 3), each pixel the same mean of ``spp`` samples that :meth:`render_jax` gives it."""
+        (K, 3), each pixel the same mean of ``spp`` samples that :meth:`render_jax` gives it.
+
+        With several local :attr:`devices` (one process), each batch's passes are split evenly
+        over them with ``shard_map`` (device d traces passes ``first + d * m ...``; the
+        ``n mod D`` left over run on the default device) and summed with ``psum``: the same
+        paths, so the same estimator, up to the order of float additions. This is what the fit
+        (renders and forward-mode Jacobians) runs on, and it composes with ``jit``, ``jvp`` and
+        ``vmap``.
+        """
         ids = jnp.asarray(pixel_ids, jnp.int32)
         k = int(ids.shape[0])
+        devs = self.device_plan.devices
         total = jnp.zeros((k, 3), jnp.float32)
         for first, n in self.batches(spp, min(self.batch_paths, DEFAULT_BATCH_PATHS), npix=k):
-            fn = self.pass_fn(n, roi=k)
-            total = total + fn(self.frame, materials, self.geometry, self.light_spheres, jnp.uint32(seed),
-                               jnp.int32(first), select, None, ids)
+            per_device = n // len(devs) if self.device_plan.process_count == 1 else 0
+            if len(devs) > 1 and per_device > 0:
+                total = total + self._sharded_pixels(materials, ids, seed, first, per_device, select)
+                first, n = first + per_device * len(devs), n - per_device * len(devs)
+            if n > 0:
+                fn = self.pass_fn(n, roi=k)
+                total = total + fn(self.frame, materials, self.geometry, self.light_spheres, jnp.uint32(seed),
+                                   jnp.int32(first), select, None, ids)
         return total / spp
+
+    def _sharded_pixels(self, materials: DeviceMaterials, ids: Array, seed, first: int, per_device: int,
+                        select: DeviceMaterials | None) -> Array:
+        """(K, 3) sum of passes ``first .. first + D * per_device`` of the pixels ``ids``, device d
+        of the D local devices tracing ``per_device`` of them."""
+        from jax.sharding import Mesh, PartitionSpec
+
+        devs = self.device_plan.devices
+        fn = self.pass_fn(per_device, roi=int(ids.shape[0]))
+        mesh = Mesh(np.array(devs), ("batch",))
+
+        def body(firsts, mesh_leaves, frame, mats, geo, light_spheres, seed_, sel, pixel_ids):
+            out = fn.jitted(mesh_leaves, frame, mats, geo, light_spheres, seed_, firsts[0], sel, None, pixel_ids)
+            return jax.lax.psum(out, "batch")
+
+        rep = PartitionSpec()
+        sharded = jax.shard_map(body, mesh=mesh, in_specs=(PartitionSpec("batch"),) + (rep,) * 8, out_specs=rep,
+                                check_vma=False)
+        firsts = jnp.int32(first) + jnp.int32(per_device) * jnp.arange(len(devs), dtype=jnp.int32)
+        return sharded(firsts, fn.mesh_leaves, self.frame, materials, self.geometry, self.light_spheres,
+                       jnp.uint32(seed), select, ids)
