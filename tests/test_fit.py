@@ -93,6 +93,7 @@ def run_cli(args, capsys) -> tuple[int, str]:
     ("init_range", "outside its range"),
     ("init_form", "expected MATERIAL.FIELD=VALUE"),
     ("range_outside", "must lie inside the physical range"),
+    ("devices", "--devices: 64 requested"),
 ])
 def test_bad_fit_inputs_are_one_line_errors(case, words, scene_file, tmp_path, capsys):
     target = tmp_path / "target.exr"
@@ -122,6 +123,8 @@ def test_bad_fit_inputs_are_one_line_errors(case, words, scene_file, tmp_path, c
         extra = ["--init", "glass.ior"]
     if case == "range_outside":
         extra = ["--range", "glass.Kt=0.2,1.5"]
+    if case == "devices":
+        extra = ["--devices", "64"]
     args = ["fit", str(scene_file), "--target", str(target), "--out", str(tmp_path / "out")]
     for f in fits:
         args += ["--fit", f]

@@ -46,8 +46,8 @@ def initialize_distributed(coordinator: str, num_processes: int, process_id: int
 def select_devices(spec: str | int | None) -> list:
     """Local devices to render on: ``"all"`` every local device of the default platform, an
     integer N the first N of them; ``None`` the environment variable ``GLASSPT_DEVICES`` (same
-    values) if it is set, else the default device alone. The variable is how ``glasspt fit``,
-    whose renderer is built inside the fit, is put on several devices."""
+    values) if it is set, else the default device alone (``glasspt fit --devices`` and
+    ``glasspt.fit(devices=...)`` pass theirs here)."""
     local = jax.local_devices()
     if spec is None:
         spec = os.environ.get("GLASSPT_DEVICES") or None

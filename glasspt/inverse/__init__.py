@@ -53,6 +53,7 @@ def fit(
     height: int | None = None,
     max_depth: int | None = None,
     backend: str | None = None,
+    devices: str | int | None = None,
     scan_points: int = 16,
     max_steps: int = 40,
     roi_threshold: float = 0.5,
@@ -76,8 +77,10 @@ def fit(
     one ``seed`` for the whole solve. With ``out_dir`` the report of :mod:`glasspt.inverse.report`
     is written there. ``progress(line)`` receives one line per scan point and solver step.
     ``method`` is ``"gauss-newton"`` or ``"levenberg-marquardt"`` (optimistix solvers);
-    ``decorrelate`` takes the Jacobian from an independent seed (see
-    :meth:`FitProblem.residual_and_jacobian`). ``weighted`` weights each pixel's residual by
+    ``devices`` (``"all"``, a count, or None for ``GLASSPT_DEVICES`` / the default device)
+    are the local devices each render's passes are split over (see
+    :mod:`glasspt.integrator.devices`). ``decorrelate`` takes the Jacobian from an independent
+    seed (see :meth:`FitProblem.residual_and_jacobian`). ``weighted`` weights each pixel's residual by
     the inverse of its render variance (:mod:`glasspt.inverse.weighting`). ``polish_spp``
     (0 or None: none) gives the entries other than ior a last few solver steps, and the
     standard errors, at that spp (see :mod:`glasspt.inverse.solver`).
@@ -98,7 +101,8 @@ def fit(
     if not params:
         raise UsageError("--fit: name at least one MATERIAL.FIELD to fit")
     depth = scene.settings.max_depth if max_depth is None else max_depth
-    r = Renderer(scene, width=width, height=height, max_depth=depth, backend=backend, rr_depth=depth + 1)
+    r = Renderer(scene, width=width, height=height, max_depth=depth, backend=backend, rr_depth=depth + 1,
+                 devices=devices)
 
     if isinstance(target, (str, Path)):
         tgt = load_target(target, r.width, r.height)

@@ -26,6 +26,8 @@ def add_fit_parser(sub) -> None:
     f.add_argument("--height", type=int, help="film height (default: the scene's)")
     f.add_argument("--max-depth", type=int, help="maximum number of bounces (default: the scene's)")
     f.add_argument("--backend", choices=("auto", "brute", "embree", "bvh"), help="mesh intersection backend")
+    f.add_argument("--devices", help="local devices to split each render over: 'all' or a count "
+                                     "(default: GLASSPT_DEVICES, else one)")
     f.add_argument("--method", default="gauss-newton", choices=("gauss-newton", "levenberg-marquardt"),
                    help="optimistix solver for the parameters other than ior (default gauss-newton)")
     f.add_argument("--scan-points", type=int, default=16, help="ior values scanned before the solve (default 16)")
@@ -73,7 +75,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
     res = fit(scene, args.target, args.fit, init=inits, ranges=ranges, mask=args.mask, spp=args.spp,
               seed=args.seed, width=args.width, height=args.height, max_depth=args.max_depth,
-              backend=args.backend, scan_points=args.scan_points, max_steps=args.max_steps,
+              backend=args.backend, devices=args.devices, scan_points=args.scan_points,
+              max_steps=args.max_steps,
               roi_threshold=args.roi_threshold, method=args.method, weighted=not args.unweighted,
               polish_spp=args.polish_spp or None, out_dir=out, progress=progress)
     print(res.table())
