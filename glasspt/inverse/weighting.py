@@ -4,7 +4,7 @@ A render of glass is far noisier in some pixels (the light's reflection, caustic
 seen through the glass) than in others. Plain least squares lets those pixels dominate the
 estimate's error; weighting each residual by the inverse of its variance (generalised least
 squares) is the efficient choice. On scene1's red sphere it divides the least standard error
-of Kt[0] by about 1.6 at equal spp (``experiments/fit_information.py``).
+of Kt[0] by about 1.8 at equal spp (``experiments/fit_information.py``).
 
 The variance of each fitted pixel and channel is estimated from ``n_seeds`` independent renders
 at the given parameters, with seeds unrelated to the solve's, so the weights do not depend on
