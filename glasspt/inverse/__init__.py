@@ -80,10 +80,10 @@ def fit(
     ``devices`` (``"all"``, a count, or None for ``GLASSPT_DEVICES`` / the default device)
     are the local devices each render's passes are split over (see
     :mod:`glasspt.integrator.devices`). ``decorrelate`` takes the Jacobian from an independent
-    seed (see :meth:`FitProblem.residual_and_jacobian`). ``weighted`` weights each pixel's residual by
-    the inverse of its render variance (:mod:`glasspt.inverse.weighting`). ``polish_spp``
-    (0 or None: none) gives the entries other than ior a last few solver steps, and the
-    standard errors, at that spp (see :mod:`glasspt.inverse.solver`).
+    seed (see :meth:`FitProblem.residual_and_jacobian`). ``weighted`` weights each pixel's
+    residual by the inverse of its render variance (:mod:`glasspt.inverse.weighting`).
+    ``polish_spp`` (0 or None: none) gives the entries other than ior a last few solver steps,
+    and the standard errors, at that spp (see :mod:`glasspt.inverse.solver`).
     """
     from ..api import load_scene
     from ..integrator.render import Renderer
@@ -154,7 +154,8 @@ def fit(
     else:
         pixel_ids = np.flatnonzero(weights.reshape(-1) > 0)
     if progress is not None:
-        how = "mask > 0" if mask is not None else f">= {roi_threshold:g} of {pilot_spp} pilot paths reach the material"
+        how = "mask > 0" if mask is not None else \
+            f">= {roi_threshold:g} of {pilot_spp} pilot paths reach the material"
         progress(f"fitting {pixel_ids.size} of {r.npix} pixels ({how})")
     if ior_jacobian not in ("fd", "autodiff"):
         raise UsageError(f"--ior-jacobian: expected fd or autodiff, got {ior_jacobian!r}")
@@ -162,7 +163,8 @@ def fit(
 
     compiled = CompiledResiduals(r, params, fd_steps, tgt.luminance_only)
 
-    def factory(theta_start: np.ndarray, render_spp: int | None = None, noise_weights: np.ndarray | None = None) -> FitProblem:
+    def factory(theta_start: np.ndarray, render_spp: int | None = None,
+                noise_weights: np.ndarray | None = None) -> FitProblem:
         sel = jax.lax.stop_gradient(set_vector(r.materials, params, jnp.asarray(theta_start, jnp.float32)))
         return FitProblem(r, params, bounds, tgt, weights, render_spp or spp, seed, sel, pixel_ids, fd_steps,
                           noise_weights, compiled)
@@ -179,7 +181,8 @@ def fit(
                     "target": tgt.path, "fit": list(fit), "spp": spp, "seed": seed,
                     "width": r.width, "height": r.height, "max_depth": depth,
                     "scan_points": scan_points, "max_steps": max_steps, "pixels_fitted": int(pixel_ids.size),
-                    "method": method, "decorrelate": decorrelate, "ior_jacobian": ior_jacobian, "polish_spp": polish_spp, "weighted": weighted,
+                    "method": method, "decorrelate": decorrelate, "ior_jacobian": ior_jacobian,
+                    "polish_spp": polish_spp, "weighted": weighted,
                     "roi_threshold": roi_threshold if mask is None else None,
                     "ranges": {n: [float(bounds.lo[i]), float(bounds.hi[i])] for i, n in enumerate(names)}}
         result.extra["written"] = [str(p) for p in write_report(out, result, settings)]

@@ -175,7 +175,8 @@ def _scan_ior(problem: FitProblem, theta: np.ndarray, k: int, values: np.ndarray
 def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[int], *, max_steps: int,
            xtol: float, method: str, jac_seed: int | None, names: list[str], t_start: float,
            first_step: int, progress, on_iteration, max_dz: float = MAX_DZ,
-           scale_problem: FitProblem | None = None, small_steps_to_stop: int = 2) -> tuple[np.ndarray, list[Iteration], str]:
+           scale_problem: FitProblem | None = None,
+           small_steps_to_stop: int = 2) -> tuple[np.ndarray, list[Iteration], str]:
     """Solve for the entries ``free`` of the parameter vector, the others held at ``start``.
 
     The column scaling comes from ``scale_problem``'s Jacobian (default ``problem``'s): a cheaper,
@@ -416,7 +417,8 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
         stderr=np.sqrt(np.maximum(np.diag(cov_robust), 0.0)),
         stderr_classical=np.sqrt(np.maximum(np.diag(cov_classical), 0.0)),
         covariance=cov_robust, loss=loss, check_loss=float(problem.loss(check_r)),
-        iterations=iterations, scan=scan, renders=renders, jacobians=len(iterations) + solves + (2 if jac_other is not None else 1),
+        iterations=iterations, scan=scan, renders=renders,
+        jacobians=len(iterations) + solves + (2 if jac_other is not None else 1),
         wall_s=time.perf_counter() - t_start, stop_reason=stop_reason,
         pixels_fitted=int(problem.pixel_ids.size), fitted_image=fitted,
         residual_image=(model - problem.target.pixels).astype(np.float32),
