@@ -233,3 +233,19 @@ def test_png_errors_and_atomicity(tmp_path):
     assert "does not exist" in one_line_error(write_png, tmp_path / "x" / "a.png", np.zeros((2, 2, 3))).message
     assert p.read_bytes() == before
     assert sorted(x.name for x in tmp_path.iterdir()) == ["a.png"]
+
+
+def test_written_files_get_the_ordinary_mode_not_the_temporary_files(tmp_path):
+    """The atomic writes go through a mkstemp file (mode 0600); the file put in place must have
+    the mode an ordinary open() would give it: 0666 less the umask (0644 under umask 022)."""
+    import os
+    import stat
+
+    old = os.umask(0o022)
+    try:
+        write_exr(tmp_path / "a.exr", image(seed=5))
+        write_png(tmp_path / "a.png", image(seed=5))
+    finally:
+        os.umask(old)
+    for name in ("a.exr", "a.png"):
+        assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o644, name

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import UsageError
+from ..io.atomic import publish
 
 FIXED_POINT_BITS = 32
 _SCALE = float(2**FIXED_POINT_BITS)
@@ -86,7 +87,7 @@ class Accumulator:
             with os.fdopen(fd, "wb") as f:
                 np.savez(f, version=CHECKPOINT_VERSION, total=self.total, samples_done=self.samples_done,
                          passes=self.passes, seed=self.seed, config=np.array(self.config))
-            os.replace(tmp, p)
+            publish(tmp, p)
         except BaseException:
             try:
                 os.unlink(tmp)

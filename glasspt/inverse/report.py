@@ -23,6 +23,7 @@ import numpy as np
 
 from ..errors import ImageError
 from ..io import write_exr, write_png
+from ..io.atomic import publish
 from .solver import FitResult, Iteration
 
 
@@ -33,7 +34,7 @@ def write_json(path: Path, data) -> None:
     try:
         with os.fdopen(fd, "w") as f:
             json.dump(data, f, indent=1)
-        os.replace(tmp, path)
+        publish(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
@@ -67,7 +68,7 @@ def _png_to(path: Path, fig) -> None:
     os.close(fd)
     try:
         fig.savefig(tmp, dpi=110)
-        os.replace(tmp, path)
+        publish(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)

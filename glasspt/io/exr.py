@@ -20,6 +20,7 @@ import numpy as np
 import OpenEXR
 
 from glasspt.errors import ImageError
+from glasspt.io.atomic import publish
 
 __all__ = ["read_exr", "read_exr_channels", "read_exr_rgb", "write_exr"]
 
@@ -105,7 +106,7 @@ def write_exr(path: str | Path, rgb: np.ndarray, extra_header: dict[str, Any] | 
     os.close(fd)
     try:
         OpenEXR.File(header, channels).write(tmp)
-        os.replace(tmp, p)
+        publish(tmp, p)
     except Exception as e:
         try:
             os.unlink(tmp)

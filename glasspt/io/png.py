@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from glasspt.errors import ImageError
+from glasspt.io.atomic import publish
 
 __all__ = ["encode_png", "linear_to_srgb8", "write_png"]
 
@@ -75,7 +76,7 @@ def write_png(path: str | Path, rgb_linear: np.ndarray, exposure: float = 0.0) -
         fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp.png", dir=folder)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
-        os.replace(tmp, p)
+        publish(tmp, p)
     except OSError as e:
         if tmp is not None:
             try:

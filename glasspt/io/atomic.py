@@ -1,0 +1,25 @@
+"""Atomic file writes: the last step, from a temporary file in the target's folder to its name.
+
+``tempfile.mkstemp`` creates its file readable by its owner only (mode 0600); a file renamed
+into place from it would keep that mode. :func:`publish` gives the temporary file the mode an
+ordinary ``open(path, "w")`` would have (0666 less the process's umask) and renames it, so a
+reader sees either the old file or the complete new one, never a half-written one.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+
+def default_file_mode() -> int:
+    """0666 less the current umask (the mode ``open(path, "w")`` gives a new file)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
+def publish(tmp: str | Path, path: str | Path) -> None:
+    """Give ``tmp`` the default file mode and rename it to ``path`` (atomic on one filesystem)."""
+    os.chmod(tmp, default_file_mode())
+    os.replace(tmp, path)
