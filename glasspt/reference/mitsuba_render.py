@@ -57,20 +57,26 @@ def use_variant(variant: str):
 
 
 @dataclass
-class MitsubaRender:
-    """Independent Mitsuba renders of one scene: ``images`` (K, H, W, 3) float32 linear RGB, each
-    the mean of ``spp`` samples per pixel, and the render time (s) of each, load excluded."""
+class Replicates:
+    """Independent renders of one scene: ``images`` (K, H, W, 3) float32 linear RGB, each the
+    mean of ``spp`` samples per pixel, and the render time (s) of each."""
 
     images: np.ndarray
     spp: int
     seconds: list[float]
-    variant: str
 
     @property
     def samples_per_s(self) -> float:
-        """Camera paths per second over all replicates (best-case: the first may include JIT)."""
+        """Camera paths per second over all replicates."""
         k, h, w, _ = self.images.shape
         return k * h * w * self.spp / sum(self.seconds)
+
+
+@dataclass
+class MitsubaRender(Replicates):
+    """Mitsuba's replicates (load excluded from the times; the first may include its JIT)."""
+
+    variant: str = ""
 
 
 def render_mitsuba(

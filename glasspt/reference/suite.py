@@ -35,7 +35,7 @@ from ..integrator.render import Renderer
 from ..scene.loader import parse_scene
 from ..scene.types import Scene
 from .compare import Comparison, compare_replicates
-from .mitsuba_render import MitsubaRender, render_mitsuba
+from .mitsuba_render import MitsubaRender, Replicates, render_mitsuba
 
 SCENES_DIR = Path(__file__).resolve().parents[2] / "scenes"
 """The repository's scene folder (the bunny's mesh); the suite runs from a source checkout."""
@@ -180,19 +180,10 @@ ALL_CASES: dict[str, ReferenceCase] = {**CASES, **MODEL_CASES}
 
 
 @dataclass
-class GlassptRender:
-    """Independent glasspt renders: ``images`` (K, H, W, 3), ``spp`` each, render seconds each
-    (compilation excluded)."""
+class GlassptRender(Replicates):
+    """glasspt's replicates (compilation excluded from the times, reported as ``compile_s``)."""
 
-    images: np.ndarray
-    spp: int
-    seconds: list[float]
-    compile_s: float
-
-    @property
-    def samples_per_s(self) -> float:
-        k, h, w, _ = self.images.shape
-        return k * h * w * self.spp / sum(self.seconds)
+    compile_s: float = 0.0
 
 
 def render_glasspt(scene: Scene, spp: int, replicates: int, *, width: int | None = None,
