@@ -163,6 +163,37 @@ def test_covariance_matches_ordinary_least_squares():
     np.testing.assert_allclose(np.diag(robust), np.diag(classical), rtol=0.15)
 
 
+def test_chunked_pixel_render_is_the_same_estimator(scene_file):
+    """The fit renders ``n_chunks`` chunks of samples in a loop (one compile for every spp): the
+    same sample indices, so the same paths and the same numbers (up to float summation order)
+    as the plain pixel render at that spp, in value and in the Kt tangent."""
+    import jax
+    import jax.numpy as jnp
+
+    import glasspt
+    from glasspt.integrator.render import Renderer
+    from glasspt.params import parse_params, set_vector
+
+    scene = glasspt.load_scene(scene_file)
+    r = Renderer(scene, rr_depth=scene.settings.max_depth + 1)
+    params = parse_params(["glass.Kt"], scene.materials, flag="--fit")
+    ids = jnp.arange(40, 200, 3, dtype=jnp.int32)
+    kt = jnp.asarray([0.7, 0.5, 0.3], jnp.float32)
+    sel = jax.lax.stop_gradient(set_vector(r.materials, params, kt))
+
+    def plain(x):
+        return r.render_pixels_jax(set_vector(r.materials, params, x), ids, 12, 3, select=sel)
+
+    def chunked(x):
+        return r.render_pixels_chunks_jax(set_vector(r.materials, params, x), ids, 4, jnp.int32(3), 3, select=sel)
+
+    v1, t1 = jax.jvp(plain, (kt,), (jnp.ones(3),))
+    v2, t2 = jax.jvp(chunked, (kt,), (jnp.ones(3),))
+    assert float(jnp.max(v1)) > 0 and float(jnp.max(jnp.abs(t1))) > 0
+    np.testing.assert_allclose(np.asarray(v2), np.asarray(v1), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(t2), np.asarray(t1), rtol=1e-4, atol=1e-6)
+
+
 @pytest.mark.slow
 def test_small_fit_recovers_ior_and_kt(scene_file, tmp_path):
     """32x32, a smooth glass sphere before a red/blue backdrop. Target: 1024 spp at the scene's

@@ -533,18 +533,50 @@ class Renderer:
         """
         ids = jnp.asarray(pixel_ids, jnp.int32)
         k = int(ids.shape[0])
-        devs = self.device_plan.devices
         total = jnp.zeros((k, 3), jnp.float32)
         for first, n in self.batches(spp, min(self.batch_paths, DEFAULT_BATCH_PATHS), npix=k):
-            per_device = n // len(devs) if self.device_plan.process_count == 1 else 0
-            if len(devs) > 1 and per_device > 0:
-                total = total + self._sharded_pixels(materials, ids, seed, first, per_device, select)
-                first, n = first + per_device * len(devs), n - per_device * len(devs)
-            if n > 0:
-                fn = self.pass_fn(n, roi=k)
-                total = total + fn(self.frame, materials, self.geometry, self.light_spheres, jnp.uint32(seed),
-                                   jnp.int32(first), select, None, ids)
+            total = total + self._pixel_passes_sum(materials, ids, seed, first, n, select)
         return total / spp
+
+    def render_pixels_chunks_jax(self, materials: DeviceMaterials, pixel_ids: Array, chunk: int,
+                                 n_chunks: int | Array, seed: int | Array = 0,
+                                 select: DeviceMaterials | None = None) -> Array:
+        """(K, 3) mean of ``n_chunks * chunk`` samples of the pixels ``pixel_ids``: the same
+        paths, so the same estimator, as :meth:`render_pixels_jax` at that spp (up to the order of
+        float additions), traced ``chunk`` samples per pixel at a time in a loop.
+
+        ``n_chunks`` may be a traced integer: one compiled function (and one forward-mode
+        Jacobian of it) then serves every spp that is a multiple of ``chunk``, where
+        :meth:`render_pixels_jax` compiles the path tracer again for each spp. This is what the
+        fit runs on (its scans, solves, weights and errors render at several spp).
+        """
+        ids = jnp.asarray(pixel_ids, jnp.int32)
+        k = int(ids.shape[0])
+        count = jnp.asarray(n_chunks, jnp.int32)
+
+        def body(c, total):
+            return total + self._pixel_passes_sum(materials, ids, seed, c * chunk, chunk, select)
+
+        total = jax.lax.fori_loop(0, count, body, jnp.zeros((k, 3), jnp.float32))
+        return total / (count * chunk).astype(jnp.float32)
+
+    def _pixel_passes_sum(self, materials: DeviceMaterials, ids: Array, seed, first: int | Array, n: int,
+                          select: DeviceMaterials | None) -> Array:
+        """(K, 3) sum of the ``n`` passes from sample index ``first`` (may be traced) over the pixels
+        ``ids``, split over the local devices when there are several."""
+        k = int(ids.shape[0])
+        devs = self.device_plan.devices
+        first = jnp.asarray(first, jnp.int32)
+        total = jnp.zeros((k, 3), jnp.float32)
+        per_device = n // len(devs) if self.device_plan.process_count == 1 else 0
+        if len(devs) > 1 and per_device > 0:
+            total = total + self._sharded_pixels(materials, ids, seed, first, per_device, select)
+            first, n = first + per_device * len(devs), n - per_device * len(devs)
+        if n > 0:
+            fn = self.pass_fn(n, roi=k)
+            total = total + fn(self.frame, materials, self.geometry, self.light_spheres, jnp.uint32(seed),
+                               first, select, None, ids)
+        return total
 
     def _sharded_pixels(self, materials: DeviceMaterials, ids: Array, seed, first: int, per_device: int,
                         select: DeviceMaterials | None) -> Array:
@@ -563,6 +595,6 @@ class Renderer:
         rep = PartitionSpec()
         sharded = jax.shard_map(body, mesh=mesh, in_specs=(PartitionSpec("batch"),) + (rep,) * 8, out_specs=rep,
                                 check_vma=False)
-        firsts = jnp.int32(first) + jnp.int32(per_device) * jnp.arange(len(devs), dtype=jnp.int32)
+        firsts = jnp.asarray(first, jnp.int32) + jnp.int32(per_device) * jnp.arange(len(devs), dtype=jnp.int32)
         return sharded(firsts, fn.mesh_leaves, self.frame, materials, self.geometry, self.light_spheres,
                        jnp.uint32(seed), select, ids)

@@ -22,7 +22,7 @@ from ..params import parse_params, set_vector
 from ..scene.types import Scene
 from .bounds import Bounds, bounds_for
 from .inputs import Target, load_mask, load_target, parse_inits, parse_ranges
-from .problem import CompiledResiduals, FitProblem
+from .problem import FIT_CHUNK_PATHS, CompiledResiduals, FitProblem, chunk_for
 from .solver import FitResult, initial_vector, run_fit
 
 __all__ = ["fit", "FitResult", "Bounds", "Target", "METHODS"]
@@ -161,7 +161,8 @@ def fit(
         raise UsageError(f"--ior-jacobian: expected fd or autodiff, got {ior_jacobian!r}")
     fd_steps = {i: IOR_FD_STEP for i, f in enumerate(fields) if f == "ior"} if ior_jacobian == "fd" else {}
 
-    compiled = CompiledResiduals(r, params, fd_steps, tgt.luminance_only)
+    compiled = CompiledResiduals(r, params, fd_steps, tgt.luminance_only,
+                                 chunk_for(spp, int(pixel_ids.size), FIT_CHUNK_PATHS))
 
     def factory(theta_start: np.ndarray, render_spp: int | None = None,
                 noise_weights: np.ndarray | None = None) -> FitProblem:

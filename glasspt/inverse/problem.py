@@ -33,64 +33,106 @@ from .bounds import Bounds
 from .inputs import Target
 
 
-class CompiledResiduals:
-    """The jit-compiled residual and residual-with-Jacobian functions of one fit, compiled once
-    per spp and shared by every :class:`FitProblem` of the fit (the scans, the solves, the
-    errors). The data (lobe-choice table, target, weights, pixel ids, seeds) are arguments, not
-    constants, so a new stage does not recompile and the persistent compilation cache serves
-    a fit of another target."""
+FIT_CHUNK_PATHS = 1 << 16  # most paths per traced chunk of a fit's renders (about the fastest size on CPU)
 
-    def __init__(self, renderer, params: list[Param], fd_steps: dict, luminance_only: bool) -> None:
+
+def chunk_for(spp: int, pixels: int, max_paths: int) -> int:
+    """Samples per pixel traced at a time by a fit of ``pixels`` pixels whose base spp is ``spp``:
+    the largest divisor of ``spp`` that keeps a chunk within ``max_paths`` paths."""
+    cap = max(1, max_paths // max(pixels, 1))
+    return max(d for d in range(1, spp + 1) if spp % d == 0 and d <= cap)
+
+
+def residual_of(img: Array, target: Array, w: Array, luminance_only: bool) -> Array:
+    """(K * C,) weighted residuals ``w * (model - target)`` of a (K, 3) render, the model being
+    its luminance for a Y-only target."""
+    model = luminance(img)[..., None] if luminance_only else img
+    return jnp.reshape(w * (model - target), (-1,))
+
+
+class CompiledResiduals:
+    """The jit-compiled residual and residual-with-Jacobian functions of one fit, shared by every
+    :class:`FitProblem` of the fit (the scans, the solves, the weights, the errors).
+
+    Renders trace ``chunk`` samples per pixel at a time in a loop whose count is an argument
+    (:meth:`Renderer.render_pixels_chunks_jax`), so one compile serves every spp of the fit; a
+    stage's spp is rounded up to a multiple of ``chunk`` (:meth:`spp_of`). The data (lobe-choice
+    table, target, weights, pixel ids, seeds) are arguments too, not constants, so a new stage
+    does not recompile and the persistent compilation cache serves a fit of another target."""
+
+    def __init__(self, renderer, params: list[Param], fd_steps: dict, luminance_only: bool, chunk: int) -> None:
         self.renderer = renderer
         self.params = list(params)
         self.fd_steps = dict(fd_steps)
         self.luminance_only = luminance_only
+        self.chunk = int(chunk)
         self._cache: dict[tuple, object] = {}
 
-    def _residual_fn(self, spp: int):
-        r, params, lum = self.renderer, self.params, self.luminance_only
+    def chunks_of(self, spp: int) -> int:
+        """Number of chunks of a render of at least ``spp`` samples per pixel."""
+        return max(1, -(-int(spp) // self.chunk))
 
-        def residual(theta, select, ids, target, w, seed):
-            img = r.render_pixels_jax(set_vector(r.materials, params, theta), ids, spp, seed, select=select)
-            model = luminance(img)[..., None] if lum else img
-            return jnp.reshape(w * (model - target), (-1,))
+    def spp_of(self, spp: int) -> int:
+        """The spp a render asked for ``spp`` gets: rounded up to a multiple of the chunk."""
+        return self.chunks_of(spp) * self.chunk
+
+    def _residual_fn(self):
+        """``(mats, select, ids, target, w, seed, n_chunks) -> r``: the residuals of a render with
+        the material table ``mats``."""
+        r, lum, chunk = self.renderer, self.luminance_only, self.chunk
+
+        def residual(mats, select, ids, target, w, seed, n_chunks):
+            img = r.render_pixels_chunks_jax(mats, ids, chunk, n_chunks, seed, select=select)
+            return residual_of(img, target, w, lum)
 
         return residual
 
-    def residual(self, spp: int):
-        """jit of ``(theta (P,), select, ids (K,), target (K, C), w (K, C), seed) -> r (K * C,)``."""
-        key = ("r", spp)
-        if key not in self._cache:
-            self._cache[key] = jax.jit(self._residual_fn(spp))
-        return self._cache[key]
+    def image(self):
+        """jit of ``(theta (P,), select, ids (K,), seed, n_chunks) -> (K, 3)``: the fitted pixels'
+        render (the residuals are a few array operations on it, see :func:`residual_of`)."""
+        if "image" not in self._cache:
+            r, params, chunk = self.renderer, self.params, self.chunk
+            self._cache["image"] = jax.jit(lambda theta, select, ids, seed, n_chunks: r.render_pixels_chunks_jax(
+                set_vector(r.materials, params, theta), ids, chunk, n_chunks, seed, select=select))
+        return self._cache["image"]
 
-    def residual_and_jacobian(self, spp: int, entries: tuple[int, ...] | None = None):
-        """jit of ``(theta, select, ids, target, w, seed, jac_seed) -> (r (N,), J (N, P))``: r at
-        ``seed``, J from renders at ``jac_seed`` (forward mode, central differences for the
+    def residual_and_jacobian(self, entries: tuple[int, ...] | None = None):
+        """jit of ``(theta, select, ids, target, w, seed, jac_seed, n_chunks) -> (r (N,), J (N, P))``:
+        r at ``seed``, J from renders at ``jac_seed`` (forward mode, central differences for the
         entries of ``fd_steps``; see :meth:`FitProblem.residual_and_jacobian`). Only the
         columns of ``entries`` (default all) are computed; the others are 0."""
-        key = ("rj", spp, entries)
+        key = ("rj", entries)
         if key in self._cache:
             return self._cache[key]
-        residual = self._residual_fn(spp)
-        fd_steps = self.fd_steps
+        residual = self._residual_fn()
+        fd_steps, params = self.fd_steps, self.params
+        offsets = np.cumsum([0] + [q.size for q in params])
 
-        def fn(theta, select, ids, target, w, seed, jac_seed):
+        def fn(theta, select, ids, target, w, seed, jac_seed, n_chunks):
             p = theta.shape[0]
             wanted = range(p) if entries is None else entries
-            ad = [k for k in wanted if k not in fd_steps]
-            res = lambda th, sd: residual(th, select, ids, target, w, sd)  # noqa: E731
-            r = res(theta, seed)
+            mats = set_vector(self.renderer.materials, params, theta)
+            res = lambda m, sd: residual(m, select, ids, target, w, sd, n_chunks)  # noqa: E731
+            r = res(mats, seed)
             jac = jnp.zeros((r.shape[0], p), r.dtype)
-            if ad:
-                eye = jnp.eye(p, dtype=theta.dtype)[jnp.asarray(ad, jnp.int32)]
-                cols = jax.vmap(lambda t: jax.jvp(lambda th: res(th, jac_seed), (theta,), (t,))[1])(eye)
-                jac = jac.at[:, jnp.asarray(ad, jnp.int32)].set(cols.T)
+            for param, lo in zip(params, offsets[:-1]):
+                cols = [k for k in range(lo, lo + param.size) if k in wanted and k not in fd_steps]
+                if not cols:
+                    continue
+                # Forward mode in this parameter's own field only: a tangent on the whole vector
+                # would reach ior's field too (as zeros, not symbolic zeros), and the tangents of
+                # every ray and hit point would then be computed, about 2.5x the cost.
+                x0 = theta[lo:lo + param.size]
+                of_x = lambda x, param=param: res(set_vector(mats, [param], x), jac_seed)  # noqa: E731
+                eye = jnp.eye(param.size, dtype=theta.dtype)[jnp.asarray([k - lo for k in cols], jnp.int32)]
+                tang = jax.vmap(lambda t, of_x=of_x, x0=x0: jax.jvp(of_x, (x0,), (t,))[1])(eye)
+                jac = jac.at[:, jnp.asarray(cols, jnp.int32)].set(tang.T)
             for k, h in fd_steps.items():
                 if k not in wanted:
                     continue
                 e = jnp.zeros(p, theta.dtype).at[k].set(h)
-                jac = jac.at[:, k].set((res(theta + e, jac_seed) - res(theta - e, jac_seed)) / (2.0 * h))
+                jac = jac.at[:, k].set((res(set_vector(mats, params, theta + e), jac_seed)
+                                        - res(set_vector(mats, params, theta - e), jac_seed)) / (2.0 * h))
             return r, jac
 
         self._cache[key] = jax.jit(fn)
@@ -125,27 +167,42 @@ class FitProblem:
         self._w = jnp.asarray(np.sqrt(w2), jnp.float32)
         self.n_residuals = int(ids.size * c)
         if self.compiled is None:
-            self.compiled = CompiledResiduals(self.renderer, self.params, self.fd_steps, self.target.luminance_only)
+            self.compiled = CompiledResiduals(self.renderer, self.params, self.fd_steps, self.target.luminance_only,
+                                              chunk_for(self.spp, ids.size, FIT_CHUNK_PATHS))
+        self.spp = self.compiled.spp_of(self.spp)
 
     @property
     def base(self) -> DeviceMaterials:
         return self.renderer.materials
 
     def image(self, theta: Array, seed: int | None = None, spp: int | None = None) -> Array:
-        """(K, 3) render of the fitted pixels at physical parameters ``theta`` (differentiable)."""
-        mats = set_vector(self.base, self.params, theta)
-        return self.renderer.render_pixels_jax(mats, self._ids, spp or self.spp,
-                                               self.seed if seed is None else seed, select=self.select)
+        """(K, 3) render of the fitted pixels at physical parameters ``theta``."""
+        return self.compiled.image()(jnp.asarray(theta, jnp.float32), self.select, self._ids,
+                                     jnp.uint32(self.seed if seed is None else seed),
+                                     jnp.int32(self.compiled.chunks_of(spp or self.spp)))
 
     def residual_of_image(self, img: Array) -> Array:
         """Residuals (K * C,) of a render (K, 3) of the fitted pixels."""
-        model = luminance(img)[..., None] if self.target.luminance_only else img
-        return jnp.reshape(self._w * (model - self._target), (-1,))
+        return residual_of(img, self._target, self._w, self.target.luminance_only)
 
     def residual(self, theta: Array, seed: int | None = None, spp: int | None = None) -> Array:
-        fn = self.compiled.residual(spp or self.spp)
-        return fn(jnp.asarray(theta, jnp.float32), self.select, self._ids, self._target, self._w,
-                  jnp.uint32(self.seed if seed is None else seed))
+        """Residuals (N,) at physical parameters ``theta``, from a render at ``seed`` (default the
+        solve's) and ``spp`` (default the problem's)."""
+        return self.residual_of_image(self.image(theta, seed, spp))
+
+    def render_film(self, theta: Array, seed: int, spp: int | None = None) -> np.ndarray:
+        """(H, W, 3) render of the whole film at ``theta``, by the fit's compiled pixel render run
+        over blocks of as many pixels as are fitted (no compile of its own)."""
+        r = self.renderer
+        k = int(self._ids.shape[0])
+        out = np.zeros((r.npix, 3), np.float32)
+        fn, th = self.compiled.image(), jnp.asarray(theta, jnp.float32)
+        n = jnp.int32(self.compiled.chunks_of(spp or self.spp))
+        for a in range(0, r.npix, k):
+            ids = np.minimum(np.arange(a, a + k), r.npix - 1)
+            block = np.asarray(fn(th, self.select, jnp.asarray(ids, jnp.int32), jnp.uint32(seed), n))
+            out[a:a + k] = block[:min(k, r.npix - a)]
+        return out.reshape(r.height, r.width, 3)
 
     def residual_and_jacobian(self, theta: Array, jac_seed: int | None = None,
                               entries: tuple[int, ...] | None = None) -> tuple[Array, Array]:
@@ -164,9 +221,10 @@ class FitProblem:
         theta adds 0.5 d Var[render] / d theta, which pulls a fit toward parameters that render
         with less noise (darker glass, in scene1, by far more than the standard errors).
         """
-        fn = self.compiled.residual_and_jacobian(self.spp, None if entries is None else tuple(entries))
+        fn = self.compiled.residual_and_jacobian(None if entries is None else tuple(entries))
         return fn(jnp.asarray(theta, jnp.float32), self.select, self._ids, self._target, self._w,
-                  jnp.uint32(self.seed), jnp.uint32(self.seed if jac_seed is None else jac_seed))
+                  jnp.uint32(self.seed), jnp.uint32(self.seed if jac_seed is None else jac_seed),
+                  jnp.int32(self.compiled.chunks_of(self.spp)))
 
     def loss(self, residual: Array) -> Array:
         """0.5 * mean of the squared residuals over the N = K * C fitted entries."""

@@ -51,7 +51,7 @@ import numpy as np
 import optimistix as optx
 
 from ..mathutil import luminance
-from ..params import Param, entry_names, get_vector, set_vector
+from ..params import Param, entry_names, get_vector
 from .bounds import Bounds
 from .problem import FitProblem
 from .weighting import noise_weights
@@ -408,8 +408,7 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
     loss = float(problem.loss(r))
     seed_check = problem.seed + 1 if check_seed is None else check_seed
     check_r = problem.residual(jnp.asarray(value, jnp.float32), seed=seed_check)
-    mats = set_vector(problem.base, problem.params, jnp.asarray(value, jnp.float32))
-    fitted, _ = problem.renderer.render(max(base_problem.spp, 16), seed_check, materials=mats)
+    fitted = problem.render_film(jnp.asarray(value, jnp.float32), seed_check, max(base_problem.spp, 16))
     renders += 2
     model = fitted if not problem.target.luminance_only else np.asarray(luminance(jnp.asarray(fitted)))[..., None]
     return FitResult(
