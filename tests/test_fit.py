@@ -11,7 +11,7 @@ import pytest
 
 from glasspt.cli import main
 from glasspt.inverse.bounds import bounds_for
-from glasspt.inverse.solver import covariance
+from glasspt.inverse.solver import covariance, parabola_minimum, parabola_minimum_stderr
 
 SCENE = """
 [film]
@@ -161,6 +161,29 @@ def test_covariance_matches_ordinary_least_squares():
     # relative standard deviation is sqrt((E[x^4] E[r^4] - 1) / n) = sqrt(8 / n) = 5.2%, so
     # 15% is a 3-sigma bound (the seed is fixed).
     np.testing.assert_allclose(np.diag(robust), np.diag(classical), rtol=0.15)
+
+
+def test_scan_minimum_stderr_matches_the_spread_of_minima():
+    """Each of K = 300 pixels has a loss 0.5 (a_p (x - 1.25) + e_p)^2 along x, e_p ~ N(0, 1), on
+    5 points: the minimum is the least-squares x, whose variance is 1 / sum a_p^2. Over 400
+    replicates (fixed seed) the mean estimated variance must match the spread of the minima;
+    the spread's own relative error is sqrt(2 / 399) = 7%, so 25% is a 3.5-sigma bound, and
+    the mean z^2 (relative error about sqrt(2 / 400) = 7% too) must be within 25% of 1."""
+    rng = np.random.default_rng(3)
+    x = np.linspace(1.22, 1.28, 5)
+    a = rng.normal(0.0, 10.0, 300)  # s.d. of the minimum 0.006, inside the 0.03 half-width
+    minima, variances = [], []
+    for _ in range(400):
+        e = rng.normal(0.0, 1.0, a.size)
+        per_pixel = 0.5 * (a[None, :] * (x[:, None] - 1.25) + e[None, :]) ** 2
+        minima.append(parabola_minimum(x, per_pixel.sum(1)))
+        variances.append(parabola_minimum_stderr(x, per_pixel) ** 2)
+    minima, variances = np.array(minima), np.array(variances)
+    truth = 1.0 / np.sum(a**2)
+    assert np.all(np.isfinite(variances))
+    assert abs(minima.var() / truth - 1.0) < 0.25
+    assert abs(variances.mean() / minima.var() - 1.0) < 0.25
+    assert abs(np.mean((minima - 1.25) ** 2 / variances) - 1.0) < 0.25
 
 
 def test_chunked_pixel_render_is_the_same_estimator(scene_file):

@@ -28,7 +28,7 @@ from .solver import FitResult, initial_vector, run_fit
 __all__ = ["fit", "FitResult", "Bounds", "Target", "METHODS"]
 
 METHODS = ("gauss-newton", "levenberg-marquardt")
-IOR_FD_STEP = 0.01  # central-difference step of the ior Jacobian column
+IOR_FD_STEP = 0.01  # forward-difference step of the ior Jacobian column
 
 
 def _as_items(d: dict | None) -> list[str]:
@@ -62,7 +62,7 @@ def fit(
     decorrelate: bool = True,
     ior_jacobian: str = "fd",
     weighted: bool = True,
-    polish_spp: int | None = 256,
+    polish_spp: int | None = 2048,
     out_dir: str | Path | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> FitResult:

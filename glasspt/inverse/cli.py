@@ -35,8 +35,9 @@ def add_fit_parser(sub) -> None:
     f.add_argument("--roi-threshold", type=float, default=0.5,
                    help="without --mask: fit pixels where at least this fraction of paths reach "
                         "a fitted material (default 0.5)")
-    f.add_argument("--polish-spp", type=int, default=256,
-                   help="spp of the last solver steps and the standard errors (default 256; 0: none)")
+    f.add_argument("--polish-spp", type=int, default=2048,
+                   help="spp of the last solver steps and the standard errors; the last ior scan runs at a "
+                        "quarter of it (default 2048; 0: none)")
     f.add_argument("--unweighted", action="store_true",
                    help="plain least squares (default: each pixel weighted by its inverse render variance)")
     f.add_argument("--out", help="output folder (default out/fit_SCENE)")

@@ -12,7 +12,7 @@ saves no work and only adds noise). At a fixed seed the residuals are then a smo
 theta except where a path changes its discrete structure (see :mod:`glasspt.gradcheck`).
 
 Jacobians come from forward mode: one ``jax.jvp`` of the render per parameter entry, vmapped
-(ior by central differences by default, see :meth:`FitProblem.residual_and_jacobian`). The
+(ior by forward differences by default, see :meth:`FitProblem.residual_and_jacobian`). The
 solver (:mod:`glasspt.inverse.solver`) wraps residuals and Jacobian in a ``jax.custom_jvp`` so
 that optimistix's linearisation stores the (N, P) Jacobian, not the path tracer's intermediates.
 """
@@ -33,6 +33,7 @@ from .bounds import Bounds
 from .inputs import Target
 
 
+SEPARABLE_FIELDS = ("Kt",)  # fields whose channel c reaches only channel c of the render
 FIT_CHUNK_PATHS = 1 << 16  # most paths per traced chunk of a fit's renders (about the fastest size on CPU)
 
 
@@ -98,7 +99,7 @@ class CompiledResiduals:
 
     def residual_and_jacobian(self, entries: tuple[int, ...] | None = None):
         """jit of ``(theta, select, ids, target, w, seed, jac_seed, n_chunks) -> (r (N,), J (N, P))``:
-        r at ``seed``, J from renders at ``jac_seed`` (forward mode, central differences for the
+        r at ``seed``, J from renders at ``jac_seed`` (forward mode, forward differences for the
         entries of ``fd_steps``; see :meth:`FitProblem.residual_and_jacobian`). Only the
         columns of ``entries`` (default all) are computed; the others are 0."""
         key = ("rj", entries)
@@ -115,6 +116,8 @@ class CompiledResiduals:
             res = lambda m, sd: residual(m, select, ids, target, w, sd, n_chunks)  # noqa: E731
             r = res(mats, seed)
             jac = jnp.zeros((r.shape[0], p), r.dtype)
+            r_jac = None  # the residuals at jac_seed, a by-product of forward mode
+            channel = jnp.arange(r.shape[0]) % target.shape[-1]
             for param, lo in zip(params, offsets[:-1]):
                 cols = [k for k in range(lo, lo + param.size) if k in wanted and k not in fd_steps]
                 if not cols:
@@ -124,15 +127,25 @@ class CompiledResiduals:
                 # every ray and hit point would then be computed, about 2.5x the cost.
                 x0 = theta[lo:lo + param.size]
                 of_x = lambda x, param=param: res(set_vector(mats, [param], x), jac_seed)  # noqa: E731
+                if param.field in SEPARABLE_FIELDS and target.shape[-1] == 3:
+                    # Kt's channel c changes only channel c of every path's throughput (Beer's
+                    # law per channel; lobe choices come from the frozen table): one tangent of
+                    # ones gives all three columns.
+                    r_jac, t = jax.jvp(of_x, (x0,), (jnp.ones_like(x0),))
+                    for k in cols:
+                        jac = jac.at[:, k].set(jnp.where(channel == k - lo, t, 0.0))
+                    continue
                 eye = jnp.eye(param.size, dtype=theta.dtype)[jnp.asarray([k - lo for k in cols], jnp.int32)]
-                tang = jax.vmap(lambda t, of_x=of_x, x0=x0: jax.jvp(of_x, (x0,), (t,))[1])(eye)
+                prim, tang = jax.vmap(lambda t, of_x=of_x, x0=x0: jax.jvp(of_x, (x0,), (t,)))(eye)
+                r_jac = prim[0]
                 jac = jac.at[:, jnp.asarray(cols, jnp.int32)].set(tang.T)
             for k, h in fd_steps.items():
                 if k not in wanted:
                     continue
+                if r_jac is None:
+                    r_jac = res(mats, jac_seed)
                 e = jnp.zeros(p, theta.dtype).at[k].set(h)
-                jac = jac.at[:, k].set((res(set_vector(mats, params, theta + e), jac_seed)
-                                        - res(set_vector(mats, params, theta - e), jac_seed)) / (2.0 * h))
+                jac = jac.at[:, k].set((res(set_vector(mats, params, theta + e), jac_seed) - r_jac) / h)
             return r, jac
 
         self._cache[key] = jax.jit(fn)
@@ -152,7 +165,7 @@ class FitProblem:
     seed: int
     select: DeviceMaterials  # the material table that makes the lobe choices
     pixel_ids: np.ndarray  # (K,) flat indices y * W + x of the pixels fitted (mask > 0)
-    fd_steps: dict = field(default_factory=dict)  # entry -> central-difference step (see below)
+    fd_steps: dict = field(default_factory=dict)  # entry -> forward-difference step (see below)
     noise_weights: np.ndarray | None = None  # (K, C) inverse-variance weights, mean 1 (weighting.py)
     compiled: CompiledResiduals | None = None  # shared by the fit's problems; made here if None
 
@@ -209,8 +222,9 @@ class FitProblem:
         """Residuals (N,) and their Jacobian (N, P) in theta, by forward mode; only the columns
         of ``entries`` (default all) are computed, the others are 0.
 
-        Entries in ``fd_steps`` (ior, by default) get central differences of the residuals at
-        that step, with the same seed at both ends, instead of forward mode: the forward-mode
+        Entries in ``fd_steps`` (ior, by default) get forward differences of the residuals over
+        that step, with the same seed at both ends, instead of forward mode (the render at
+        theta is forward mode's by-product, so a column costs one render): the forward-mode
         derivative in ior leaves out the edges (of the scene seen through the glass) that move as
         ior bends the rays, a bias that pulls a fit off by several standard errors; a
         difference across a step sees those edges cross pixels.

@@ -9,7 +9,9 @@
    while its lowest point is at one end), and placed at the minimum of a parabola through the
    lowest five. The scanned loss is the cross product
    0.5 mean(r_A r_B) of two independent renders: unbiased for the noise-free loss, unlike the
-   same-seed loss, whose render-noise term depends on ior. An ``--init`` ior is not scanned.
+   same-seed loss, whose render-noise term depends on ior. The 9-point scans are profiled
+   over the other entries (see _scan_ior): at fixed Kt the minimum in ior moves with Kt's
+   error. An ``--init`` ior is not scanned.
 3. Weights. From here on each residual is weighted by the inverse of its render variance,
    estimated from independent renders at the scanned start (generalised least squares, see
    weighting.py): the noisiest pixels (the light's reflection, caustics) no longer dominate.
@@ -19,22 +21,29 @@
    independent one (see problem.py); no step may change an unconstrained variable by more than
    1.5 (a colour channel from 0.5 to 0.82). It stops when optimistix's own test is met, after two
    accepted steps that move every parameter by less than ``xtol``, or after ``max_steps``.
-   Then a last, narrower scan refines each ior at that solution, and the other entries are
-   solved once more at the refined ior. ior is not a solver variable:
-   its derivative through a render is noisy where edges are seen through the glass (the
-   forward-mode one also misses their motion), too noisy for a Gauss-Newton step to move it.
+   Then a last, narrower scan refines each ior at that solution (at a quarter of the polish's
+   spp when there is one), profiled over the other entries, which move with it; without a
+   polish they are solved once more at the refined ior. ior is
+   not a solver variable: at a fixed seed the loss along ior is jagged at the scale of a few
+   thousandths (edges seen through the glass cross pixels), so a Gauss-Newton step with a
+   finite-difference column wanders by about that much and never settles, where the parabola
+   through the scan's points averages over its width.
 5. Polish. With ``polish_spp``, the other entries get a few more steps at that spp (only the
-   fitted pixels are rendered, so many spp are affordable): the solve's own render noise sets
-   the error of a weakly absorbing channel (Kt near 1), and it falls as 1/sqrt(spp).
-6. Errors. At the solution, from the Jacobian in the physical parameters (ior by a central
-   difference) and the residuals r: the classical ``s^2 A^-1`` with s^2 = |r|^2 / (N - P), and
-   the robust (sandwich) ``A^-1 B A^-1``, B = sum over pixels of g g^T, g = J_pixel^T r_pixel
-   (a pixel's channels share their paths, so a pixel is the unit of independent noise). A is
-   the symmetrised cross product of two Jacobians from independent renders, (J_1^T J_2 +
-   J_2^T J_1) / 2, whose expectation is the noise-free J^T J; J^T J of one render's Jacobian
-   adds the Jacobian's own noise and makes the errors too small (ior's above all: its column of
-   finite differences is noisy). The robust one is reported:
-   render noise is far from uniform over an image of glass.
+   fitted pixels are rendered, so many spp are affordable), until the next step would move
+   each by less than 0.2 of its standard error: the solve's own render noise sets the error of
+   a weakly absorbing channel (Kt near 1), and it falls as 1/sqrt(spp).
+6. Errors. At the solution, from the Jacobian in the physical parameters (ior by a forward
+   difference, at the refining scans' spp) and the residuals r: the classical ``s^2 A^-1``
+   with s^2 = |r|^2 / (N - P), and the robust (sandwich) ``A^-1 B A^-1``, B = sum over pixels
+   of g g^T, g = J_pixel^T r_pixel (a pixel's channels share their paths, so a pixel is the
+   unit of independent noise). A is the symmetrised cross product of two Jacobians from
+   independent renders, (J_1^T J_2 + J_2^T J_1) / 2, whose expectation is the noise-free
+   J^T J; J^T J of one render's Jacobian adds the Jacobian's own noise and makes the errors too
+   small. The robust one is reported: render noise is far from uniform over an image of
+   glass. A scanned ior's variance is replaced by that of its last scan's parabola minimum
+   (:func:`parabola_minimum_stderr`, which holds the target's noise and the scan's own), and
+   the other entries keep their Jacobian distribution given ior: their errors then carry
+   ior's through their correlation with it (Kt[0] of scene1 above all).
 7. Check. The loss at the solution with a fresh seed is reported next to the solve's.
 """
 
@@ -128,59 +137,119 @@ def covariance(jac: np.ndarray, r: np.ndarray, channels: int,
 
 
 FINE_POINTS = 9
+FINAL_SCAN_POLISH_DIVISOR = 4  # the last ior scan renders at polish_spp / this (at least the refining spp)
 MAX_DZ = 1.5  # largest change of any unconstrained entry in one step
 Z_LIMIT = 12.0  # |z| beyond this is within 6e-6 of a range's end: the solve stops there
 FINE_SPP_FACTOR = 4  # the refining scans render this many times the solve's spp
-POLISH_MAX_DZ = 0.5  # step cap of the polish, which starts near the solution
+POLISH_MAX_DZ = 1.0  # step cap of the polish, which starts near the solution
 POLISH_STEPS = 6
+POLISH_STOP_STDERR = 0.2  # the polish stops once its next step is below this many standard errors
 ERROR_SEED_OFFSET = 2_000_029  # the errors' second Jacobian seed, after the solve's jac_seed
+PROFILE_SEED_OFFSET = 3_000_017  # seed of the profiled scans' Jacobian, after the solve's seed
 WEIGHT_SPP = 64  # spp of each render of the weights' variance estimate
 WEIGHT_SEEDS = 16  # renders of the weights' variance estimate
+
+
+def _parabola_window(y: np.ndarray) -> slice:
+    """The (up to) 5 points around the lowest ``y`` that the parabola is fitted to."""
+    i = int(np.argmin(y))
+    return slice(max(0, i - 2), min(len(y), i + 3))
 
 
 def parabola_minimum(x: np.ndarray, y: np.ndarray) -> float:
     """Minimum of the least-squares parabola through the 5 points around the lowest ``y``
     (the lowest point itself if the parabola opens downward or its vertex leaves them)."""
-    i = int(np.argmin(y))
-    a, b = max(0, i - 2), min(len(x), i + 3)
-    xs, ys = np.asarray(x[a:b], np.float64), np.asarray(y[a:b], np.float64)
+    w = _parabola_window(y)
+    xs, ys = np.asarray(x[w], np.float64), np.asarray(y[w], np.float64)
     if len(xs) >= 3:
         c2, c1, _ = np.polyfit(xs, ys, 2)
         if c2 > 0:
             v = -c1 / (2.0 * c2)
             if xs.min() <= v <= xs.max():
                 return float(v)
-    return float(x[i])
+    return float(x[int(np.argmin(y))])
+
+
+def parabola_minimum_stderr(x: np.ndarray, per_pixel: np.ndarray) -> float:
+    """Standard error of :func:`parabola_minimum` of the loss ``per_pixel.sum(1)`` along ``x``,
+    from its pixels' contributions ``per_pixel`` (points, K) (NaN where there is no vertex).
+
+    The vertex v = -c1 / (2 c2) of the parabola fitted to L = sum over pixels of l_p is, to first
+    order, v + a . dL with a = -(M_1 + 2 v M_0) / (2 c2) (M the least-squares map from L to
+    (c2, c1, c0)): a sum over pixels of u_p = a . l_p, and the u_p sum to exactly 0 at the
+    vertex. Pixels carry independent noise (render and target), so Var(v) is estimated by
+    sum_p u_p^2: the sandwich of an M-estimator whose estimating equation is the smoothed
+    slope of the loss. It holds every noise the scan sees, the target's included."""
+    total = per_pixel.sum(axis=1)
+    w = _parabola_window(total)
+    xs = np.asarray(x[w], np.float64)
+    if len(xs) < 3:
+        return float("nan")
+    m = np.linalg.pinv(np.stack([xs**2, xs, np.ones_like(xs)], axis=1))  # (3, n): L -> (c2, c1, c0)
+    c2, c1, _ = m @ total[w]
+    if not c2 > 0:
+        return float("nan")
+    v = -c1 / (2.0 * c2)
+    if not xs.min() <= v <= xs.max():
+        return float("nan")
+    a = -(m[1] + 2.0 * v * m[0]) / (2.0 * c2)
+    u = a @ np.asarray(per_pixel[w], np.float64)
+    return float(np.sqrt(np.sum(u**2)))
 
 
 def _scan_ior(problem: FitProblem, theta: np.ndarray, k: int, values: np.ndarray, jac_seed: int | None,
-              progress: Callable[[str], None] | None) -> tuple[np.ndarray, np.ndarray]:
-    """Loss at each of ``values`` of entry ``k``. With ``jac_seed`` the loss is the cross
-    product 0.5 mean(r_A r_B) of two independent renders, an unbiased estimate of the noise-free
-    loss (plus a constant), which the same-seed loss is not (see problem.py)."""
+              progress: Callable[[str], None] | None, profile: np.ndarray | None = None,
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """Loss at each of ``values`` of entry ``k``, each fitted pixel's part of it (points, K) and,
+    with ``profile``, the step of the other entries at each point (points, F).
+
+    With ``jac_seed`` the loss is the cross product 0.5 mean(r_A r_B) of two independent
+    renders, an unbiased estimate of the noise-free loss (plus a constant), which the same-seed
+    loss is not (see problem.py). ``profile`` (N, F), the Jacobian of F other entries (from a
+    third, independent render), makes it the profile loss: each residual vector is first
+    projected off those columns, r - J (J^+ r), which is the residual after a linearised
+    least-squares step J^+ r of the other entries at that point. Its minimum is then the joint
+    estimate of entry ``k``, free of the bias that the others' errors give a scan at fixed
+    values (ior and Kt[0] of scene1 correlate at about -0.6)."""
     points = len(values)
-    losses = np.zeros(points)
+    per_pixel = np.zeros((points, problem.pixel_ids.size))
+    channels = problem.target.pixels.shape[-1]
+    pinv = None if profile is None else np.linalg.pinv(np.asarray(profile, np.float64))
+    steps = None if profile is None else np.zeros((points, profile.shape[1]))
+
+    def project(r: np.ndarray, i: int) -> np.ndarray:
+        if pinv is None:
+            return r
+        step = -(pinv @ r)
+        steps[i] += 0.5 * step if jac_seed is not None else step
+        return r + profile @ step
+
     for i, v in enumerate(values):
         t = theta.copy()
         t[k] = v
         th = jnp.asarray(t, jnp.float32)
-        r_a = problem.residual(th)
-        r_b = r_a if jac_seed is None else problem.residual(th, seed=jac_seed)
-        losses[i] = 0.5 * float(jnp.sum(r_a * r_b)) / problem.n_residuals
+        r_a = np.asarray(problem.residual(th), np.float64)
+        r_b = r_a if jac_seed is None else np.asarray(problem.residual(th, seed=jac_seed), np.float64)
+        p_a = project(r_a, i)
+        p_b = p_a if jac_seed is None else project(r_b, i)
+        per_pixel[i] = 0.5 * (p_a * p_b).reshape(-1, channels).sum(axis=1) / problem.n_residuals
         if progress is not None:
-            progress(f"scan {i + 1}/{points}: ior {v:.4f}  loss {losses[i]:.6g}")
-    return values, losses
+            progress(f"scan {i + 1}/{points}: ior {v:.4f}  loss {per_pixel[i].sum():.6g}")
+    return values, per_pixel.sum(axis=1), per_pixel, steps
 
 
 def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[int], *, max_steps: int,
            xtol: float, method: str, jac_seed: int | None, names: list[str], t_start: float,
            first_step: int, progress, on_iteration, max_dz: float = MAX_DZ,
-           scale_problem: FitProblem | None = None,
-           small_steps_to_stop: int = 2) -> tuple[np.ndarray, list[Iteration], str]:
+           scale_problem: FitProblem | None = None, small_steps_to_stop: int = 2,
+           step_below_stderr: float | None = None) -> tuple[np.ndarray, list[Iteration], str]:
     """Solve for the entries ``free`` of the parameter vector, the others held at ``start``.
 
     The column scaling comes from ``scale_problem``'s Jacobian (default ``problem``'s): a cheaper,
-    lower-spp problem does as well, since the scaling only has to be about right."""
+    lower-spp problem does as well, since the scaling only has to be about right. With
+    ``step_below_stderr`` the solve also stops, at the proposed point, as soon as the next step
+    would move every entry by less than that fraction of its standard error (from the last
+    Jacobian and residuals): further steps change nothing that the errors could resolve."""
     free_idx = jnp.asarray(free, jnp.int32)
     z_start = bounds.to_z(start)
     z_full = jnp.asarray(z_start)
@@ -208,9 +277,12 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
     def host_residual(theta):
         return np.asarray(problem.residual(theta), np.float32)
 
+    last_eval: dict[str, np.ndarray] = {}
+
     def host_residual_and_jacobian(theta):
         r, jac = problem.residual_and_jacobian(theta, jac_seed, tuple(free))
-        return np.asarray(r, np.float32), np.asarray(jac, np.float32)
+        last_eval["r"], last_eval["jac"] = np.asarray(r, np.float32), np.asarray(jac, np.float32)
+        return last_eval["r"], last_eval["jac"]
 
     @jax.custom_jvp
     def residual_y(y):
@@ -273,6 +345,14 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
         if bool(done):
             stop_reason = "optimistix: converged"
             break
+        if step_below_stderr is not None and "jac" in last_eval:
+            se = np.sqrt(np.maximum(np.diag(covariance(last_eval["jac"][:, free], last_eval["r"],
+                                                       problem.target.pixels.shape[-1])[0]), 0.0))
+            theta_next = np.asarray(bounds.to_theta(z_of(state.y_eval)), np.float64)
+            if np.all(np.abs(theta_next[free] - theta_acc[free]) < step_below_stderr * se):
+                y = state.y_eval
+                stop_reason = f"the next step is below {step_below_stderr:g} standard errors in every parameter"
+                break
         if accepted and prev_accepted is not None:
             small = bool(np.all(np.abs(theta_acc - prev_accepted) < xtol))
             small_steps = small_steps + 1 if small else 0
@@ -300,7 +380,7 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
     ``prefit_steps`` solver steps at the initial ior, the ior is scanned and refined, the other
     entries are solved with it held, and a last finer scan refines the ior at their solution.
     With ``weighted``, residuals are weighted by inverse variance from the scanned start on.
-    With ``polish_spp``, the entries other than ior then get up to ``polish_steps`` more
+    With ``polish_spp``, every entry (ior too) then gets up to ``polish_steps`` more
     solver steps at that spp, and the errors come from renders at that spp.
     """
     t_start = time.perf_counter()
@@ -308,6 +388,8 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
     theta = np.asarray(theta_init, np.float64).copy()
     renders = 0
     scan: dict[str, dict[str, list[float]]] = {}
+    scan_stderr: dict[int, float] = {}  # entry -> standard error of its last refined scan's minimum
+    jacobians = 0  # render + Jacobian evaluations outside the solver steps (the profiled scans')
     iterations: list[Iteration] = []
     base_problem = problem_factory(theta)
     jac_seed = base_problem.seed + 1_000_003 if decorrelate else None
@@ -319,27 +401,45 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
     fine_spp = base_problem.spp * FINE_SPP_FACTOR
     fine_problem = problem_factory(theta, fine_spp) if scan_entries else None
 
-    def refine(k: int, half_width: float, tag: str) -> None:
-        """Scan FINE_POINTS values across theta[k] +- half_width; while the lowest is at an end
-        of the window (and the range goes on), move the window there (at most 4 moves)."""
-        nonlocal renders
+    def refine(k: int, half_width: float, tag: str, scan_problem: FitProblem, points: int = FINE_POINTS) -> None:
+        """Scan ``points`` values across theta[k] +- half_width, profiled over the other entries
+        (see _scan_ior; their Jacobian from one render at the window's centre); while the lowest
+        is at an end of the window (and the range goes on), move the window there (at most 4
+        moves). theta[k] goes to the parabola's minimum, the others to their step there."""
+        nonlocal renders, jacobians
         lo, hi = bounds.lo[k] + 1e-3, bounds.hi[k] - 1e-3
         centre = theta[k]
         all_v, all_l = [], []
         for _ in range(5):
-            fine = np.linspace(max(lo, centre - half_width), min(hi, centre + half_width), FINE_POINTS)
-            f_values, f_losses = _scan_ior(fine_problem, theta, k, fine, jac_seed, progress)
-            renders += FINE_POINTS * per_point
+            fine = np.linspace(max(lo, centre - half_width), min(hi, centre + half_width), points)
+            profile = None
+            if others:
+                t = theta.copy()
+                t[k] = centre
+                _, jac = scan_problem.residual_and_jacobian(jnp.asarray(t, jnp.float32),
+                                                            scan_problem.seed + PROFILE_SEED_OFFSET, tuple(others))
+                profile = np.asarray(jac, np.float64)[:, others]
+                jacobians += 1
+            f_values, f_losses, f_pixels, f_steps = _scan_ior(scan_problem, theta, k, fine, jac_seed, progress,
+                                                              profile)
+            renders += points * per_point
             all_v.append(f_values)
             all_l.append(f_losses)
             i = int(np.argmin(f_losses))
-            at_end = (i == 0 and fine[0] > lo) or (i == FINE_POINTS - 1 and fine[-1] < hi)
+            at_end = (i == 0 and fine[0] > lo) or (i == points - 1 and fine[-1] < hi)
             if not at_end:
                 break
             centre = fine[i]
         theta[k] = parabola_minimum(f_values, f_losses)
+        scan_stderr[k] = parabola_minimum_stderr(f_values, f_pixels)
+        if f_steps is not None:
+            step = np.array([np.interp(theta[k], f_values, f_steps[:, j]) for j in range(len(others))])
+            lo_o, hi_o = bounds.lo[others], bounds.hi[others]
+            margin = 1e-4 * np.where(np.isfinite(hi_o - lo_o), hi_o - lo_o, 1.0)
+            theta[others] = np.clip(theta[others] + step, lo_o + margin, hi_o - margin)
         scan.setdefault(names[k], {})[tag] = {"values": np.concatenate(all_v).tolist(),
-                                              "loss": np.concatenate(all_l).tolist(), "minimum": float(theta[k])}
+                                              "loss": np.concatenate(all_l).tolist(), "minimum": float(theta[k]),
+                                              "stderr": scan_stderr[k], "profiled": f_steps is not None}
 
     if scan_entries:
         if others and prefit_steps > 0:
@@ -350,12 +450,12 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
         scan_problem = problem_factory(theta)
         for k in scan_entries:
             lo, hi = bounds.lo[k], bounds.hi[k]
-            values, losses = _scan_ior(scan_problem, theta, k, np.linspace(lo, hi, scan_points + 2)[1:-1],
-                                       jac_seed, progress)
+            values, losses, _, _ = _scan_ior(scan_problem, theta, k, np.linspace(lo, hi, scan_points + 2)[1:-1],
+                                          jac_seed, progress)
             renders += scan_points * per_point
             theta[k] = values[int(np.argmin(losses))]
             scan[names[k]] = {"coarse": {"values": values.tolist(), "loss": losses.tolist()}}
-            refine(k, (hi - lo) / (scan_points + 1), "fine")
+            refine(k, (hi - lo) / (scan_points + 1), "fine", fine_problem)
     start = theta.copy()
 
     # Inverse-variance weights, from independent renders at the scanned start (weighting.py).
@@ -375,9 +475,13 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
         solves += 1
     if scan_entries:
         fine_problem = problem_factory(theta, fine_spp, weights)
+        final_spp = max(fine_spp, (polish_spp or 0) // FINAL_SCAN_POLISH_DIVISOR)
+        final_problem = problem_factory(theta, final_spp, weights) if final_spp != fine_spp else fine_problem
+        if progress is not None:
+            progress(f"final ior scan at {final_problem.spp} spp")
         for k in scan_entries:
-            refine(k, 0.25 * (bounds.hi[k] - bounds.lo[k]) / (scan_points + 1), "final")
-        if others:  # the other entries again, at the refined ior
+            refine(k, 0.25 * (bounds.hi[k] - bounds.lo[k]) / (scan_points + 1), "final", final_problem)
+        if others and not polish_spp:  # the other entries again, at the refined ior (else the polish does)
             theta, its, stop_reason = _solve(problem, bounds, theta, others,
                                              max_steps=max_steps, first_step=len(iterations), **kw)
             iterations += its
@@ -387,24 +491,50 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
         free = others if scan_entries else list(range(len(names)))
         if free:
             if progress is not None:
-                progress(f"polish: {', '.join(names[k] for k in free)} at {polish_spp} spp")
+                progress(f"polish: {', '.join(names[k] for k in free)} at {polish.spp} spp")
             theta, its, stop_reason = _solve(polish, bounds, theta, free, max_steps=polish_steps,
                                              first_step=len(iterations), max_dz=POLISH_MAX_DZ,
-                                             scale_problem=problem, small_steps_to_stop=1, **kw)
+                                             scale_problem=problem, small_steps_to_stop=1,
+                                             step_below_stderr=POLISH_STOP_STDERR, **kw)
             iterations += its
             solves += 1
         problem = polish
     value = theta.copy()
 
     th_value = jnp.asarray(value, jnp.float32)
-    r, jac = problem.residual_and_jacobian(th_value, jac_seed)
-    jac_other = None
-    if jac_seed is not None:
-        _, jac_other = problem.residual_and_jacobian(th_value, jac_seed + ERROR_SEED_OFFSET)
+    scanned_only = scan_entries  # entries estimated by a scan
+    solved = [k for k in range(len(names)) if k not in scanned_only]
+    # A scanned-only entry's column (forward differences) at the refining scans' spp, the others at
+    # the final problem's: each column is an unbiased estimate of the noise-free derivative, and
+    # the ior column is only needed for the regression of the others on ior (below).
+    col_problem = fine_problem if scanned_only else None
+
+    def jacobian_at(seed_j: int | None) -> tuple[np.ndarray, np.ndarray]:
+        if solved:
+            r_j, j = problem.residual_and_jacobian(th_value, seed_j, tuple(solved))
+        else:
+            r_j, j = problem.residual(th_value), np.zeros((problem.n_residuals, len(names)))
+        j = np.array(j, np.float64)
+        if col_problem is not None:
+            _, j_scan = col_problem.residual_and_jacobian(th_value, seed_j, tuple(scanned_only))
+            j[:, scanned_only] = np.asarray(j_scan, np.float64)[:, scanned_only]
+        return np.asarray(r_j, np.float64), j
+
+    r, jac = jacobian_at(jac_seed)
+    jac_other = None if jac_seed is None else jacobian_at(jac_seed + ERROR_SEED_OFFSET)[1]
     channels = problem.target.pixels.shape[-1]
-    cov_robust, cov_classical = covariance(np.asarray(jac), np.asarray(r), channels,
-                                           None if jac_other is None else np.asarray(jac_other))
-    one_jacobian, _ = covariance(np.asarray(jac), np.asarray(r), channels)
+    cov_robust, cov_classical = covariance(jac, r, channels, jac_other)
+    one_jacobian, _ = covariance(jac, r, channels)
+    stderr_jacobian = np.sqrt(np.maximum(np.diag(cov_robust), 0.0))
+    # A scanned-only ior's variance is that of its scan's parabola minimum (parabola_minimum_stderr),
+    # not the Jacobian's, which describes a Gauss-Newton estimate at the final spp that ior never
+    # had. The others keep their distribution given ior: C += (v - C_kk) b b^T, b = C[:, k] / C_kk.
+    for k in scanned_only:
+        v = scan_stderr.get(k, float("nan"))
+        for cov in (cov_robust, cov_classical):
+            if np.isfinite(v) and cov[k, k] > 0:
+                b = cov[:, k] / cov[k, k]
+                cov += (v**2 - cov[k, k]) * np.outer(b, b)
     loss = float(problem.loss(r))
     seed_check = problem.seed + 1 if check_seed is None else check_seed
     check_r = problem.residual(jnp.asarray(value, jnp.float32), seed=seed_check)
@@ -417,11 +547,13 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
         stderr_classical=np.sqrt(np.maximum(np.diag(cov_classical), 0.0)),
         covariance=cov_robust, loss=loss, check_loss=float(problem.loss(check_r)),
         iterations=iterations, scan=scan, renders=renders,
-        jacobians=len(iterations) + solves + (2 if jac_other is not None else 1),
+        jacobians=jacobians + len(iterations) + solves + (2 if jac_other is not None else 1),
         wall_s=time.perf_counter() - t_start, stop_reason=stop_reason,
         pixels_fitted=int(problem.pixel_ids.size), fitted_image=fitted,
         residual_image=(model - problem.target.pixels).astype(np.float32),
-        extra={"stderr_one_jacobian": np.sqrt(np.maximum(np.diag(one_jacobian), 0.0)).tolist()},
+        extra={"stderr_one_jacobian": np.sqrt(np.maximum(np.diag(one_jacobian), 0.0)).tolist(),
+               "stderr_jacobian": stderr_jacobian.tolist(),
+               "stderr_scan": {names[k]: scan_stderr.get(k, float("nan")) for k in scan_entries}},
     )
 
 
