@@ -1,6 +1,6 @@
 """Coverage of the fit's standard errors: do they cover the truth at their nominal rate?
 
-    python experiments/fit_coverage.py [--size 64] [--spp 32] [--polish-spp 256]
+    python experiments/fit_coverage.py [--size 64] [--spp 32] [--polish-spp 2048]
                                        [--target-spp 1024] [--targets 10]
 
 Scene1's red sphere (ior 1.25, Kt (0.9, 0.1, 0.1)). ``--targets`` targets are rendered with
@@ -9,7 +9,9 @@ solve's seed changed too, so target noise and fit noise are both fresh. For each
 fraction of fits whose error is within 1 and 2 reported standard errors (nominal 68.3% and
 95.4%), and the mean of z^2 = (error / s.e.)^2 (1 for calibrated errors; with n fits its
 standard deviation is about sqrt(2 / n)). The same for the errors from one Jacobian instead of
-two independent ones. Writes docs/img/fit_coverage.json and prints the README table.
+two independent ones, and for the Jacobian's errors before ior's is replaced by its scan's
+(the reported ones, see glasspt/inverse/solver.py). Writes docs/img/fit_coverage.json and
+prints the README table.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=64)
     ap.add_argument("--spp", type=int, default=32)
-    ap.add_argument("--polish-spp", type=int, default=256)
+    ap.add_argument("--polish-spp", type=int, default=2048)
     ap.add_argument("--target-spp", type=int, default=1024)
     ap.add_argument("--targets", type=int, default=10)
     args = ap.parse_args()
@@ -49,13 +51,14 @@ def main() -> None:
                           width=args.size, height=args.size)
         row = {"target_seed": 50_000 + i, "value": res.value.tolist(), "stderr": res.stderr.tolist(),
                "stderr_one_jacobian": res.extra["stderr_one_jacobian"],
+               "stderr_jacobian": res.extra["stderr_jacobian"],
                "error": (res.value - TRUTH).tolist(), "pixels": res.pixels_fitted,
                "wall_s": time.perf_counter() - t0}
         rows.append(row)
         print(json.dumps(row), flush=True)
     err = np.array([r["error"] for r in rows])
     summary = {}
-    for key in ("stderr", "stderr_one_jacobian"):
+    for key in ("stderr", "stderr_jacobian", "stderr_one_jacobian"):
         z = err / np.array([r[key] for r in rows])
         summary[key] = {"within_1": np.mean(np.abs(z) <= 1, axis=0).tolist(),
                         "within_2": np.mean(np.abs(z) <= 2, axis=0).tolist(),
@@ -67,7 +70,8 @@ def main() -> None:
     (ROOT / "docs" / "img" / "fit_coverage.json").write_text(json.dumps(out, indent=1))
     print("| errors from | entry | rms error | mean s.e. | within 1 s.e. (68%) | within 2 s.e. (95%) | mean z^2 (1) |")
     print("|---|---|---|---|---|---|---|")
-    for key, label in (("stderr", "two Jacobians (reported)"), ("stderr_one_jacobian", "one Jacobian")):
+    for key, label in (("stderr", "reported (ior from its scan)"), ("stderr_jacobian", "two Jacobians only"),
+                       ("stderr_one_jacobian", "one Jacobian")):
         s = summary[key]
         mean_se = np.mean([r[key] for r in rows], axis=0)
         for k, name in enumerate(NAMES):

@@ -11,13 +11,14 @@ uses) are rendered again at ``--roi-target-spp``, so that the target's own noise
 to the fit's (:func:`make_target`; cached under experiments/.cache). Each fit starts from one of ``--starts`` guesses spread over ior in [1.1, 2.0] and Kt in
 [0.2, 0.95] (the ior guess does not change the scan, which always covers (1, 3); the Kt guess
 is where the solve starts). The same fits are repeated on the target with Gaussian noise of
-standard deviation ``--noise`` times the target's mean added. Writes
+standard deviation ``--noise`` times the target's mean added (``--noise 0``: none). Writes
 docs/img/fit_recovery_SCENE.json and prints the table for the README.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import time
 from pathlib import Path
@@ -33,10 +34,16 @@ MATERIAL = {"scene1": "glass_red", "scene2": "glass_pink"}
 
 
 def starts(n: int) -> list[tuple[float, float]]:
-    rng = np.random.default_rng(7)
-    ior = np.linspace(1.1, 2.0, n)
-    kt = rng.uniform(0.2, 0.95, n)
-    return list(zip(ior.tolist(), kt.tolist()))
+    """``n`` guesses (ior, Kt) spread evenly over ior in [1.1, 2.0] and Kt in [0.2, 0.95]."""
+    return list(zip(np.linspace(1.1, 2.0, n).tolist(), np.linspace(0.2, 0.95, n).tolist()))
+
+
+def with_ior(scene, mat: str, ior: float):
+    """A copy of ``scene`` whose material ``mat`` has index ``ior``: the fit's starting ior (an
+    ``--init`` ior would not be scanned), where its Kt prefit runs."""
+    guess = copy.deepcopy(scene)
+    guess.materials.ior[guess.materials.index(mat)] = ior
+    return guess
 
 
 def make_target(scene, mat: str, size: int, spp: int, roi_spp: int, seed: int = 424242) -> np.ndarray:
@@ -84,10 +91,10 @@ def main() -> None:
     noisy = target + np.random.default_rng(1).normal(0.0, args.noise * float(target.mean()), target.shape)
     noisy = np.maximum(noisy, 0.0).astype(np.float32)
     rows = []
-    for label, tgt in (("clean", target), ("noisy", noisy)):
+    for label, tgt in (("clean", target), ("noisy", noisy))[:2 if args.noise > 0 else 1]:
         for ior0, kt0 in starts(args.starts):
             t0 = time.perf_counter()
-            res = glasspt.fit(scene, tgt, [f"{mat}.ior", f"{mat}.Kt"], init={f"{mat}.Kt": kt0},
+            res = glasspt.fit(with_ior(scene, mat, ior0), tgt, [f"{mat}.ior", f"{mat}.Kt"], init={f"{mat}.Kt": kt0},
                               spp=args.spp, polish_spp=args.polish_spp, seed=0,
                               width=args.size, height=args.size)
             row = {"target": label, "start_ior": ior0, "start_kt": kt0, "value": res.value.tolist(),

@@ -239,6 +239,11 @@ def test_small_fit_recovers_ior_and_kt(scene_file, tmp_path):
     err = np.abs(res.value - truth)
     assert np.all(err <= 4.0 * res.stderr), (res.value.tolist(), res.stderr.tolist())
     assert np.all(res.stderr > 0) and np.all(np.isfinite(res.stderr))
+    import json
+
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["parameters"]["glass.ior"]["stderr"] == pytest.approx(res.stderr[0])
+    assert "stderr_jacobian" in summary["parameters"]["glass.ior"]
     for name in ("summary.json", "history.json", "scan.json", "convergence.png", "scan.png",
                  "fitted.exr", "fitted.png", "residual.exr", "residual.png"):
         assert (out / name).is_file(), name

@@ -98,7 +98,9 @@ def write_report(out: Path, result: FitResult, settings: dict) -> list[Path]:
     summary = {
         "parameters": {n: {"initial": float(result.initial[i]), "start": float(result.start[i]),
                            "value": float(result.value[i]), "stderr": float(result.stderr[i]),
-                           "stderr_classical": float(result.stderr_classical[i])}
+                           "stderr_classical": float(result.stderr_classical[i]),
+                           **{key: float(result.extra[key][i]) for key in ("stderr_jacobian", "stderr_one_jacobian")
+                              if key in result.extra}}
                        for i, n in enumerate(result.names)},
         "covariance": result.covariance.tolist(),
         "loss": result.loss, "check_loss": result.check_loss,

@@ -9,9 +9,9 @@
    while its lowest point is at one end), and placed at the minimum of a parabola through the
    lowest five. The scanned loss is the cross product
    0.5 mean(r_A r_B) of two independent renders: unbiased for the noise-free loss, unlike the
-   same-seed loss, whose render-noise term depends on ior. The 9-point scans are profiled
-   over the other entries (see _scan_ior): at fixed Kt the minimum in ior moves with Kt's
-   error. An ``--init`` ior is not scanned.
+   same-seed loss, whose render-noise term depends on ior. Every scan is profiled over the
+   other entries (see _scan_ior; the coarse one with their Jacobian at each point): at fixed
+   Kt the minimum in ior moves with Kt's error. An ``--init`` ior is not scanned.
 3. Weights. From here on each residual is weighted by the inverse of its render variance,
    estimated from independent renders at the scanned start (generalised least squares, see
    weighting.py): the noisiest pixels (the light's reflection, caustics) no longer dominate.
@@ -198,7 +198,8 @@ def parabola_minimum_stderr(x: np.ndarray, per_pixel: np.ndarray) -> float:
 
 
 def _scan_ior(problem: FitProblem, theta: np.ndarray, k: int, values: np.ndarray, jac_seed: int | None,
-              progress: Callable[[str], None] | None, profile: np.ndarray | None = None,
+              progress: Callable[[str], None] | None,
+              profile: np.ndarray | Callable[[np.ndarray], np.ndarray] | None = None,
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
     """Loss at each of ``values`` of entry ``k``, each fitted pixel's part of it (points, K) and,
     with ``profile``, the step of the other entries at each point (points, F).
@@ -206,7 +207,8 @@ def _scan_ior(problem: FitProblem, theta: np.ndarray, k: int, values: np.ndarray
     With ``jac_seed`` the loss is the cross product 0.5 mean(r_A r_B) of two independent
     renders, an unbiased estimate of the noise-free loss (plus a constant), which the same-seed
     loss is not (see problem.py). ``profile`` (N, F), the Jacobian of F other entries (from a
-    third, independent render), makes it the profile loss: each residual vector is first
+    third, independent render; or a function giving it at each point's parameters), makes it
+    the profile loss: each residual vector is first
     projected off those columns, r - J (J^+ r), which is the residual after a linearised
     least-squares step J^+ r of the other entries at that point. Its minimum is then the joint
     estimate of entry ``k``, free of the bias that the others' errors give a scan at fixed
@@ -214,20 +216,27 @@ def _scan_ior(problem: FitProblem, theta: np.ndarray, k: int, values: np.ndarray
     points = len(values)
     per_pixel = np.zeros((points, problem.pixel_ids.size))
     channels = problem.target.pixels.shape[-1]
-    pinv = None if profile is None else np.linalg.pinv(np.asarray(profile, np.float64))
-    steps = None if profile is None else np.zeros((points, profile.shape[1]))
+    jac_per_point = callable(profile)
+    jac = None if profile is None or jac_per_point else np.asarray(profile, np.float64)
+    pinv = None if jac is None else np.linalg.pinv(jac)
+    steps = None
 
     def project(r: np.ndarray, i: int) -> np.ndarray:
         if pinv is None:
             return r
         step = -(pinv @ r)
         steps[i] += 0.5 * step if jac_seed is not None else step
-        return r + profile @ step
+        return r + jac @ step
 
     for i, v in enumerate(values):
         t = theta.copy()
         t[k] = v
         th = jnp.asarray(t, jnp.float32)
+        if jac_per_point:
+            jac = np.asarray(profile(t), np.float64)
+            pinv = np.linalg.pinv(jac)
+        if jac is not None and steps is None:
+            steps = np.zeros((points, jac.shape[1]))
         r_a = np.asarray(problem.residual(th), np.float64)
         r_b = r_a if jac_seed is None else np.asarray(problem.residual(th, seed=jac_seed), np.float64)
         p_a = project(r_a, i)
@@ -380,7 +389,7 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
     ``prefit_steps`` solver steps at the initial ior, the ior is scanned and refined, the other
     entries are solved with it held, and a last finer scan refines the ior at their solution.
     With ``weighted``, residuals are weighted by inverse variance from the scanned start on.
-    With ``polish_spp``, every entry (ior too) then gets up to ``polish_steps`` more
+    With ``polish_spp``, the entries other than ior then get up to ``polish_steps`` more
     solver steps at that spp, and the errors come from renders at that spp.
     """
     t_start = time.perf_counter()
@@ -448,11 +457,18 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
             iterations += its
             solves += 1
         scan_problem = problem_factory(theta)
+
+        def coarse_profile(t: np.ndarray) -> np.ndarray:
+            _, j = scan_problem.residual_and_jacobian(jnp.asarray(t, jnp.float32),
+                                                      scan_problem.seed + PROFILE_SEED_OFFSET, tuple(others))
+            return np.asarray(j, np.float64)[:, others]
+
         for k in scan_entries:
             lo, hi = bounds.lo[k], bounds.hi[k]
             values, losses, _, _ = _scan_ior(scan_problem, theta, k, np.linspace(lo, hi, scan_points + 2)[1:-1],
-                                          jac_seed, progress)
+                                             jac_seed, progress, coarse_profile if others else None)
             renders += scan_points * per_point
+            jacobians += scan_points if others else 0
             theta[k] = values[int(np.argmin(losses))]
             scan[names[k]] = {"coarse": {"values": values.tolist(), "loss": losses.tolist()}}
             refine(k, (hi - lo) / (scan_points + 1), "fine", fine_problem)
@@ -502,12 +518,11 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
     value = theta.copy()
 
     th_value = jnp.asarray(value, jnp.float32)
-    scanned_only = scan_entries  # entries estimated by a scan
-    solved = [k for k in range(len(names)) if k not in scanned_only]
-    # A scanned-only entry's column (forward differences) at the refining scans' spp, the others at
-    # the final problem's: each column is an unbiased estimate of the noise-free derivative, and
-    # the ior column is only needed for the regression of the others on ior (below).
-    col_problem = fine_problem if scanned_only else None
+    solved = [k for k in range(len(names)) if k not in scan_entries]
+    # A scanned entry's column (forward differences) at the refining scans' spp, the others at the
+    # final problem's: each column is an unbiased estimate of the noise-free derivative, and the
+    # ior column is only needed for the regression of the others on ior (below).
+    col_problem = fine_problem if scan_entries else None
 
     def jacobian_at(seed_j: int | None) -> tuple[np.ndarray, np.ndarray]:
         if solved:
@@ -516,8 +531,8 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
             r_j, j = problem.residual(th_value), np.zeros((problem.n_residuals, len(names)))
         j = np.array(j, np.float64)
         if col_problem is not None:
-            _, j_scan = col_problem.residual_and_jacobian(th_value, seed_j, tuple(scanned_only))
-            j[:, scanned_only] = np.asarray(j_scan, np.float64)[:, scanned_only]
+            _, j_scan = col_problem.residual_and_jacobian(th_value, seed_j, tuple(scan_entries))
+            j[:, scan_entries] = np.asarray(j_scan, np.float64)[:, scan_entries]
         return np.asarray(r_j, np.float64), j
 
     r, jac = jacobian_at(jac_seed)
@@ -526,10 +541,10 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
     cov_robust, cov_classical = covariance(jac, r, channels, jac_other)
     one_jacobian, _ = covariance(jac, r, channels)
     stderr_jacobian = np.sqrt(np.maximum(np.diag(cov_robust), 0.0))
-    # A scanned-only ior's variance is that of its scan's parabola minimum (parabola_minimum_stderr),
+    # A scanned ior's variance is that of its scan's parabola minimum (parabola_minimum_stderr),
     # not the Jacobian's, which describes a Gauss-Newton estimate at the final spp that ior never
     # had. The others keep their distribution given ior: C += (v - C_kk) b b^T, b = C[:, k] / C_kk.
-    for k in scanned_only:
+    for k in scan_entries:
         v = scan_stderr.get(k, float("nan"))
         for cov in (cov_robust, cov_classical):
             if np.isfinite(v) and cov[k, k] > 0:
