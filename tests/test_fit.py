@@ -189,7 +189,8 @@ def test_scan_minimum_stderr_matches_the_spread_of_minima():
 def test_chunked_pixel_render_is_the_same_estimator(scene_file):
     """The fit renders ``n_chunks`` chunks of samples in a loop (one compile for every spp): the
     same sample indices, so the same paths and the same numbers (up to float summation order)
-    as the plain pixel render at that spp, in value and in the Kt tangent."""
+    as the plain pixel render at that spp, in value and in the Kt tangent. Kt's channels are
+    separable in the render, exactly."""
     import jax
     import jax.numpy as jnp
 
@@ -215,6 +216,13 @@ def test_chunked_pixel_render_is_the_same_estimator(scene_file):
     assert float(jnp.max(v1)) > 0 and float(jnp.max(jnp.abs(t1))) > 0
     np.testing.assert_allclose(np.asarray(v2), np.asarray(v1), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(t2), np.asarray(t1), rtol=1e-4, atol=1e-6)
+    # Kt is channel-separable (the fit takes its three Jacobian columns from the one tangent of
+    # ones above): channel c of Kt moves channel c of the render only.
+    for c in range(3):
+        _, tc = jax.jvp(plain, (kt,), (jnp.eye(3)[c],))
+        others = [d for d in range(3) if d != c]
+        assert float(jnp.max(jnp.abs(tc[:, others]))) == 0.0
+        np.testing.assert_allclose(np.asarray(tc[:, c]), np.asarray(t1[:, c]), rtol=1e-5, atol=1e-7)
 
 
 @pytest.mark.slow

@@ -124,7 +124,7 @@ class CompiledResiduals:
                     continue
                 # Forward mode in this parameter's own field only: a tangent on the whole vector
                 # would reach ior's field too (as zeros, not symbolic zeros), and the tangents of
-                # every ray and hit point would then be computed, about 2.5x the cost.
+                # every ray and hit point would then be computed, about 3.5x the cost.
                 x0 = theta[lo:lo + param.size]
                 of_x = lambda x, param=param: res(set_vector(mats, [param], x), jac_seed)  # noqa: E731
                 if param.field in SEPARABLE_FIELDS and target.shape[-1] == 3:
