@@ -11,7 +11,7 @@ import pytest
 
 from glasspt.cli import main
 from glasspt.inverse.bounds import bounds_for
-from glasspt.inverse.solver import covariance, parabola_minimum, parabola_minimum_stderr
+from glasspt.inverse.solver import bounded_step, covariance, parabola_minimum, parabola_minimum_stderr
 
 SCENE = """
 [film]
@@ -184,6 +184,21 @@ def test_scan_minimum_stderr_matches_the_spread_of_minima():
     assert abs(minima.var() / truth - 1.0) < 0.25
     assert abs(variances.mean() / minima.var() - 1.0) < 0.25
     assert abs(np.mean((minima - 1.25) ** 2 / variances) - 1.0) < 0.25
+
+
+def test_bounded_step_matches_a_bounded_least_squares_solver():
+    """The profiled scans' step of the other entries, kept in their ranges, against scipy's
+    lsq_linear on random problems where no bound, one bound or two bounds bind."""
+    from scipy.optimize import lsq_linear
+
+    rng = np.random.default_rng(5)
+    for hi0, hi1 in ((1.0, 1.0), (0.3, 1.0), (0.3, -0.3)):
+        jac = rng.normal(size=(200, 3))
+        r = -(jac @ np.array([0.5, -0.2, 0.1])) + 0.05 * rng.normal(size=200)
+        lo, hi = -np.ones(3), np.array([hi0, hi1, 1.0])
+        got = bounded_step(jac, r, lo, hi)
+        want = lsq_linear(jac, -r, bounds=(lo, hi)).x
+        np.testing.assert_allclose(got, want, atol=1e-6)
 
 
 def test_chunked_pixel_render_is_the_same_estimator(scene_file):

@@ -197,9 +197,29 @@ def parabola_minimum_stderr(x: np.ndarray, per_pixel: np.ndarray) -> float:
     return float(np.sqrt(np.sum(u**2)))
 
 
+def bounded_step(jac: np.ndarray, r: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                 pinv: np.ndarray | None = None) -> np.ndarray:
+    """The step s (F,) minimising |r + J s|^2 with lo <= s <= hi (J (N, F)): the unconstrained
+    solution, then entries that leave their range are held at its end and the rest solved
+    again (at most F times; an active-set pass that is exact when at most one bound binds)."""
+    s = -(pinv @ r) if pinv is not None else -np.linalg.lstsq(jac, r, rcond=None)[0]
+    held = np.zeros(s.shape, bool)
+    for _ in range(s.size):
+        out = ~held & ((s < lo) | (s > hi))
+        if not out.any():
+            break
+        s = np.clip(s, lo, hi)
+        held |= out
+        if held.all():
+            break
+        s[~held] = -np.linalg.lstsq(jac[:, ~held], r + jac[:, held] @ s[held], rcond=None)[0]
+    return np.clip(s, lo, hi)
+
+
 def _scan_ior(problem: FitProblem, theta: np.ndarray, k: int, values: np.ndarray, jac_seed: int | None,
               progress: Callable[[str], None] | None,
               profile: np.ndarray | Callable[[np.ndarray], np.ndarray] | None = None,
+              step_range: tuple[np.ndarray, np.ndarray] | None = None,
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
     """Loss at each of ``values`` of entry ``k``, each fitted pixel's part of it (points, K) and,
     with ``profile``, the step of the other entries at each point (points, F).
@@ -210,9 +230,11 @@ def _scan_ior(problem: FitProblem, theta: np.ndarray, k: int, values: np.ndarray
     third, independent render; or a function giving it at each point's parameters), makes it
     the profile loss: each residual vector is first
     projected off those columns, r - J (J^+ r), which is the residual after a linearised
-    least-squares step J^+ r of the other entries at that point. Its minimum is then the joint
-    estimate of entry ``k``, free of the bias that the others' errors give a scan at fixed
-    values (ior and Kt[0] of scene1 correlate at about -0.6)."""
+    least-squares step J^+ r of the other entries at that point, kept inside ``step_range``
+    (the others' ranges less their values; :func:`bounded_step`). Its minimum is then the
+    joint estimate of entry ``k``, free of the bias that the others' errors give a scan at
+    fixed values (ior and Kt[0] of scene1 correlate at about -0.6). Without the range, a
+    linear step could take a Kt channel above 1 and make a wrong ior look good."""
     points = len(values)
     per_pixel = np.zeros((points, problem.pixel_ids.size))
     channels = problem.target.pixels.shape[-1]
@@ -224,7 +246,10 @@ def _scan_ior(problem: FitProblem, theta: np.ndarray, k: int, values: np.ndarray
     def project(r: np.ndarray, i: int) -> np.ndarray:
         if pinv is None:
             return r
-        step = -(pinv @ r)
+        if step_range is None:
+            step = -(pinv @ r)
+        else:
+            step = bounded_step(jac, r, step_range[0], step_range[1], pinv)
         steps[i] += 0.5 * step if jac_seed is not None else step
         return r + jac @ step
 
@@ -410,6 +435,12 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
     fine_spp = base_problem.spp * FINE_SPP_FACTOR
     fine_problem = problem_factory(theta, fine_spp) if scan_entries else None
 
+    def step_range(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """How far the other entries may step from ``t`` (their ranges, less a sliver at the ends)."""
+        lo_o, hi_o = bounds.lo[others], bounds.hi[others]
+        margin = 1e-4 * np.where(np.isfinite(hi_o - lo_o), hi_o - lo_o, 1.0)
+        return lo_o + margin - t[others], hi_o - margin - t[others]
+
     def refine(k: int, half_width: float, tag: str, scan_problem: FitProblem, points: int = FINE_POINTS) -> None:
         """Scan ``points`` values across theta[k] +- half_width, profiled over the other entries
         (see _scan_ior; their Jacobian from one render at the window's centre); while the lowest
@@ -430,7 +461,7 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
                 profile = np.asarray(jac, np.float64)[:, others]
                 jacobians += 1
             f_values, f_losses, f_pixels, f_steps = _scan_ior(scan_problem, theta, k, fine, jac_seed, progress,
-                                                              profile)
+                                                              profile, step_range(theta))
             renders += points * per_point
             all_v.append(f_values)
             all_l.append(f_losses)
@@ -443,9 +474,8 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
         scan_stderr[k] = parabola_minimum_stderr(f_values, f_pixels)
         if f_steps is not None:
             step = np.array([np.interp(theta[k], f_values, f_steps[:, j]) for j in range(len(others))])
-            lo_o, hi_o = bounds.lo[others], bounds.hi[others]
-            margin = 1e-4 * np.where(np.isfinite(hi_o - lo_o), hi_o - lo_o, 1.0)
-            theta[others] = np.clip(theta[others] + step, lo_o + margin, hi_o - margin)
+            lo_s, hi_s = step_range(theta)
+            theta[others] = theta[others] + np.clip(step, lo_s, hi_s)
         scan.setdefault(names[k], {})[tag] = {"values": np.concatenate(all_v).tolist(),
                                               "loss": np.concatenate(all_l).tolist(), "minimum": float(theta[k]),
                                               "stderr": scan_stderr[k], "profiled": f_steps is not None}
@@ -466,7 +496,8 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
         for k in scan_entries:
             lo, hi = bounds.lo[k], bounds.hi[k]
             values, losses, _, _ = _scan_ior(scan_problem, theta, k, np.linspace(lo, hi, scan_points + 2)[1:-1],
-                                             jac_seed, progress, coarse_profile if others else None)
+                                             jac_seed, progress, coarse_profile if others else None,
+                                             step_range(theta) if others else None)
             renders += scan_points * per_point
             jacobians += scan_points if others else 0
             theta[k] = values[int(np.argmin(losses))]
