@@ -21,15 +21,13 @@ whole "seed position" and a resumed render continues exactly where the first one
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import UsageError
-from ..io.atomic import publish
+from ..io.atomic import atomic_path
 
 FIXED_POINT_BITS = 32
 _SCALE = float(2**FIXED_POINT_BITS)
@@ -80,20 +78,9 @@ class Accumulator:
 
     def save(self, path: str | Path) -> None:
         """Write the checkpoint atomically (temporary file in the same folder, then rename)."""
-        p = Path(path)
-        folder = p.parent if str(p.parent) else Path(".")
-        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp.npz", dir=folder)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, version=CHECKPOINT_VERSION, total=self.total, samples_done=self.samples_done,
-                         passes=self.passes, seed=self.seed, config=np.array(self.config))
-            publish(tmp, p)
-        except BaseException:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
-            raise
+        with atomic_path(path, ".tmp.npz") as tmp, open(tmp, "wb") as f:
+            np.savez(f, version=CHECKPOINT_VERSION, total=self.total, samples_done=self.samples_done,
+                     passes=self.passes, seed=self.seed, config=np.array(self.config))
 
     @classmethod
     def load(cls, path: str | Path) -> "Accumulator":

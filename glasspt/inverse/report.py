@@ -14,8 +14,6 @@ leaves complete files: the history so far, and whatever else it had finished.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import asdict
 from pathlib import Path
 
@@ -23,22 +21,14 @@ import numpy as np
 
 from ..errors import ImageError
 from ..io import write_exr, write_png
-from ..io.atomic import publish
+from ..io.atomic import atomic_path
 from .solver import FitResult, Iteration
 
 
 def write_json(path: Path, data) -> None:
     """Write JSON atomically."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=1)
-        publish(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "w") as f:
+        json.dump(data, f, indent=1)
 
 
 def prepare_folder(out: Path) -> Path:
@@ -64,14 +54,8 @@ class HistoryWriter:
 
 
 def _png_to(path: Path, fig) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
-    os.close(fd)
-    try:
+    with atomic_path(path, ".png") as tmp:
         fig.savefig(tmp, dpi=110)
-        publish(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def residual_false_colour(res: np.ndarray) -> np.ndarray:

@@ -292,8 +292,8 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
     # proportion to each parameter's own curvature), so that a parameter with a weak signal
     # (a Kt channel) is not held still by the damping a strong one (ior) needs; it also
     # conditions Gauss-Newton's normal equations.
-    _, jac0 = (scale_problem or problem).residual_and_jacobian(jnp.asarray(start, jnp.float32), jac_seed,
-                                                               tuple(free))
+    r0, jac0 = (scale_problem or problem).residual_and_jacobian(jnp.asarray(start, jnp.float32), jac_seed,
+                                                                tuple(free))
     jac0_z = np.asarray(jac0, np.float64) * np.asarray(bounds.dtheta_dz(z_full))[None, :]
     norms = np.linalg.norm(jac0_z[:, free], axis=0)
     z_scale = jnp.asarray(np.where(norms > 0, 1.0 / np.maximum(norms, 1e-12), 1.0), jnp.float32)
@@ -312,9 +312,18 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
         return np.asarray(problem.residual(theta), np.float32)
 
     last_eval: dict[str, np.ndarray] = {}
+    # The first step evaluates at the start, where the scaling's Jacobian was just computed (by
+    # this problem unless scale_problem is given): reuse it rather than render it again. The
+    # start comes back through the z map, so it matches to float32 rounding, not bit for bit.
+    first_eval = None if scale_problem is not None else (np.asarray(start, np.float32), r0, jac0)
 
     def host_residual_and_jacobian(theta):
-        r, jac = problem.residual_and_jacobian(theta, jac_seed, tuple(free))
+        nonlocal first_eval
+        if first_eval is not None and np.allclose(theta, first_eval[0], rtol=1e-6, atol=0.0):
+            r, jac = first_eval[1:]
+        else:
+            r, jac = problem.residual_and_jacobian(theta, jac_seed, tuple(free))
+        first_eval = None
         last_eval["r"], last_eval["jac"] = np.asarray(r, np.float32), np.asarray(jac, np.float32)
         return last_eval["r"], last_eval["jac"]
 

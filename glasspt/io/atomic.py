@@ -4,11 +4,15 @@
 into place from it would keep that mode. :func:`publish` gives the temporary file the mode an
 ordinary ``open(path, "w")`` would have (0666 less the process's umask) and renames it, so a
 reader sees either the old file or the complete new one, never a half-written one.
+:func:`atomic_path` wraps the whole pattern for a writer.
 """
 
 from __future__ import annotations
 
 import os
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 
@@ -23,3 +27,24 @@ def publish(tmp: str | Path, path: str | Path) -> None:
     """Give ``tmp`` the default file mode and rename it to ``path`` (atomic on one filesystem)."""
     os.chmod(tmp, default_file_mode())
     os.replace(tmp, path)
+
+
+@contextmanager
+def atomic_path(path: str | Path, suffix: str = ".tmp") -> Iterator[str]:
+    """The name of a temporary file beside ``path`` to write to. When the block ends normally the
+    file is put in place with :func:`publish`; when it raises (Ctrl-C included) the temporary
+    file is removed and ``path`` is left as it was. ``mkstemp``'s OSError (a missing or
+    read-only folder) is raised on entry."""
+    p = Path(path)
+    folder = p.parent if str(p.parent) else Path(".")
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=suffix, dir=folder)
+    os.close(fd)
+    try:
+        yield tmp
+        publish(tmp, p)
+    finally:
+        if os.path.exists(tmp):
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass

@@ -11,8 +11,6 @@ are :class:`~glasspt.errors.ImageError` with a one-line message.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +18,7 @@ import numpy as np
 import OpenEXR
 
 from glasspt.errors import ImageError
-from glasspt.io.atomic import publish
+from glasspt.io.atomic import atomic_path
 
 __all__ = ["read_exr", "read_exr_channels", "read_exr_rgb", "write_exr"]
 
@@ -100,21 +98,13 @@ def write_exr(path: str | Path, rgb: np.ndarray, extra_header: dict[str, Any] | 
     if not folder.is_dir():
         raise ImageError(str(p), f"cannot write: folder {folder} does not exist")
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp.exr", dir=folder)
-    except OSError as e:
-        raise ImageError(str(p), f"cannot write: {e.strerror or _one_line(e)}") from None
-    os.close(fd)
-    try:
-        OpenEXR.File(header, channels).write(tmp)
-        publish(tmp, p)
+        with atomic_path(p, ".tmp.exr") as tmp:
+            OpenEXR.File(header, channels).write(tmp)
+    except ImageError:
+        raise
     except Exception as e:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        if isinstance(e, ImageError):
-            raise
-        raise ImageError(str(p), f"cannot write EXR: {_one_line(e)}") from None
+        why = e.strerror if isinstance(e, OSError) and e.strerror else _one_line(e)
+        raise ImageError(str(p), f"cannot write EXR: {why}") from None
 
 
 def _open(path: Path) -> Any:

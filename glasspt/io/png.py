@@ -8,16 +8,14 @@ folder, then ``os.replace``).
 from __future__ import annotations
 
 import math
-import os
 import struct
-import tempfile
 import zlib
 from pathlib import Path
 
 import numpy as np
 
 from glasspt.errors import ImageError
-from glasspt.io.atomic import publish
+from glasspt.io.atomic import atomic_path
 
 __all__ = ["encode_png", "linear_to_srgb8", "write_png"]
 
@@ -71,16 +69,8 @@ def write_png(path: str | Path, rgb_linear: np.ndarray, exposure: float = 0.0) -
     folder = p.parent if str(p.parent) else Path(".")
     if not folder.is_dir():
         raise ImageError(str(p), f"cannot write: folder {folder} does not exist")
-    tmp = None
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp.png", dir=folder)
-        with os.fdopen(fd, "wb") as f:
+        with atomic_path(p, ".tmp.png") as tmp, open(tmp, "wb") as f:
             f.write(data)
-        publish(tmp, p)
     except OSError as e:
-        if tmp is not None:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
         raise ImageError(str(p), f"cannot write PNG: {e.strerror or e}") from None
