@@ -436,7 +436,7 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
     iterations: list[Iteration] = []
     base_problem = problem_factory(theta)
     jac_seed = base_problem.seed + 1_000_003 if decorrelate else None
-    solves = 0
+    scale_jacobians = 0  # Jacobians of a solve's column scaling not reused by its first step
     kw = dict(xtol=xtol, method=method, jac_seed=jac_seed, names=names, t_start=t_start,
               progress=progress, on_iteration=on_iteration)
     others = [i for i in range(len(names)) if i not in scan_entries]
@@ -494,7 +494,6 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
             theta, its, _ = _solve(base_problem, bounds, theta, others, max_steps=prefit_steps,
                                    first_step=0, **kw)
             iterations += its
-            solves += 1
         scan_problem = problem_factory(theta)
 
         def coarse_profile(t: np.ndarray) -> np.ndarray:
@@ -528,7 +527,6 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
         theta, its, stop_reason = _solve(problem, bounds, start, free, max_steps=max_steps,
                                          first_step=len(iterations), **kw)
         iterations += its
-        solves += 1
     if scan_entries:
         fine_problem = problem_factory(theta, fine_spp, weights)
         final_spp = max(fine_spp, (polish_spp or 0) // FINAL_SCAN_POLISH_DIVISOR)
@@ -541,7 +539,6 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
             theta, its, stop_reason = _solve(problem, bounds, theta, others,
                                              max_steps=max_steps, first_step=len(iterations), **kw)
             iterations += its
-            solves += 1
     if polish_spp and polish_spp != problem.spp:
         polish = problem_factory(theta, polish_spp, weights)
         free = others if scan_entries else list(range(len(names)))
@@ -553,7 +550,7 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
                                              scale_problem=problem, small_steps_to_stop=1,
                                              step_below_stderr=POLISH_STOP_STDERR, **kw)
             iterations += its
-            solves += 1
+            scale_jacobians += 1
         problem = polish
     value = theta.copy()
 
@@ -602,7 +599,7 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
         stderr_classical=np.sqrt(np.maximum(np.diag(cov_classical), 0.0)),
         covariance=cov_robust, loss=loss, check_loss=float(problem.loss(check_r)),
         iterations=iterations, scan=scan, renders=renders,
-        jacobians=jacobians + len(iterations) + solves + (2 if jac_other is not None else 1),
+        jacobians=jacobians + len(iterations) + scale_jacobians + (2 if jac_other is not None else 1),
         wall_s=time.perf_counter() - t_start, stop_reason=stop_reason,
         pixels_fitted=int(problem.pixel_ids.size), fitted_image=fitted,
         residual_image=(model - problem.target.pixels).astype(np.float32),
