@@ -35,6 +35,8 @@ from .inputs import Target
 
 SEPARABLE_FIELDS = ("Kt",)  # fields whose channel c reaches only channel c of the render
 FIT_CHUNK_PATHS = 1 << 16  # most paths per traced chunk of a fit's renders (about the fastest size on CPU)
+FD_SECOND_SEED_OFFSET = 4_000_037  # seed of a forward-difference column's second, independent estimate
+FD_GAIN_MIN = 0.05  # least attenuation correction of a forward-difference column (see FitProblem)
 
 
 def chunk_for(spp: int, pixels: int, max_paths: int) -> int:
@@ -98,10 +100,11 @@ class CompiledResiduals:
         return self._cache["image"]
 
     def residual_and_jacobian(self, entries: tuple[int, ...] | None = None):
-        """jit of ``(theta, select, ids, target, w, seed, jac_seed, n_chunks) -> (r (N,), J (N, P))``:
-        r at ``seed``, J from renders at ``jac_seed`` (forward mode, forward differences for the
-        entries of ``fd_steps``; see :meth:`FitProblem.residual_and_jacobian`). Only the
-        columns of ``entries`` (default all) are computed; the others are 0."""
+        """jit of ``(theta, select, ids, target, w, seed, jac_seed, n_chunks) -> (r (N,), J (N, P),
+        gain (P,))``: r at ``seed``, J from renders at ``jac_seed`` (forward mode; for the entries
+        of ``fd_steps``, the mean of two forward differences from independent seeds, and their
+        attenuation gain; see :meth:`FitProblem.residual_and_jacobian`). Only the columns of
+        ``entries`` (default all) are computed; the others are 0."""
         key = ("rj", entries)
         if key in self._cache:
             return self._cache[key]
@@ -139,14 +142,23 @@ class CompiledResiduals:
                 prim, tang = jax.vmap(lambda t, of_x=of_x, x0=x0: jax.jvp(of_x, (x0,), (t,)))(eye)
                 r_jac = prim[0]
                 jac = jac.at[:, jnp.asarray(cols, jnp.int32)].set(tang.T)
+            gain = jnp.ones(p, r.dtype)
             for k, h in fd_steps.items():
                 if k not in wanted:
                     continue
                 if r_jac is None:
                     r_jac = res(mats, jac_seed)
                 e = jnp.zeros(p, theta.dtype).at[k].set(h)
-                jac = jac.at[:, k].set((res(set_vector(mats, params, theta + e), jac_seed) - r_jac) / h)
-            return r, jac
+                mats_h = set_vector(mats, params, theta + e)
+                seed_2 = jac_seed + jnp.uint32(FD_SECOND_SEED_OFFSET)
+                c_1 = (res(mats_h, jac_seed) - r_jac) / h
+                c_2 = (res(mats_h, seed_2) - res(mats, seed_2)) / h
+                col = 0.5 * (c_1 + c_2)
+                # E[c_1 . c_2] is the noise-free |J_k|^2; |col|^2 adds half the columns' noise.
+                gain = gain.at[k].set(jnp.clip(jnp.dot(c_1, c_2) / jnp.maximum(jnp.dot(col, col), 1e-30),
+                                               FD_GAIN_MIN, 1.0))
+                jac = jac.at[:, k].set(col)
+            return r, jac, gain
 
         self._cache[key] = jax.jit(fn)
         return self._cache[key]
@@ -218,26 +230,43 @@ class FitProblem:
         return out.reshape(r.height, r.width, 3)
 
     def residual_and_jacobian(self, theta: Array, jac_seed: int | None = None,
-                              entries: tuple[int, ...] | None = None) -> tuple[Array, Array]:
+                              entries: tuple[int, ...] | None = None,
+                              corrected: bool = False, seed: int | None = None) -> tuple[Array, Array]:
         """Residuals (N,) and their Jacobian (N, P) in theta, by forward mode; only the columns
         of ``entries`` (default all) are computed, the others are 0.
 
         Entries in ``fd_steps`` (ior, by default) get forward differences of the residuals over
-        that step, with the same seed at both ends, instead of forward mode (the render at
-        theta is forward mode's by-product, so a column costs one render): the forward-mode
+        that step, with the same seed at both ends, instead of forward mode: the forward-mode
         derivative in ior leaves out the edges (of the scene seen through the glass) that move as
         ior bends the rays, a bias that pulls a fit off by several standard errors; a
-        difference across a step sees those edges cross pixels.
+        difference across a step sees those edges cross pixels. The column is the mean of two
+        such differences from independent seeds (``jac_seed``, and that plus
+        ``FD_SECOND_SEED_OFFSET``; 3 renders, forward mode's render at theta being one). Such a
+        column is noisy, and |J_k|^2 then holds its noise too: a Gauss-Newton step in that entry
+        falls short by the factor |J_k|^2 / (|J_k|^2 + noise) (attenuation, as in a regression
+        on a regressor with errors; about 0.5 for scene1's ior at 2048 spp). With ``corrected``
+        the column is scaled by the unbiased ratio ``(c_1 . c_2) / |mean|^2`` (clipped to
+        [FD_GAIN_MIN, 1]), which restores the full step: the solve's polish uses it, the
+        standard errors do not (their normal matrix is a cross product of two Jacobians).
 
         With ``jac_seed`` the Jacobian comes from an independent render (that seed), the
-        residuals from the solve's seed. Then J^T r is an unbiased estimate of the gradient of
+        residuals from the solve's seed (or ``seed``). Then J^T r is an unbiased estimate of the gradient of
         0.5 |E[render] - target|^2: with one seed for both, the render noise's own dependence on
         theta adds 0.5 d Var[render] / d theta, which pulls a fit toward parameters that render
         with less noise (darker glass, in scene1, by far more than the standard errors).
         """
+        r, jac, gain = self.residual_jacobian_gain(theta, jac_seed, entries, seed)
+        return (r, jac * gain[None, :]) if corrected else (r, jac)
+
+    def residual_jacobian_gain(self, theta: Array, jac_seed: int | None = None,
+                               entries: tuple[int, ...] | None = None,
+                               seed: int | None = None) -> tuple[Array, Array, Array]:
+        """:meth:`residual_and_jacobian` uncorrected, with the attenuation gain (P,) of each
+        column (1 but for the forward-difference columns)."""
         fn = self.compiled.residual_and_jacobian(None if entries is None else tuple(entries))
         return fn(jnp.asarray(theta, jnp.float32), self.select, self._ids, self._target, self._w,
-                  jnp.uint32(self.seed), jnp.uint32(self.seed if jac_seed is None else jac_seed),
+                  jnp.uint32(self.seed if seed is None else seed),
+                  jnp.uint32(self.seed if jac_seed is None else jac_seed),
                   jnp.int32(self.compiled.chunks_of(self.spp)))
 
     def loss(self, residual: Array) -> Array:

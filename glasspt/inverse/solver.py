@@ -142,8 +142,9 @@ MAX_DZ = 1.5  # largest change of any unconstrained entry in one step
 Z_LIMIT = 12.0  # |z| beyond this is within 6e-6 of a range's end: the solve stops there
 FINE_SPP_FACTOR = 4  # the refining scans render this many times the solve's spp
 POLISH_MAX_DZ = 1.0  # step cap of the polish, which starts near the solution
-POLISH_STEPS = 6
-POLISH_STOP_STDERR = 0.2  # the polish stops once its next step is below this many standard errors
+POLISH_STEPS = 4  # the polish's steps; the mean of all but the first's proposals is the estimate
+FRESH_SEED_STRIDE = 5_000_011  # seed offset between the polish's steps
+POLISH_MAX_IOR_STEP = 0.01  # largest change of a scanned ior in one polish step (a third of the last scan's window)
 ERROR_SEED_OFFSET = 2_000_029  # the errors' second Jacobian seed, after the solve's jac_seed
 PROFILE_SEED_OFFSET = 3_000_017  # seed of the profiled scans' Jacobian, after the solve's seed
 WEIGHT_SPP = 64  # spp of each render of the weights' variance estimate
@@ -276,14 +277,19 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
            xtol: float, method: str, jac_seed: int | None, names: list[str], t_start: float,
            first_step: int, progress, on_iteration, max_dz: float = MAX_DZ,
            scale_problem: FitProblem | None = None, small_steps_to_stop: int = 2,
-           step_below_stderr: float | None = None) -> tuple[np.ndarray, list[Iteration], str]:
+           max_dtheta: dict[int, float] | None = None,
+           corrected: bool = False, fresh_seeds: bool = False,
+           record: list[dict] | None = None) -> tuple[np.ndarray, list[Iteration], str]:
     """Solve for the entries ``free`` of the parameter vector, the others held at ``start``.
 
     The column scaling comes from ``scale_problem``'s Jacobian (default ``problem``'s): a cheaper,
-    lower-spp problem does as well, since the scaling only has to be about right. With
-    ``step_below_stderr`` the solve also stops, at the proposed point, as soon as the next step
-    would move every entry by less than that fraction of its standard error (from the last
-    Jacobian and residuals): further steps change nothing that the errors could resolve."""
+    lower-spp problem does as well, since the scaling only has to be about right.
+    ``max_dtheta`` caps the change of some entries (physical units) in one step. With
+    ``corrected`` the forward-difference columns are attenuation-corrected (see
+    :meth:`FitProblem.residual_and_jacobian`). With ``fresh_seeds``, step i renders with seeds
+    offset by ``i * FRESH_SEED_STRIDE`` (residuals and Jacobian alike), so that each step's
+    proposal is an independent estimate (see the polish in :func:`run_fit`); ``record`` then
+    receives, per evaluation, its point, residuals, Jacobian and the proposal that followed."""
     free_idx = jnp.asarray(free, jnp.int32)
     z_start = bounds.to_z(start)
     z_full = jnp.asarray(z_start)
@@ -293,7 +299,7 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
     # (a Kt channel) is not held still by the damping a strong one (ior) needs; it also
     # conditions Gauss-Newton's normal equations.
     r0, jac0 = (scale_problem or problem).residual_and_jacobian(jnp.asarray(start, jnp.float32), jac_seed,
-                                                                tuple(free))
+                                                                tuple(free), corrected)
     jac0_z = np.asarray(jac0, np.float64) * np.asarray(bounds.dtheta_dz(z_full))[None, :]
     norms = np.linalg.norm(jac0_z[:, free], axis=0)
     z_scale = jnp.asarray(np.where(norms > 0, 1.0 / np.maximum(norms, 1e-12), 1.0), jnp.float32)
@@ -308,8 +314,8 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
     r_struct = jax.ShapeDtypeStruct((n_res,), jnp.float32)
     j_struct = jax.ShapeDtypeStruct((n_res, n_par), jnp.float32)
 
-    def host_residual(theta):
-        return np.asarray(problem.residual(theta), np.float32)
+    def host_residual(theta, seeds):
+        return np.asarray(problem.residual(theta, seed=int(seeds[0])), np.float32)
 
     last_eval: dict[str, np.ndarray] = {}
     # The first step evaluates at the start, where the scaling's Jacobian was just computed (by
@@ -317,30 +323,39 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
     # start comes back through the z map, so it matches to float32 rounding, not bit for bit.
     first_eval = None if scale_problem is not None else (np.asarray(start, np.float32), r0, jac0)
 
-    def host_residual_and_jacobian(theta):
+    def host_residual_and_jacobian(theta, seeds):
         nonlocal first_eval
         if first_eval is not None and np.allclose(theta, first_eval[0], rtol=1e-6, atol=0.0):
             r, jac = first_eval[1:]
         else:
-            r, jac = problem.residual_and_jacobian(theta, jac_seed, tuple(free))
+            r, jac, gain = problem.residual_jacobian_gain(theta, int(seeds[1]), tuple(free), seed=int(seeds[0]))
+            last_eval["raw_jac"] = np.asarray(jac, np.float32)
+            jac = jac * gain[None, :] if corrected else jac
         first_eval = None
         last_eval["r"], last_eval["jac"] = np.asarray(r, np.float32), np.asarray(jac, np.float32)
+        last_eval["theta"] = np.asarray(theta, np.float64)
         return last_eval["r"], last_eval["jac"]
 
     @jax.custom_jvp
-    def residual_y(y):
-        return jax.pure_callback(host_residual, r_struct, bounds.to_theta(z_of(y)))
+    def residual_y(y, seeds):
+        return jax.pure_callback(host_residual, r_struct, bounds.to_theta(z_of(y)), seeds)
 
     @residual_y.defjvp
     def _(primals, tangents):
-        (y,), (dy,) = primals, tangents
+        (y, seeds), (dy, _) = primals, tangents
         z = z_of(y)
-        r, jac = jax.pure_callback(host_residual_and_jacobian, (r_struct, j_struct), bounds.to_theta(z))
+        r, jac = jax.pure_callback(host_residual_and_jacobian, (r_struct, j_struct), bounds.to_theta(z), seeds)
         jac_y = (jac * bounds.dtheta_dz(z)[None, :])[:, free_idx] * z_scale[None, :]
         return r, jac_y @ dy
 
     def fn(y, args):
-        return residual_y(y), None
+        return residual_y(y, args), None
+
+    base_seeds = (problem.seed, problem.seed if jac_seed is None else jac_seed)
+
+    def seeds_of(i: int) -> jax.Array:
+        off = i * FRESH_SEED_STRIDE if fresh_seeds else 0
+        return jnp.asarray([(base_seeds[0] + off) % 2**32, (base_seeds[1] + off) % 2**32], jnp.uint32)
 
     solver = optx.GaussNewton(rtol=1e-6, atol=1e-8) if method == "gauss-newton" else \
         optx.LevenbergMarquardt(rtol=1e-6, atol=1e-8)
@@ -348,9 +363,9 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
     tags: frozenset = frozenset()
     y = jnp.asarray(z_start[free]) / z_scale
     f_struct = jax.ShapeDtypeStruct((problem.n_residuals,), jnp.float32)
-    state = solver.init(fn, y, None, options, f_struct, None, tags)
-    step = eqx.filter_jit(lambda y, s: solver.step(fn, y, None, options, s, tags))
-    terminate = eqx.filter_jit(lambda y, s: solver.terminate(fn, y, None, options, s, tags))
+    state = solver.init(fn, y, seeds_of(0), options, f_struct, None, tags)
+    step = eqx.filter_jit(lambda y, s, a: solver.step(fn, y, a, options, s, tags))
+    terminate = eqx.filter_jit(lambda y, s, a: solver.terminate(fn, y, a, options, s, tags))
 
     iterations: list[Iteration] = []
     stop_reason = f"reached max_steps = {max_steps}"
@@ -359,8 +374,8 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
     for i in range(max_steps):
         y_eval = state.y_eval
         y_prev = y
-        y, state, _ = step(y, state)
-        done, _result = terminate(y, state)
+        y, state, _ = step(y, state, seeds_of(i))
+        done, _result = terminate(y, state, seeds_of(i))
         z_now = np.asarray(z_of(y))
         if not np.all(np.isfinite(z_now)) or np.any(np.abs(z_now[free]) > Z_LIMIT) \
                 or not np.all(np.isfinite(np.asarray(state.y_eval))):
@@ -375,6 +390,15 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
         if np.all(np.isfinite(dz)) and dz.max() > max_dz:
             state = eqx.tree_at(lambda st: st.y_eval, state, y + (state.y_eval - y) * (max_dz / dz.max()))
         theta_acc = np.asarray(bounds.to_theta(z_of(y)), np.float64)
+        if max_dtheta:
+            dth = np.abs(np.asarray(bounds.to_theta(z_of(state.y_eval)), np.float64) - theta_acc)
+            ratio = max(dth[k] / cap for k, cap in max_dtheta.items())
+            if np.isfinite(ratio) and ratio > 1.0:
+                state = eqx.tree_at(lambda st: st.y_eval, state, y + (state.y_eval - y) / ratio)
+        if record is not None and "theta" in last_eval:
+            record.append({"theta": last_eval["theta"], "r": last_eval["r"],
+                           "jac": last_eval.get("raw_jac", last_eval["jac"]),
+                           "proposal": np.asarray(bounds.to_theta(z_of(state.y_eval)), np.float64)})
         accepted = bool(jnp.all(y == y_eval))
         loss_acc = float(problem.loss(state.f_info.residual))
         it = Iteration(first_step + i + 1, loss_acc if accepted else float("nan"), loss_acc,
@@ -388,14 +412,6 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
         if bool(done):
             stop_reason = "optimistix: converged"
             break
-        if step_below_stderr is not None and "jac" in last_eval:
-            se = np.sqrt(np.maximum(np.diag(covariance(last_eval["jac"][:, free], last_eval["r"],
-                                                       problem.target.pixels.shape[-1])[0]), 0.0))
-            theta_next = np.asarray(bounds.to_theta(z_of(state.y_eval)), np.float64)
-            if np.all(np.abs(theta_next[free] - theta_acc[free]) < step_below_stderr * se):
-                y = state.y_eval
-                stop_reason = f"the next step is below {step_below_stderr:g} standard errors in every parameter"
-                break
         if accepted and prev_accepted is not None:
             small = bool(np.all(np.abs(theta_acc - prev_accepted) < xtol))
             small_steps = small_steps + 1 if small else 0
@@ -539,49 +555,72 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
             theta, its, stop_reason = _solve(problem, bounds, theta, others,
                                              max_steps=max_steps, first_step=len(iterations), **kw)
             iterations += its
-    if polish_spp and polish_spp != problem.spp:
+    polished = bool(polish_spp and polish_spp != problem.spp)
+    polish_evals: list[dict] = []
+    if polished:
         polish = problem_factory(theta, polish_spp, weights)
-        free = others if scan_entries else list(range(len(names)))
-        if free:
-            if progress is not None:
-                progress(f"polish: {', '.join(names[k] for k in free)} at {polish.spp} spp")
-            theta, its, stop_reason = _solve(polish, bounds, theta, free, max_steps=polish_steps,
-                                             first_step=len(iterations), max_dz=POLISH_MAX_DZ,
-                                             scale_problem=problem, small_steps_to_stop=1,
-                                             step_below_stderr=POLISH_STOP_STDERR, **kw)
-            iterations += its
-            scale_jacobians += 1
+        free = others + scan_entries
+        if progress is not None:
+            progress(f"polish: {', '.join(names[k] for k in free)} at {polish.spp} spp, "
+                     f"{polish_steps} steps with fresh seeds")
+        theta, its, _ = _solve(polish, bounds, theta, free, max_steps=polish_steps,
+                               first_step=len(iterations), max_dz=POLISH_MAX_DZ, scale_problem=problem,
+                               small_steps_to_stop=polish_steps + 1,
+                               max_dtheta={k: POLISH_MAX_IOR_STEP for k in scan_entries},
+                               corrected=True, fresh_seeds=True, record=polish_evals, **kw)
+        iterations += its
+        scale_jacobians += 1
         problem = polish
-    value = theta.copy()
-
+    averaged = polish_evals[1:] if len(polish_evals) >= 3 else []
+    if averaged:
+        # Each polish step renders with fresh seeds, so each proposal after the first is an
+        # independent Gauss-Newton estimate from the one before (a full step, the ior column
+        # being attenuation-corrected); their mean has the render noise of all of them.
+        value = np.mean([e["proposal"] for e in averaged], axis=0)
+        stop_reason = f"mean of the last {len(averaged)} of {len(polish_evals)} polish steps (fresh seeds)"
+    else:
+        value = theta.copy()
     th_value = jnp.asarray(value, jnp.float32)
-    solved = [k for k in range(len(names)) if k not in scan_entries]
-    # A scanned entry's column (forward differences) at the refining scans' spp, the others at the
-    # final problem's: each column is an unbiased estimate of the noise-free derivative, and the
-    # ior column is only needed for the regression of the others on ior (below).
-    col_problem = fine_problem if scan_entries else None
-
-    def jacobian_at(seed_j: int | None) -> tuple[np.ndarray, np.ndarray]:
-        if solved:
-            r_j, j = problem.residual_and_jacobian(th_value, seed_j, tuple(solved))
-        else:
-            r_j, j = problem.residual(th_value), np.zeros((problem.n_residuals, len(names)))
-        j = np.array(j, np.float64)
-        if col_problem is not None:
-            _, j_scan = col_problem.residual_and_jacobian(th_value, seed_j, tuple(scan_entries))
-            j[:, scan_entries] = np.asarray(j_scan, np.float64)[:, scan_entries]
-        return np.asarray(r_j, np.float64), j
-
-    r, jac = jacobian_at(jac_seed)
-    jac_other = None if jac_seed is None else jacobian_at(jac_seed + ERROR_SEED_OFFSET)[1]
     channels = problem.target.pixels.shape[-1]
+    if averaged:
+        # The averaged estimate's residual is the mean of its steps' residuals (render noise / n,
+        # the target's in full); the normal matrix is the cross product of the last two steps'
+        # Jacobians, from independent seeds (uncorrected: the cross product has no attenuation).
+        r = np.mean([np.asarray(e["r"], np.float64) for e in averaged], axis=0)
+        jac = np.zeros((problem.n_residuals, len(names)))
+        jac_other = np.zeros_like(jac)
+        jac[:, free] = np.asarray(averaged[-1]["jac"], np.float64)[:, free]
+        jac_other[:, free] = np.asarray(averaged[-2]["jac"], np.float64)[:, free]
+        error_jacobians = 0
+    else:
+        solved = [k for k in range(len(names)) if k not in scan_entries]
+        # Without a polish, a scanned entry's column (forward differences) at the refining
+        # scans' spp, the others at the final problem's; ior's column is only needed for the
+        # regression of the others on ior (below).
+        col_problem = fine_problem if scan_entries else None
+
+        def jacobian_at(seed_j: int | None) -> tuple[np.ndarray, np.ndarray]:
+            if solved:
+                r_j, j = problem.residual_and_jacobian(th_value, seed_j, tuple(solved))
+            else:
+                r_j, j = problem.residual(th_value), np.zeros((problem.n_residuals, len(names)))
+            j = np.array(j, np.float64)
+            if col_problem is not None:
+                _, j_scan = col_problem.residual_and_jacobian(th_value, seed_j, tuple(scan_entries))
+                j[:, scan_entries] = np.asarray(j_scan, np.float64)[:, scan_entries]
+            return np.asarray(r_j, np.float64), j
+
+        r, jac = jacobian_at(jac_seed)
+        jac_other = None if jac_seed is None else jacobian_at(jac_seed + ERROR_SEED_OFFSET)[1]
+        error_jacobians = 2 if jac_other is not None else 1
     cov_robust, cov_classical = covariance(jac, r, channels, jac_other)
     one_jacobian, _ = covariance(jac, r, channels)
     stderr_jacobian = np.sqrt(np.maximum(np.diag(cov_robust), 0.0))
-    # A scanned ior's variance is that of its scan's parabola minimum (parabola_minimum_stderr),
-    # not the Jacobian's, which describes a Gauss-Newton estimate at the final spp that ior never
-    # had. The others keep their distribution given ior: C += (v - C_kk) b b^T, b = C[:, k] / C_kk.
-    for k in scan_entries:
+    # Without a polish of ior, a scanned ior's variance is that of its scan's parabola minimum
+    # (parabola_minimum_stderr), not the Jacobian's, which describes a Gauss-Newton estimate
+    # that ior never had. The others keep their distribution given ior:
+    # C += (v - C_kk) b b^T, b = C[:, k] / C_kk.
+    for k in ([] if averaged else scan_entries):
         v = scan_stderr.get(k, float("nan"))
         for cov in (cov_robust, cov_classical):
             if np.isfinite(v) and cov[k, k] > 0:
@@ -599,7 +638,7 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
         stderr_classical=np.sqrt(np.maximum(np.diag(cov_classical), 0.0)),
         covariance=cov_robust, loss=loss, check_loss=float(problem.loss(check_r)),
         iterations=iterations, scan=scan, renders=renders,
-        jacobians=jacobians + len(iterations) + scale_jacobians + (2 if jac_other is not None else 1),
+        jacobians=jacobians + len(iterations) + scale_jacobians + error_jacobians,
         wall_s=time.perf_counter() - t_start, stop_reason=stop_reason,
         pixels_fitted=int(problem.pixel_ids.size), fitted_image=fitted,
         residual_image=(model - problem.target.pixels).astype(np.float32),
