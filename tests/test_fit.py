@@ -270,3 +270,50 @@ def test_small_fit_recovers_ior_and_kt(scene_file, tmp_path):
     for name in ("summary.json", "history.json", "scan.json", "convergence.png", "scan.png",
                  "fitted.exr", "fitted.png", "residual.exr", "residual.png"):
         assert (out / name).is_file(), name
+
+
+def test_ior_column_is_the_mean_of_two_independent_differences(scene_file):
+    """The ior column is the mean of two forward differences with independent seeds, c_1 (at the
+    Jacobian's seed) and c_2 (that plus FD_SECOND_SEED_OFFSET); its gain is (c_1 . c_2) / |mean|^2
+    clipped to [FD_GAIN_MIN, 1], and ``corrected`` scales the column by it and nothing else.
+    Rebuilt here from plain residual renders at the same seeds, so a wrong seed, step or
+    formula shows (the two sides are one estimator; only float summation order differs)."""
+    import jax
+    import jax.numpy as jnp
+
+    import glasspt
+    from glasspt.inverse.inputs import Target
+    from glasspt.inverse.problem import FD_GAIN_MIN, FD_SECOND_SEED_OFFSET, FitProblem
+    from glasspt.inverse.bounds import bounds_for
+    from glasspt.integrator.render import Renderer
+    from glasspt.params import parse_params, set_vector
+
+    scene = glasspt.load_scene(scene_file)
+    r = Renderer(scene, rr_depth=scene.settings.max_depth + 1)
+    params = parse_params(["glass.ior", "glass.Kt"], scene.materials, flag="--fit")
+    theta = np.array([1.5, 0.7, 0.5, 0.3])
+    sel = jax.lax.stop_gradient(set_vector(r.materials, params, jnp.asarray(theta, jnp.float32)))
+    target = np.full((16, 16, 3), 0.3, np.float32)
+    h = 0.01
+    prob = FitProblem(r, params, bounds_for(["ior", "Kt", "Kt", "Kt"], {}), Target("<t>", target),
+                      np.ones((16, 16), np.float32), 8, 3, sel, np.arange(60, 200), {0: h})
+    jac_seed = 11
+    res, jac, gain = prob.residual_jacobian_gain(jnp.asarray(theta, jnp.float32), jac_seed)
+    th_h = theta.copy()
+    th_h[0] += h
+    cols = []
+    for s in (jac_seed, jac_seed + FD_SECOND_SEED_OFFSET):
+        r0 = np.asarray(prob.residual(jnp.asarray(theta, jnp.float32), seed=s), np.float64)
+        r1 = np.asarray(prob.residual(jnp.asarray(th_h, jnp.float32), seed=s), np.float64)
+        cols.append((r1 - r0) / h)
+    mean = 0.5 * (cols[0] + cols[1])
+    assert np.linalg.norm(mean) > 0
+    np.testing.assert_allclose(np.asarray(jac)[:, 0], mean, rtol=1e-3, atol=1e-3 * np.abs(mean).max())
+    want_gain = np.clip(cols[0] @ cols[1] / (mean @ mean), FD_GAIN_MIN, 1.0)
+    assert float(gain[0]) == pytest.approx(want_gain, rel=1e-3)
+    np.testing.assert_array_equal(np.asarray(gain)[1:], 1.0)
+    np.testing.assert_allclose(np.asarray(prob.residual(jnp.asarray(theta, jnp.float32))), np.asarray(res),
+                               rtol=1e-5, atol=1e-6)
+    _, jac_c = prob.residual_and_jacobian(jnp.asarray(theta, jnp.float32), jac_seed, corrected=True)
+    np.testing.assert_allclose(np.asarray(jac_c)[:, 0], np.asarray(jac)[:, 0] * float(gain[0]), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(jac_c)[:, 1:], np.asarray(jac)[:, 1:], rtol=1e-6)

@@ -1,5 +1,6 @@
-"""The fit: ior placed by scans of an unbiased loss, the other parameters by Gauss-Newton
-(optimistix) with forward-mode Jacobians, standard errors from J and r.
+"""The fit: ior located by scans of an unbiased loss, the other parameters solved by
+Gauss-Newton (optimistix) with forward-mode Jacobians, then all of them polished together at a
+high spp; standard errors from J and r.
 
 1. Prefit. The entries other than ior (Kt, ...) get a few solver steps at the initial ior: a
    scan with a badly wrong Kt can prefer the wrong ior basin.
@@ -23,27 +24,32 @@
    accepted steps that move every parameter by less than ``xtol``, or after ``max_steps``.
    Then a last, narrower scan refines each ior at that solution (at a quarter of the polish's
    spp when there is one), profiled over the other entries, which move with it; without a
-   polish they are solved once more at the refined ior. ior is
-   not a solver variable: at a fixed seed the loss along ior is jagged at the scale of a few
-   thousandths (edges seen through the glass cross pixels), so a Gauss-Newton step with a
-   finite-difference column wanders by about that much and never settles, where the parabola
-   through the scan's points averages over its width.
-5. Polish. With ``polish_spp``, the other entries get a few more steps at that spp (only the
-   fitted pixels are rendered, so many spp are affordable), until the next step would move
-   each by less than 0.2 of its standard error: the solve's own render noise sets the error of
-   a weakly absorbing channel (Kt near 1), and it falls as 1/sqrt(spp).
-6. Errors. At the solution, from the Jacobian in the physical parameters (ior by a forward
-   difference, at the refining scans' spp) and the residuals r: the classical ``s^2 A^-1``
-   with s^2 = |r|^2 / (N - P), and the robust (sandwich) ``A^-1 B A^-1``, B = sum over pixels
-   of g g^T, g = J_pixel^T r_pixel (a pixel's channels share their paths, so a pixel is the
-   unit of independent noise). A is the symmetrised cross product of two Jacobians from
-   independent renders, (J_1^T J_2 + J_2^T J_1) / 2, whose expectation is the noise-free
-   J^T J; J^T J of one render's Jacobian adds the Jacobian's own noise and makes the errors too
-   small. The robust one is reported: render noise is far from uniform over an image of
-   glass. A scanned ior's variance is replaced by that of its last scan's parabola minimum
-   (:func:`parabola_minimum_stderr`, which holds the target's noise and the scan's own), and
-   the other entries keep their Jacobian distribution given ior: their errors then carry
-   ior's through their correlation with it (Kt[0] of scene1 above all).
+   polish they are solved once more at the refined ior.
+5. Polish. With ``polish_spp``, every entry, ior included, gets ``POLISH_STEPS`` (4)
+   Gauss-Newton steps at that spp (Gauss-Newton whatever ``method``: Levenberg-Marquardt's
+   test of each step would compare losses of different seeds), each rendered with fresh seeds, and the estimate is the mean
+   of the proposals of all steps but the first. A Gauss-Newton step from near the solution
+   lands on it up to that step's render noise, so these proposals are independent estimates
+   and their mean has a third of one's variance. At one fixed seed the loss along ior is
+   jagged at the scale of a few thousandths (edges seen through the glass cross pixels), and
+   Gauss-Newton iterates wander by about that much and never settle: the mean over fresh seeds
+   is the estimate that wandering calls for. ior's column is the mean of two forward
+   differences from independent seeds, scaled by their attenuation gain (see
+   :meth:`FitProblem.residual_and_jacobian`): uncorrected, the column's noise inflates its
+   norm and every ior step falls short by about half. ior's step is capped at
+   ``POLISH_MAX_IOR_STEP``. (Parabolas through the scans cannot give ior its last digit: on
+   scene1 the loss rises many times faster below the true ior than above it, and the vertex
+   of a parabola through 5 points 0.0074 apart sits 0.003 to 0.008 high.)
+6. Errors. With a polish: the sandwich ``A^-1 B A^-1`` at its estimate. A is the symmetrised
+   cross product (J_1^T J_2 + J_2^T J_1) / 2 of the last two polish steps' Jacobians (from
+   independent renders; uncorrected), whose expectation is the noise-free J^T J, and B = sum
+   over pixels of g g^T, g = J_pixel^T r_pixel (a pixel's channels share their paths, so a
+   pixel is the unit of independent noise), with r the mean of the averaged steps' residuals:
+   the render noise of all of them and the target's in full, as in the estimate. The classical
+   ``s^2 A^-1`` (s^2 = |r|^2 / (N - P)) is kept too. Without a polish, the same from two
+   Jacobians at the solution, and a scanned ior's variance is replaced by that of its last
+   scan's parabola minimum (:func:`parabola_minimum_stderr`, which holds the target's noise and
+   the scan's own), the other entries keeping their distribution given ior.
 7. Check. The loss at the solution with a fresh seed is reported next to the solve's.
 """
 
@@ -439,8 +445,9 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
     ``prefit_steps`` solver steps at the initial ior, the ior is scanned and refined, the other
     entries are solved with it held, and a last finer scan refines the ior at their solution.
     With ``weighted``, residuals are weighted by inverse variance from the scanned start on.
-    With ``polish_spp``, the entries other than ior then get up to ``polish_steps`` more
-    solver steps at that spp, and the errors come from renders at that spp.
+    With ``polish_spp``, every entry then gets ``polish_steps`` Gauss-Newton steps at that spp
+    with fresh seeds, the estimate and its errors coming from those steps (module docstring,
+    5 and 6); it needs at least 3 steps.
     """
     t_start = time.perf_counter()
     names = entry_names(params)
@@ -567,7 +574,8 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
                                first_step=len(iterations), max_dz=POLISH_MAX_DZ, scale_problem=problem,
                                small_steps_to_stop=polish_steps + 1,
                                max_dtheta={k: POLISH_MAX_IOR_STEP for k in scan_entries},
-                               corrected=True, fresh_seeds=True, record=polish_evals, **kw)
+                               corrected=True, fresh_seeds=True, record=polish_evals,
+                               **{**kw, "method": "gauss-newton"})
         iterations += its
         scale_jacobians += 1
         problem = polish
