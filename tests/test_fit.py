@@ -163,6 +163,26 @@ def test_covariance_matches_ordinary_least_squares():
     np.testing.assert_allclose(np.diag(robust), np.diag(classical), rtol=0.15)
 
 
+def test_covariance_of_several_jacobians_uses_their_cross_products():
+    """With noisy Jacobian estimates J_i = X + E_i, the normal matrix is the mean of J_i^T J_j
+    over pairs i != j (each unbiased for X^T X), not J^T J (which adds E^T E). Checked against
+    the explicit pair mean, and against X^T X: the noise (0.7 per entry, as large as the
+    signal) would inflate a single J^T J by 1.5x, while one pair's diagonal has relative error
+    sqrt((2 * 0.49 + 0.49^2) / 3000) = 2.0% (x e_1 + x e_2 + e_1 e_2 per row), and the mean
+    of the 3 pairs no more, so 8% is a 4-sigma bound."""
+    rng = np.random.default_rng(1)
+    x = rng.standard_normal((3000, 2))
+    jacs = [x + 0.7 * rng.standard_normal(x.shape) for _ in range(3)]
+    r = 0.1 * rng.standard_normal(3000)
+    _, classical = covariance(jacs[0], r, 1, jacs[1:])
+    pairs = [jacs[i].T @ jacs[j] for i in range(3) for j in range(3) if i != j]
+    a = np.mean(pairs, axis=0)
+    s2 = r @ r / (3000 - 2)
+    np.testing.assert_allclose(classical, s2 * np.linalg.inv(a), rtol=1e-9)
+    np.testing.assert_allclose(np.diag(a), np.diag(x.T @ x), rtol=0.08)
+    assert np.all(np.diag(jacs[0].T @ jacs[0]) > 1.3 * np.diag(x.T @ x))
+
+
 def test_scan_minimum_stderr_matches_the_spread_of_minima():
     """Each of K = 300 pixels has a loss 0.5 (a_p (x - 1.25) + e_p)^2 along x, e_p ~ N(0, 1), on
     5 points: the minimum is the least-squares x, whose variance is 1 / sum a_p^2. Over 400
@@ -267,6 +287,8 @@ def test_small_fit_recovers_ior_and_kt(scene_file, tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["parameters"]["glass.ior"]["stderr"] == pytest.approx(res.stderr[0])
     assert "stderr_jacobian" in summary["parameters"]["glass.ior"]
+    assert summary["parameters"]["glass.ior"]["stderr_polish_seeds"] > 0
+    assert summary["stop_reason"].startswith("mean of the last 3 of 4 polish steps")
     for name in ("summary.json", "history.json", "scan.json", "convergence.png", "scan.png",
                  "fitted.exr", "fitted.png", "residual.exr", "residual.png"):
         assert (out / name).is_file(), name

@@ -83,8 +83,9 @@ def write_report(out: Path, result: FitResult, settings: dict) -> list[Path]:
         "parameters": {n: {"initial": float(result.initial[i]), "start": float(result.start[i]),
                            "value": float(result.value[i]), "stderr": float(result.stderr[i]),
                            "stderr_classical": float(result.stderr_classical[i]),
-                           **{key: float(result.extra[key][i]) for key in ("stderr_jacobian", "stderr_one_jacobian")
-                              if key in result.extra}}
+                           **{key: float(result.extra[key][i])
+                              for key in ("stderr_jacobian", "stderr_one_jacobian", "stderr_polish_seeds")
+                              if result.extra.get(key) is not None}}
                        for i, n in enumerate(result.names)},
         "covariance": result.covariance.tolist(),
         "loss": result.loss, "check_loss": result.check_loss,

@@ -40,9 +40,9 @@ high spp; standard errors from J and r.
    ``POLISH_MAX_IOR_STEP``. (Parabolas through the scans cannot give ior its last digit: on
    scene1 the loss rises many times faster below the true ior than above it, and the vertex
    of a parabola through 5 points 0.0074 apart sits 0.003 to 0.008 high.)
-6. Errors. With a polish: the sandwich ``A^-1 B A^-1`` at its estimate. A is the symmetrised
-   cross product (J_1^T J_2 + J_2^T J_1) / 2 of the last two polish steps' Jacobians (from
-   independent renders; uncorrected), whose expectation is the noise-free J^T J, and B = sum
+6. Errors. With a polish: the sandwich ``A^-1 B A^-1`` at its estimate. A is the mean cross
+   product J_i^T J_j (i != j) of the averaged polish steps' Jacobians (from independent
+   renders; uncorrected), whose expectation is the noise-free J^T J, and B = sum
    over pixels of g g^T, g = J_pixel^T r_pixel (a pixel's channels share their paths, so a
    pixel is the unit of independent noise), with r the mean of the averaged steps' residuals:
    the render noise of all of them and the target's in full, as in the estimate. The classical
@@ -114,16 +114,17 @@ class FitResult:
 
 
 def covariance(jac: np.ndarray, r: np.ndarray, channels: int,
-               jac_other: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+               jac_other: np.ndarray | list[np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(robust, classical) covariance of least-squares estimates from J (N, P) and r (N,), with
     rows in pixel-major order of ``channels`` each (see the module docstring).
 
-    With ``jac_other``, a second Jacobian estimate from renders independent of ``jac``'s, the
-    normal matrix is the symmetrised cross product (J_1^T J_2 + J_2^T J_1) / 2 and the scores use
-    their mean. A Jacobian estimated from a render is noisy (the ior column of finite
-    differences across edges seen through the glass above all), and J^T J of one estimate adds
-    that noise's variance to the curvature, which makes the standard errors too small; the
-    cross product's expectation is the noise-free J^T J."""
+    With ``jac_other``, one or more further Jacobian estimates (N, P) from renders independent
+    of ``jac``'s and of each other, the normal matrix is the mean of the cross products
+    J_i^T J_j over all pairs i != j (symmetric) and the scores use the mean Jacobian. A Jacobian
+    estimated from a render is noisy (the ior column of finite differences across edges seen
+    through the glass above all), and J^T J of one estimate adds that noise's variance to the
+    curvature, which makes the standard errors too small; each cross product's expectation is
+    the noise-free J^T J, and more pairs make it less noisy."""
     jac = np.asarray(jac, np.float64)
     r = np.asarray(r, np.float64)
     n, p = jac.shape
@@ -131,10 +132,12 @@ def covariance(jac: np.ndarray, r: np.ndarray, channels: int,
         a = jac.T @ jac
         j_mean = jac
     else:
-        j2 = np.asarray(jac_other, np.float64)
-        cross = jac.T @ j2
-        a = 0.5 * (cross + cross.T)
-        j_mean = 0.5 * (jac + j2)
+        others = [jac_other] if isinstance(jac_other, np.ndarray) else list(jac_other)
+        js = [jac] + [np.asarray(j, np.float64) for j in others]
+        total = sum(js)
+        # sum over i != j of J_i^T J_j = (sum J)^T (sum J) - sum J_i^T J_i
+        a = (total.T @ total - sum(j.T @ j for j in js)) / (len(js) * (len(js) - 1))
+        j_mean = total / len(js)
     a_inv = np.linalg.pinv(a)
     s2 = float(r @ r) / max(n - p, 1)
     g = (j_mean * r[:, None]).reshape(-1, channels, p).sum(axis=1)  # per-pixel scores
@@ -592,13 +595,15 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
     channels = problem.target.pixels.shape[-1]
     if averaged:
         # The averaged estimate's residual is the mean of its steps' residuals (render noise / n,
-        # the target's in full); the normal matrix is the cross product of the last two steps'
-        # Jacobians, from independent seeds (uncorrected: the cross product has no attenuation).
+        # the target's in full); the normal matrix is the mean cross product of those steps'
+        # Jacobians, from independent seeds (uncorrected: a cross product has no attenuation).
         r = np.mean([np.asarray(e["r"], np.float64) for e in averaged], axis=0)
-        jac = np.zeros((problem.n_residuals, len(names)))
-        jac_other = np.zeros_like(jac)
-        jac[:, free] = np.asarray(averaged[-1]["jac"], np.float64)[:, free]
-        jac_other[:, free] = np.asarray(averaged[-2]["jac"], np.float64)[:, free]
+        jacs = []
+        for e in averaged:
+            j = np.zeros((problem.n_residuals, len(names)))
+            j[:, free] = np.asarray(e["jac"], np.float64)[:, free]
+            jacs.append(j)
+        jac, jac_other = jacs[-1], jacs[:-1]
         error_jacobians = 0
     else:
         solved = [k for k in range(len(names)) if k not in scan_entries]
@@ -652,7 +657,11 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
         residual_image=(model - problem.target.pixels).astype(np.float32),
         extra={"stderr_one_jacobian": np.sqrt(np.maximum(np.diag(one_jacobian), 0.0)).tolist(),
                "stderr_jacobian": stderr_jacobian.tolist(),
-               "stderr_scan": {names[k]: scan_stderr.get(k, float("nan")) for k in scan_entries}},
+               "stderr_scan": {names[k]: scan_stderr.get(k, float("nan")) for k in scan_entries},
+               # the spread of the averaged polish proposals over their fresh seeds: render noise
+               # only (the target's is common to them), a check on the sandwich's render part
+               "stderr_polish_seeds": (np.std([e["proposal"] for e in averaged], axis=0, ddof=1)
+                                       / np.sqrt(len(averaged))).tolist() if averaged else None},
     )
 
 
