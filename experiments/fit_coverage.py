@@ -8,10 +8,10 @@ independent seeds at ``--target-spp``; each is fitted (ior scanned, Kt from 0.5)
 solve's seed changed too, so target noise and fit noise are both fresh. For each entry: the
 fraction of fits whose error is within 1 and 2 reported standard errors (nominal 68.3% and
 95.4%), and the mean of z^2 = (error / s.e.)^2 (1 for calibrated errors; with n fits its
-standard deviation is about sqrt(2 / n)). The same for the errors from one Jacobian instead of
-two independent ones, and for the Jacobian's errors before ior's is replaced by its scan's
-(the reported ones, see glasspt/inverse/solver.py). Writes docs/img/fit_coverage.json and
-prints the README table.
+standard deviation is about sqrt(2 / n)). The same for the errors from one Jacobian's J^T J
+instead of the cross products of the polish steps' independent Jacobians (the reported ones,
+see glasspt/inverse/solver.py), and for the spread of the polish's proposals over their seeds,
+which holds render noise only. Writes docs/img/fit_coverage.json and prints the README table.
 """
 
 from __future__ import annotations
@@ -29,6 +29,8 @@ from glasspt.integrator.render import Renderer
 ROOT = Path(__file__).resolve().parent.parent
 TRUTH = np.array([1.25, 0.9, 0.1, 0.1])
 NAMES = ["ior", "Kt[0]", "Kt[1]", "Kt[2]"]
+KEYS = {"stderr": "reported", "stderr_one_jacobian": "one Jacobian",
+        "stderr_polish_seeds": "polish seeds (render noise only)"}
 
 
 def main() -> None:
@@ -51,14 +53,14 @@ def main() -> None:
                           width=args.size, height=args.size)
         row = {"target_seed": 50_000 + i, "value": res.value.tolist(), "stderr": res.stderr.tolist(),
                "stderr_one_jacobian": res.extra["stderr_one_jacobian"],
-               "stderr_jacobian": res.extra["stderr_jacobian"],
+               "stderr_polish_seeds": res.extra["stderr_polish_seeds"],
                "error": (res.value - TRUTH).tolist(), "pixels": res.pixels_fitted,
                "wall_s": time.perf_counter() - t0}
         rows.append(row)
         print(json.dumps(row), flush=True)
     err = np.array([r["error"] for r in rows])
     summary = {}
-    for key in ("stderr", "stderr_jacobian", "stderr_one_jacobian"):
+    for key in KEYS:
         z = err / np.array([r[key] for r in rows])
         summary[key] = {"within_1": np.mean(np.abs(z) <= 1, axis=0).tolist(),
                         "within_2": np.mean(np.abs(z) <= 2, axis=0).tolist(),
@@ -70,8 +72,7 @@ def main() -> None:
     (ROOT / "docs" / "img" / "fit_coverage.json").write_text(json.dumps(out, indent=1))
     print("| errors from | entry | rms error | mean s.e. | within 1 s.e. (68%) | within 2 s.e. (95%) | mean z^2 (1) |")
     print("|---|---|---|---|---|---|---|")
-    for key, label in (("stderr", "reported (ior from its scan)"), ("stderr_jacobian", "two Jacobians only"),
-                       ("stderr_one_jacobian", "one Jacobian")):
+    for key, label in KEYS.items():
         s = summary[key]
         mean_se = np.mean([r[key] for r in rows], axis=0)
         for k, name in enumerate(NAMES):

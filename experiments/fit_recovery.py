@@ -101,6 +101,7 @@ def main() -> None:
                               width=args.size, height=args.size)
             row = {"target": label, "start_ior": ior0, "start_kt": kt0, "value": res.value.tolist(),
                    "stderr": res.stderr.tolist(), "error": (res.value - truth).tolist(),
+                   "stderr_polish_seeds": res.extra.get("stderr_polish_seeds"),
                    "steps": len(res.iterations), "renders": res.renders, "jacobians": res.jacobians,
                    "pixels": res.pixels_fitted, "wall_s": time.perf_counter() - t0}
             rows.append(row)

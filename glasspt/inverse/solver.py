@@ -68,7 +68,7 @@ import optimistix as optx
 from ..mathutil import luminance
 from ..params import Param, entry_names, get_vector
 from .bounds import Bounds
-from .problem import FitProblem
+from .problem import FD_GAIN_MIN, FitProblem
 from .weighting import noise_weights
 
 
@@ -338,8 +338,20 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
             r, jac = first_eval[1:]
         else:
             r, jac, gain = problem.residual_jacobian_gain(theta, int(seeds[1]), tuple(free), seed=int(seeds[0]))
-            last_eval["raw_jac"] = np.asarray(jac, np.float32)
-            jac = jac * gain[None, :] if corrected else jac
+            raw = np.asarray(jac, np.float64)
+            gain = np.asarray(gain, np.float64)
+            prev = last_eval.get("raw_jac")
+            if corrected and fresh_seeds and prev is not None:
+                # The previous step's Jacobian came from independent seeds at a nearby point:
+                # (J_k . J_k-1) / |J_k|^2 per column is the share of |J_k|^2 that is not J_k's
+                # own noise (a forward-mode Kt column of a dim channel is noisy too).
+                cross = np.einsum("np,np->p", raw, np.asarray(prev, np.float64))
+                norm2 = np.einsum("np,np->p", raw, raw)
+                ok = norm2 > 0
+                gain[ok] = np.clip(cross[ok] / norm2[ok], FD_GAIN_MIN, 1.0)
+            last_eval["raw_jac"] = raw.astype(np.float32)
+            last_eval["gain"] = gain
+            jac = raw * gain[None, :] if corrected else raw
         first_eval = None
         last_eval["r"], last_eval["jac"] = np.asarray(r, np.float32), np.asarray(jac, np.float32)
         last_eval["theta"] = np.asarray(theta, np.float64)
@@ -405,7 +417,7 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
             if np.isfinite(ratio) and ratio > 1.0:
                 state = eqx.tree_at(lambda st: st.y_eval, state, y + (state.y_eval - y) / ratio)
         if record is not None and "theta" in last_eval:
-            record.append({"theta": last_eval["theta"], "r": last_eval["r"],
+            record.append({"theta": last_eval["theta"], "r": last_eval["r"], "gain": last_eval.get("gain"),
                            "jac": last_eval.get("raw_jac", last_eval["jac"]),
                            "proposal": np.asarray(bounds.to_theta(z_of(state.y_eval)), np.float64)})
         accepted = bool(jnp.all(y == y_eval))
@@ -661,7 +673,10 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
                # the spread of the averaged polish proposals over their fresh seeds: render noise
                # only (the target's is common to them), a check on the sandwich's render part
                "stderr_polish_seeds": (np.std([e["proposal"] for e in averaged], axis=0, ddof=1)
-                                       / np.sqrt(len(averaged))).tolist() if averaged else None},
+                                       / np.sqrt(len(averaged))).tolist() if averaged else None,
+               # per polish step, the attenuation gain applied to each Jacobian column (1: none)
+               "polish_gains": [None if e["gain"] is None else np.asarray(e["gain"]).tolist()
+                                for e in polish_evals]},
     )
 
 
