@@ -29,15 +29,17 @@ def add_fit_parser(sub) -> None:
     f.add_argument("--devices", help="local devices to split each render over: 'all' or a count "
                                      "(default: GLASSPT_DEVICES, else one)")
     f.add_argument("--method", default="gauss-newton", choices=("gauss-newton", "levenberg-marquardt"),
-                   help="optimistix solver for the parameters other than ior (default gauss-newton)")
+                   help="optimistix solver for the parameters other than ior before the polish "
+                        "(default gauss-newton; the polish is always gauss-newton)")
     f.add_argument("--scan-points", type=int, default=16, help="ior values scanned before the solve (default 16)")
     f.add_argument("--max-steps", type=int, default=40, help="solver steps at most (default 40)")
     f.add_argument("--roi-threshold", type=float, default=0.5,
                    help="without --mask: fit pixels where at least this fraction of paths reach "
                         "a fitted material (default 0.5)")
     f.add_argument("--polish-spp", type=int, default=2048,
-                   help="spp of the last solver steps and the standard errors; the last ior scan runs at a "
-                        "quarter of it (default 2048; 0: none)")
+                   help="spp of the polish (4 Gauss-Newton steps of every parameter with fresh seeds, "
+                        "averaged) and the standard errors; the last ior scan runs at a quarter of it "
+                        "(default 2048; 0: none)")
     f.add_argument("--unweighted", action="store_true",
                    help="plain least squares (default: each pixel weighted by its inverse render variance)")
     f.add_argument("--out", help="output folder (default out/fit_SCENE)")

@@ -36,7 +36,9 @@ high spp; standard errors from J and r.
    is the estimate that wandering calls for. ior's column is the mean of two forward
    differences from independent seeds, scaled by their attenuation gain (see
    :meth:`FitProblem.residual_and_jacobian`): uncorrected, the column's noise inflates its
-   norm and every ior step falls short by about half. ior's step is capped at
+   norm and every ior step falls short by about half. From the second step on, every
+   column's gain comes from its cross product with the previous step's column (independent
+   seeds); on scene1 ior's is 0.33 to 0.46 and Kt's 0.99 to 1. ior's step is capped at
    ``POLISH_MAX_IOR_STEP``. (Parabolas through the scans cannot give ior its last digit: on
    scene1 the loss rises many times faster below the true ior than above it, and the vertex
    of a parabola through 5 points 0.0074 apart sits 0.003 to 0.008 high.)
