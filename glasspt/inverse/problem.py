@@ -244,13 +244,15 @@ class FitProblem:
         ``FD_SECOND_SEED_OFFSET``; 3 renders, forward mode's render at theta being one). Such a
         column is noisy, and |J_k|^2 then holds its noise too: a Gauss-Newton step in that entry
         falls short by the factor |J_k|^2 / (|J_k|^2 + noise) (attenuation, as in a regression
-        on a regressor with errors; about 0.5 for scene1's ior at 2048 spp). With ``corrected``
-        the column is scaled by the unbiased ratio ``(c_1 . c_2) / |mean|^2`` (clipped to
-        [FD_GAIN_MIN, 1]), which restores the full step: the solve's polish uses it, the
-        standard errors do not (their normal matrix is a cross product of two Jacobians).
+        on a regressor with errors; 0.33 to 0.46 for scene1's ior at 2048 spp). With
+        ``corrected`` the column is scaled by ``(c_1 . c_2) / |mean|^2`` (clipped to
+        [FD_GAIN_MIN, 1]), whose numerator estimates the noise-free |J_k|^2 without bias: the
+        full step is restored. The polish uses it; the standard errors do not (their normal
+        matrix is made of cross products of independent Jacobians).
 
         With ``jac_seed`` the Jacobian comes from an independent render (that seed), the
-        residuals from the solve's seed (or ``seed``). Then J^T r is an unbiased estimate of the gradient of
+        residuals from the solve's seed (or ``seed``). Then J^T r is an unbiased estimate of the
+        gradient of
         0.5 |E[render] - target|^2: with one seed for both, the render noise's own dependence on
         theta adds 0.5 d Var[render] / d theta, which pulls a fit toward parameters that render
         with less noise (darker glass, in scene1, by far more than the standard errors).

@@ -27,8 +27,8 @@ high spp; standard errors from J and r.
    polish they are solved once more at the refined ior.
 5. Polish. With ``polish_spp``, every entry, ior included, gets ``POLISH_STEPS`` (4)
    Gauss-Newton steps at that spp (Gauss-Newton whatever ``method``: Levenberg-Marquardt's
-   test of each step would compare losses of different seeds), each rendered with fresh seeds, and the estimate is the mean
-   of the proposals of all steps but the first. A Gauss-Newton step from near the solution
+   test of each step would compare losses of different seeds), each rendered with fresh
+   seeds, and the estimate is the mean of the proposals of all steps but the first. A Gauss-Newton step from near the solution
    lands on it up to that step's render noise, so these proposals are independent estimates
    and their mean has a third of one's variance. At one fixed seed the loss along ior is
    jagged at the scale of a few thousandths (edges seen through the glass cross pixels), and
@@ -95,7 +95,7 @@ class FitResult:
     stderr: np.ndarray  # robust (sandwich)
     stderr_classical: np.ndarray
     covariance: np.ndarray
-    loss: float  # at the solution, solve's seed
+    loss: float  # at the solution: of the polish steps' mean residual, else at the solve's seed
     check_loss: float  # at the solution, a fresh seed
     iterations: list[Iteration]
     scan: dict[str, dict[str, list[float]]]  # entry name -> {"values": [...], "loss": [...]}
@@ -587,20 +587,20 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
         if progress is not None:
             progress(f"polish: {', '.join(names[k] for k in free)} at {polish.spp} spp, "
                      f"{polish_steps} steps with fresh seeds")
-        theta, its, _ = _solve(polish, bounds, theta, free, max_steps=polish_steps,
-                               first_step=len(iterations), max_dz=POLISH_MAX_DZ, scale_problem=problem,
-                               small_steps_to_stop=polish_steps + 1,
-                               max_dtheta={k: POLISH_MAX_IOR_STEP for k in scan_entries},
-                               corrected=True, fresh_seeds=True, record=polish_evals,
-                               **{**kw, "method": "gauss-newton"})
+        theta, its, stop_reason = _solve(polish, bounds, theta, free, max_steps=polish_steps,
+                                         first_step=len(iterations), max_dz=POLISH_MAX_DZ,
+                                         scale_problem=problem, small_steps_to_stop=polish_steps + 1,
+                                         max_dtheta={k: POLISH_MAX_IOR_STEP for k in scan_entries},
+                                         corrected=True, fresh_seeds=True, record=polish_evals,
+                                         **{**kw, "method": "gauss-newton"})
         iterations += its
         scale_jacobians += 1
         problem = polish
     averaged = polish_evals[1:] if len(polish_evals) >= 3 else []
     if averaged:
         # Each polish step renders with fresh seeds, so each proposal after the first is an
-        # independent Gauss-Newton estimate from the one before (a full step, the ior column
-        # being attenuation-corrected); their mean has the render noise of all of them.
+        # independent Gauss-Newton estimate from the one before (a full step, the columns being
+        # attenuation-corrected); their mean has the render noise of all of them.
         value = np.mean([e["proposal"] for e in averaged], axis=0)
         stop_reason = f"mean of the last {len(averaged)} of {len(polish_evals)} polish steps (fresh seeds)"
     else:
