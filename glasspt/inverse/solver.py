@@ -28,30 +28,30 @@ high spp; standard errors from J and r.
 5. Polish. With ``polish_spp``, every entry, ior included, gets ``POLISH_STEPS`` (4)
    Gauss-Newton steps at that spp (Gauss-Newton whatever ``method``: Levenberg-Marquardt's
    test of each step would compare losses of different seeds), each rendered with fresh
-   seeds, and the estimate is the mean of the proposals of all steps but the first. A Gauss-Newton step from near the solution
-   lands on it up to that step's render noise, so these proposals are independent estimates
-   and their mean has a third of one's variance. At one fixed seed the loss along ior is
-   jagged at the scale of a few thousandths (edges seen through the glass cross pixels), and
-   Gauss-Newton iterates wander by about that much and never settle: the mean over fresh seeds
-   is the estimate that wandering calls for. ior's column is the mean of two forward
-   differences from independent seeds, scaled by their attenuation gain (see
-   :meth:`FitProblem.residual_and_jacobian`): uncorrected, the column's noise inflates its
-   norm and every ior step falls short by about half. From the second step on, every
-   column's gain comes from its cross product with the previous step's column (independent
-   seeds); on scene1 ior's is 0.33 to 0.46 and Kt's 0.99 to 1. ior's step is capped at
-   ``POLISH_MAX_IOR_STEP``. (Parabolas through the scans cannot give ior its last digit: on
-   scene1 the loss rises many times faster below the true ior than above it, and the vertex
-   of a parabola through 5 points 0.0074 apart sits 0.003 to 0.008 high.)
+   seeds, and the estimate is the mean of the proposals of all steps but the first. A
+   Gauss-Newton step from near the solution lands on it up to that step's render noise, so
+   these proposals are independent estimates and their mean has a third of one's variance.
+   At one fixed seed the loss along ior is jagged at the scale of a few thousandths (edges
+   seen through the glass cross pixels), and Gauss-Newton iterates wander by about that much
+   and never settle: the mean over fresh seeds is the estimate that wandering calls for.
+   ior's column is the mean of two forward differences from independent seeds, scaled by
+   their attenuation gain (see :meth:`FitProblem.residual_and_jacobian`): uncorrected, the
+   column's noise inflates its norm and every ior step falls short by about half. From the
+   second step on, every column's gain comes from its cross product with the previous step's
+   column (independent seeds); on scene1 ior's is 0.33 to 0.46 and Kt's 0.99 to 1. ior's
+   step is capped at ``POLISH_MAX_IOR_STEP``. (Parabolas through the scans cannot give ior
+   its last digit: on scene1 the loss rises many times faster below the true ior than above
+   it, and the vertex of a parabola through 5 points 0.0074 apart sits 0.003 to 0.008 high.)
 6. Errors. With a polish: the sandwich ``A^-1 B A^-1`` at its estimate. A is the mean cross
    product J_i^T J_j (i != j) of the averaged polish steps' Jacobians (from independent
-   renders; uncorrected), whose expectation is the noise-free J^T J, and B = sum
-   over pixels of g g^T, g = J_pixel^T r_pixel (a pixel's channels share their paths, so a
-   pixel is the unit of independent noise), with r the mean of the averaged steps' residuals:
-   the render noise of all of them and the target's in full, as in the estimate. The classical
+   renders; uncorrected), whose expectation is the noise-free J^T J, and B = sum over pixels
+   of g g^T, g = J_pixel^T r_pixel (a pixel's channels share their paths, so a pixel is the
+   unit of independent noise), with r the mean of the averaged steps' residuals: the render
+   noise of all of them and the target's in full, as in the estimate. The classical
    ``s^2 A^-1`` (s^2 = |r|^2 / (N - P)) is kept too. Without a polish, the same from two
    Jacobians at the solution, and a scanned ior's variance is replaced by that of its last
-   scan's parabola minimum (:func:`parabola_minimum_stderr`, which holds the target's noise and
-   the scan's own), the other entries keeping their distribution given ior.
+   scan's parabola minimum (:func:`parabola_minimum_stderr`, which holds the target's noise
+   and the scan's own), the other entries keeping their distribution given ior.
 7. Check. The loss at the solution with a fresh seed is reported next to the solve's.
 """
 
