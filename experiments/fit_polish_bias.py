@@ -1,15 +1,17 @@
-"""Is the Kt bias of the scene1 fits the target's or the fit's? A polish from the true values
-against a target rendered by the fit's own estimator.
+"""Is the low Kt of the scene1 fits a bias, or the polish's noise at seed 0? Polishes from the
+true values, with several seeds, against a target rendered by the fit's own estimator.
 
-    python experiments/fit_polish_bias.py [--polish-spp 2048 512]
+    python experiments/fit_polish_bias.py [--polish-spp 2048] [--seeds 0 1 2]
 
 The recovery study's target (experiments/fit_recovery.py, cached) has its fitted pixels
 replaced by a 16 x 2048 = 32768-spp render of the fit's own estimator (no Russian roulette,
 `Renderer.render_pixels_jax`) at the truth. Each fit then starts at the truth (ior and Kt given
 with ``init``, so there is no scan) and runs no solve steps (``max_steps=0``): only the weights
 and the polish. A fit whose fixed point is the truth ends within its render noise of it (the
-spread of the polish's proposals over their seeds, ``stderr_polish_seeds``). Prints one row per
-polish spp and writes docs/img/fit_polish_bias.json.
+spread of the polish's proposals over their seeds, ``stderr_polish_seeds``), and fits with
+different seeds scatter around the truth by about their standard errors. Every fit of the
+recovery study uses seed 0, so they share one realisation of the polish's noise. Prints one row
+per seed and writes docs/img/fit_polish_bias.json.
 """
 
 from __future__ import annotations
@@ -36,7 +38,8 @@ MODEL_TARGET_SEED = 990_000
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--polish-spp", type=int, nargs="+", default=[2048, 512])
+    ap.add_argument("--polish-spp", type=int, default=2048)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     args = ap.parse_args()
     scene = glasspt.load_scene(ROOT / "scenes" / "scene1.toml")
     target = make_target(scene, "glass_red", SIZE, 1024, 65536).copy()
@@ -54,19 +57,21 @@ def main() -> None:
     print(f"target: {ids.size} pixels at {MODEL_TARGET_RENDERS * 2048} spp ({time.perf_counter() - t0:.0f} s)",
           flush=True)
     rows = []
-    print("| polish spp | ior err | Kt[0] err | Kt[1] err | Kt[2] err | seeds' s.e. (ior, Kt) | wall |\n"
+    print("| seed | ior err | Kt[0] err | Kt[1] err | Kt[2] err | s.e. (ior, Kt) | wall |\n"
           "|---|---|---|---|---|---|---|")
-    for spp in args.polish_spp:
+    spp = args.polish_spp
+    for seed in args.seeds:
         t1 = time.perf_counter()
         res = glasspt.fit(scene, flat.reshape(target.shape), ["glass_red.ior", "glass_red.Kt"],
                           init={"glass_red.ior": float(TRUTH[0]), "glass_red.Kt": TRUTH[1:].tolist()},
-                          spp=32, polish_spp=spp, max_steps=0, seed=0, width=SIZE, height=SIZE)
+                          spp=32, polish_spp=spp, max_steps=0, seed=seed, width=SIZE, height=SIZE)
         err = res.value - TRUTH
-        row = {"polish_spp": spp, "value": res.value.tolist(), "error": err.tolist(), "stderr": res.stderr.tolist(),
+        row = {"seed": seed, "polish_spp": spp, "value": res.value.tolist(), "error": err.tolist(),
+               "stderr": res.stderr.tolist(),
                "stderr_polish_seeds": res.extra["stderr_polish_seeds"], "wall_s": time.perf_counter() - t1}
         rows.append(row)
-        se = ", ".join(f"{x:.4f}" for x in row["stderr_polish_seeds"])
-        print(f"| {spp} | {err[0]:+.4f} | {err[1]:+.4f} | {err[2]:+.4f} | {err[3]:+.4f} | ({se}) | "
+        se = ", ".join(f"{x:.4f}" for x in row["stderr"])
+        print(f"| {seed} | {err[0]:+.4f} | {err[1]:+.4f} | {err[2]:+.4f} | {err[3]:+.4f} | ({se}) | "
               f"{row['wall_s']:.0f} s |", flush=True)
     (ROOT / "docs" / "img").mkdir(parents=True, exist_ok=True)
     (ROOT / "docs" / "img" / "fit_polish_bias.json").write_text(json.dumps({"truth": TRUTH.tolist(), "rows": rows},
