@@ -24,6 +24,7 @@ import numpy as np  # noqa: E402
 
 import glasspt  # noqa: E402
 from glasspt.integrator.render import Renderer  # noqa: E402
+from glasspt.inverse import fitted_pixels  # noqa: E402
 from glasspt.inverse.bounds import bounds_for  # noqa: E402
 from glasspt.inverse.inputs import Target  # noqa: E402
 from glasspt.inverse.problem import FitProblem  # noqa: E402
@@ -40,7 +41,7 @@ def loss_along_ior(scene_name: str, material: str, size: int, spp: int, target_s
     params = parse_params([f"{material}.ior", f"{material}.Kt"], scene.materials)
     truth = np.asarray(get_vector(r.materials, params), np.float64)
     target, _ = r.render(target_spp, seed=424242)
-    ids = np.flatnonzero(r.touch_fraction(1 << params[0].index, 32, seed=7919).reshape(-1) >= 0.5)
+    ids = fitted_pixels(r, params)
     bounds = bounds_for(["ior", "Kt", "Kt", "Kt"], {})
     sel = jax.lax.stop_gradient(set_vector(r.materials, params, jnp.asarray(truth, jnp.float32)))
     problem = FitProblem(r, params, bounds, Target("<render>", target), np.ones((size, size), np.float32),

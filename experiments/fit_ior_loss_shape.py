@@ -28,6 +28,7 @@ import numpy as np
 
 import glasspt
 from glasspt.integrator.render import Renderer
+from glasspt.inverse import fitted_pixels
 from glasspt.inverse.bounds import bounds_for
 from glasspt.inverse.inputs import Target
 from glasspt.inverse.problem import FIT_CHUNK_PATHS, CompiledResiduals, FitProblem, chunk_for
@@ -50,7 +51,7 @@ def main() -> None:
     r = Renderer(scene, width=SIZE, height=SIZE, max_depth=depth, rr_depth=depth + 1)
     params = parse_params(["glass_red.ior", "glass_red.Kt"], scene.materials, flag="--fit")
     bounds = bounds_for(["ior", "Kt", "Kt", "Kt"], {})
-    ids = np.flatnonzero(r.touch_fraction(1 << params[0].index, 32, seed=7919).reshape(-1) >= 0.5)
+    ids = fitted_pixels(r, params)
     tgt = Target("<recovery target>", target.astype(np.float32))
     fd = {0: 0.01}
     compiled = CompiledResiduals(r, params, fd, False, chunk_for(32, ids.size, FIT_CHUNK_PATHS))

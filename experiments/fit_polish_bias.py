@@ -26,6 +26,8 @@ import numpy as np
 
 import glasspt
 from glasspt.integrator.render import Renderer
+from glasspt.inverse import fitted_pixels
+from glasspt.params import parse_params
 
 from fit_recovery import make_target
 
@@ -45,8 +47,7 @@ def main() -> None:
     target = make_target(scene, "glass_red", SIZE, 1024, 65536).copy()
     depth = scene.settings.max_depth
     r = Renderer(scene, width=SIZE, height=SIZE, max_depth=depth, rr_depth=depth + 1)
-    index = scene.materials.index("glass_red")
-    ids = np.flatnonzero(r.touch_fraction(1 << index, 32, seed=7919).reshape(-1) >= 0.5)
+    ids = fitted_pixels(r, parse_params(["glass_red.ior"], scene.materials))
     t0 = time.perf_counter()
     acc = np.zeros((ids.size, 3))
     for i in range(MODEL_TARGET_RENDERS):

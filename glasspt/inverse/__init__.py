@@ -25,10 +25,23 @@ from .inputs import Target, load_mask, load_target, parse_inits, parse_ranges
 from .problem import FIT_CHUNK_PATHS, CompiledResiduals, FitProblem, chunk_for
 from .solver import FitResult, initial_vector, run_fit
 
-__all__ = ["fit", "FitResult", "Bounds", "Target", "METHODS"]
+__all__ = ["fit", "fitted_pixels", "FitResult", "Bounds", "Target", "METHODS"]
 
 METHODS = ("gauss-newton", "levenberg-marquardt")
 IOR_FD_STEP = 0.01  # forward-difference step of the ior Jacobian column
+PILOT_SEED_OFFSET = 7919  # seed of the pilot paths that choose the fitted pixels, after the fit's
+
+
+def fitted_pixels(renderer, params: list, roi_threshold: float = 0.5, pilot_spp: int = 32,
+                  seed: int = 0) -> np.ndarray:
+    """(K,) flat ids y * W + x of the pixels a fit without a mask renders: those where at least
+    ``roi_threshold`` of ``pilot_spp`` pilot paths (seed ``seed + PILOT_SEED_OFFSET``) touch a
+    material of ``params``. The defaults are :func:`fit`'s."""
+    bits = 0
+    for p in params:
+        bits |= 1 << p.index if p.index < 32 else 0
+    frac = renderer.touch_fraction(bits, pilot_spp, seed=seed + PILOT_SEED_OFFSET)
+    return np.flatnonzero(frac.reshape(-1) >= roi_threshold)
 
 
 def _as_items(d: dict | None) -> list[str]:
@@ -143,11 +156,7 @@ def fit(
     if not 0.0 < roi_threshold <= 1.0:
         raise UsageError(f"--roi-threshold: expected a fraction in (0, 1], got {roi_threshold}")
     if mask is None:
-        bits = 0
-        for p in params:
-            bits |= 1 << p.index if p.index < 32 else 0
-        frac = r.touch_fraction(bits, pilot_spp, seed=seed + 7919)
-        pixel_ids = np.flatnonzero(frac.reshape(-1) >= roi_threshold)
+        pixel_ids = fitted_pixels(r, params, roi_threshold, pilot_spp, seed)
         if pixel_ids.size == 0:
             raise UsageError(f"no pixel sees the fitted material(s) {', '.join(p.material for p in params)} "
                              f"(in >= {roi_threshold:g} of its paths); check the camera or give --mask")

@@ -300,7 +300,8 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
     :meth:`FitProblem.residual_and_jacobian`). With ``fresh_seeds``, step i renders with seeds
     offset by ``i * FRESH_SEED_STRIDE`` (residuals and Jacobian alike), so that each step's
     proposal is an independent estimate (see the polish in :func:`run_fit`); ``record`` then
-    receives, per evaluation, its point, residuals, Jacobian and the proposal that followed."""
+    receives, per evaluation, its residuals, uncorrected Jacobian and gains, and the proposal
+    that followed."""
     free_idx = jnp.asarray(free, jnp.int32)
     z_start = bounds.to_z(start)
     z_full = jnp.asarray(z_start)
@@ -337,11 +338,11 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
     def host_residual_and_jacobian(theta, seeds):
         nonlocal first_eval
         if first_eval is not None and np.allclose(theta, first_eval[0], rtol=1e-6, atol=0.0):
-            r, jac = first_eval[1:]
+            r, jac = first_eval[1:]  # already corrected if ``corrected``
+            raw, gain = np.asarray(jac, np.float64), None
         else:
-            r, jac, gain = problem.residual_jacobian_gain(theta, int(seeds[1]), tuple(free), seed=int(seeds[0]))
-            raw = np.asarray(jac, np.float64)
-            gain = np.asarray(gain, np.float64)
+            r, raw, gain = problem.residual_jacobian_gain(theta, int(seeds[1]), tuple(free), seed=int(seeds[0]))
+            raw, gain = np.asarray(raw, np.float64), np.asarray(gain, np.float64)
             prev = last_eval.get("raw_jac")
             if corrected and fresh_seeds and prev is not None:
                 # The previous step's Jacobian came from independent seeds at a nearby point:
@@ -351,12 +352,10 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
                 norm2 = np.einsum("np,np->p", raw, raw)
                 ok = norm2 > 0
                 gain[ok] = np.clip(cross[ok] / norm2[ok], FD_GAIN_MIN, 1.0)
-            last_eval["raw_jac"] = raw.astype(np.float32)
-            last_eval["gain"] = gain
             jac = raw * gain[None, :] if corrected else raw
         first_eval = None
-        last_eval["r"], last_eval["jac"] = np.asarray(r, np.float32), np.asarray(jac, np.float32)
-        last_eval["theta"] = np.asarray(theta, np.float64)
+        last_eval.update(r=np.asarray(r, np.float32), jac=np.asarray(jac, np.float32),
+                         raw_jac=raw.astype(np.float32), gain=gain)
         return last_eval["r"], last_eval["jac"]
 
     @jax.custom_jvp
@@ -418,9 +417,8 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
             ratio = max(dth[k] / cap for k, cap in max_dtheta.items())
             if np.isfinite(ratio) and ratio > 1.0:
                 state = eqx.tree_at(lambda st: st.y_eval, state, y + (state.y_eval - y) / ratio)
-        if record is not None and "theta" in last_eval:
-            record.append({"theta": last_eval["theta"], "r": last_eval["r"], "gain": last_eval.get("gain"),
-                           "jac": last_eval.get("raw_jac", last_eval["jac"]),
+        if record is not None and "r" in last_eval:
+            record.append({"r": last_eval["r"], "jac": last_eval["raw_jac"], "gain": last_eval["gain"],
                            "proposal": np.asarray(bounds.to_theta(z_of(state.y_eval)), np.float64)})
         accepted = bool(jnp.all(y == y_eval))
         loss_acc = float(problem.loss(state.f_info.residual))
