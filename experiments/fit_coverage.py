@@ -1,6 +1,6 @@
 """Coverage of the fit's standard errors: do they cover the truth at their nominal rate?
 
-    python experiments/fit_coverage.py [--size 64] [--spp 32] [--polish-spp 2048]
+    python experiments/fit_coverage.py [--size 64] [--spp 32] [--polish-spp 8192]
                                        [--target-spp 1024] [--targets 10]
 
 Scene1's red sphere (ior 1.25, Kt (0.9, 0.1, 0.1)). ``--targets`` targets are rendered with
@@ -37,7 +37,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=64)
     ap.add_argument("--spp", type=int, default=32)
-    ap.add_argument("--polish-spp", type=int, default=2048)
+    ap.add_argument("--polish-spp", type=int, default=8192)
     ap.add_argument("--target-spp", type=int, default=1024)
     ap.add_argument("--targets", type=int, default=10)
     args = ap.parse_args()

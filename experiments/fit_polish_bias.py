@@ -1,10 +1,10 @@
 """Is the low Kt of the scene1 fits a bias, or the polish's noise at seed 0? Polishes from the
 true values, with several seeds, against a target rendered by the fit's own estimator.
 
-    python experiments/fit_polish_bias.py [--polish-spp 2048] [--seeds 0 1 2]
+    python experiments/fit_polish_bias.py [--polish-spp 8192] [--seeds 0 1 2]
 
 The recovery study's target (experiments/fit_recovery.py, cached) has its fitted pixels
-replaced by a 16 x 2048 = 32768-spp render of the fit's own estimator (no Russian roulette,
+replaced by a 32 x 2048 = 65536-spp render of the fit's own estimator (no Russian roulette,
 `Renderer.render_pixels_jax`) at the truth. Each fit then starts at the truth (ior and Kt given
 with ``init``, so there is no scan) and runs no solve steps (``max_steps=0``): only the weights
 and the polish. A fit whose fixed point is the truth ends within its render noise of it (the
@@ -34,13 +34,13 @@ from fit_recovery import make_target
 ROOT = Path(__file__).resolve().parent.parent
 TRUTH = np.array([1.25, 0.9, 0.1, 0.1])
 SIZE = 128
-MODEL_TARGET_RENDERS = 16  # renders of 2048 spp averaged into the fitted pixels of the target
+MODEL_TARGET_RENDERS = 32  # renders of 2048 spp averaged into the fitted pixels of the target
 MODEL_TARGET_SEED = 990_000
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--polish-spp", type=int, default=2048)
+    ap.add_argument("--polish-spp", type=int, default=8192)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     args = ap.parse_args()
     scene = glasspt.load_scene(ROOT / "scenes" / "scene1.toml")

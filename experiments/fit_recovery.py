@@ -1,7 +1,7 @@
 """Recovery study: fit a glass material's (ior, Kt) from targets rendered with known values.
 
     python experiments/fit_recovery.py [--scene scene1] [--size 128] [--spp 32]
-                                       [--polish-spp 2048] [--target-spp 1024]
+                                       [--polish-spp 8192] [--target-spp 1024]
                                        [--roi-target-spp 65536] [--starts 3] [--noise 0.05]
                                        [--scan-points 16]
 
@@ -78,7 +78,7 @@ def main() -> None:
     ap.add_argument("--scene", choices=sorted(MATERIAL), default="scene1")
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--spp", type=int, default=32)
-    ap.add_argument("--polish-spp", type=int, default=2048)
+    ap.add_argument("--polish-spp", type=int, default=8192)
     ap.add_argument("--target-spp", type=int, default=1024)
     ap.add_argument("--roi-target-spp", type=int, default=65536)
     ap.add_argument("--starts", type=int, default=3)

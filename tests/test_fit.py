@@ -339,3 +339,40 @@ def test_ior_column_is_the_mean_of_two_independent_differences(scene_file):
     _, jac_c = prob.residual_and_jacobian(jnp.asarray(theta, jnp.float32), jac_seed, corrected=True)
     np.testing.assert_allclose(np.asarray(jac_c)[:, 0], np.asarray(jac)[:, 0] * float(gain[0]), rtol=1e-6)
     np.testing.assert_allclose(np.asarray(jac_c)[:, 1:], np.asarray(jac)[:, 1:], rtol=1e-6)
+
+
+def test_jacobian_renders_at_its_own_spp(scene_file):
+    """A problem with ``jacobian_spp`` below its ``spp`` (the polish's) gives the residuals of a
+    render at ``spp`` and the Jacobian (forward mode and ior's differences alike) of renders at
+    ``jacobian_spp``: the same as two problems at those spp, each computing both. Deterministic
+    (fixed seeds); only float summation order could differ."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    import glasspt
+    from glasspt.inverse.inputs import Target
+    from glasspt.inverse.problem import FitProblem
+    from glasspt.inverse.bounds import bounds_for
+    from glasspt.integrator.render import Renderer
+    from glasspt.params import parse_params, set_vector
+
+    scene = glasspt.load_scene(scene_file)
+    r = Renderer(scene, rr_depth=scene.settings.max_depth + 1)
+    params = parse_params(["glass.ior", "glass.Kt"], scene.materials, flag="--fit")
+    theta = jnp.asarray([1.5, 0.7, 0.5, 0.3], jnp.float32)
+    sel = jax.lax.stop_gradient(set_vector(r.materials, params, theta))
+    low = FitProblem(r, params, bounds_for(["ior", "Kt", "Kt", "Kt"], {}), Target("<t>", np.full((16, 16, 3), 0.3,
+                     np.float32)), np.ones((16, 16), np.float32), 8, 3, sel, np.arange(60, 200), {0: 0.01})
+    high = dataclasses.replace(low, spp=24, jacobian_spp=None)
+    split = dataclasses.replace(low, spp=24, jacobian_spp=8)
+    assert (split.spp, split.jacobian_spp, high.jacobian_spp) == (24, 8, 24)
+    r_low, j_low, g_low = low.residual_jacobian_gain(theta, 11)
+    r_high, j_high, _ = high.residual_jacobian_gain(theta, 11)
+    r_split, j_split, g_split = split.residual_jacobian_gain(theta, 11)
+    assert not np.allclose(np.asarray(r_low), np.asarray(r_high), rtol=1e-3)
+    assert not np.allclose(np.asarray(j_low), np.asarray(j_high), rtol=1e-3)
+    np.testing.assert_allclose(np.asarray(r_split), np.asarray(r_high), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(j_split), np.asarray(j_low), rtol=1e-4, atol=1e-5 * np.abs(j_low).max())
+    np.testing.assert_allclose(np.asarray(g_split), np.asarray(g_low), rtol=1e-4)

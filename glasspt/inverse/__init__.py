@@ -75,7 +75,8 @@ def fit(
     decorrelate: bool = True,
     ior_jacobian: str = "fd",
     weighted: bool = True,
-    polish_spp: int | None = 2048,
+    polish_spp: int | None = 8192,
+    polish_jacobian_spp: int | None = None,
     out_dir: str | Path | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> FitResult:
@@ -95,8 +96,10 @@ def fit(
     :mod:`glasspt.integrator.devices`). ``decorrelate`` takes the Jacobian from an independent
     seed (see :meth:`FitProblem.residual_and_jacobian`). ``weighted`` weights each pixel's
     residual by the inverse of its render variance (:mod:`glasspt.inverse.weighting`).
-    ``polish_spp`` (0 or None: none) gives the entries other than ior a last few solver steps,
-    and the standard errors, at that spp (see :mod:`glasspt.inverse.solver`).
+    ``polish_spp`` (0 or None: none) is the spp of the residuals of the polish, the last few
+    Gauss-Newton steps of every parameter with fresh seeds that give the estimate and its
+    standard errors; ``polish_jacobian_spp`` that of their Jacobians (default an eighth of
+    ``polish_spp``, at least ``spp``). See :mod:`glasspt.inverse.solver`.
     """
     from ..api import load_scene
     from ..integrator.render import Renderer
@@ -110,6 +113,8 @@ def fit(
         raise UsageError(f"--spp: expected a positive integer, got {spp}")
     if polish_spp is not None and polish_spp < 0:
         raise UsageError(f"--polish-spp: expected a non-negative integer, got {polish_spp}")
+    if polish_jacobian_spp is not None and polish_jacobian_spp <= 0:
+        raise UsageError(f"--polish-jacobian-spp: expected a positive integer, got {polish_jacobian_spp}")
     params = parse_params(list(fit), scene.materials, flag="--fit")
     if not params:
         raise UsageError("--fit: name at least one MATERIAL.FIELD to fit")
@@ -174,10 +179,10 @@ def fit(
                                  chunk_for(spp, int(pixel_ids.size), FIT_CHUNK_PATHS))
 
     def factory(theta_start: np.ndarray, render_spp: int | None = None,
-                noise_weights: np.ndarray | None = None) -> FitProblem:
+                noise_weights: np.ndarray | None = None, jacobian_spp: int | None = None) -> FitProblem:
         sel = jax.lax.stop_gradient(set_vector(r.materials, params, jnp.asarray(theta_start, jnp.float32)))
         return FitProblem(r, params, bounds, tgt, weights, render_spp or spp, seed, sel, pixel_ids, fd_steps,
-                          noise_weights, compiled)
+                          noise_weights, compiled, jacobian_spp)
 
     history = None
     if out_dir is not None:
@@ -185,14 +190,16 @@ def fit(
         history = HistoryWriter(out, names)
     result = run_fit(factory, params, bounds, theta0, scan_entries, scan_points=scan_points,
                      max_steps=max_steps, progress=progress, on_iteration=history, method=method,
-                     decorrelate=decorrelate, weighted=weighted, polish_spp=polish_spp)
+                     decorrelate=decorrelate, weighted=weighted, polish_spp=polish_spp,
+                     polish_jacobian_spp=polish_jacobian_spp)
     if out_dir is not None:
         settings = {"scene": str(scene.path) if getattr(scene, "path", None) else None,
                     "target": tgt.path, "fit": list(fit), "spp": spp, "seed": seed,
                     "width": r.width, "height": r.height, "max_depth": depth,
                     "scan_points": scan_points, "max_steps": max_steps, "pixels_fitted": int(pixel_ids.size),
                     "method": method, "decorrelate": decorrelate, "ior_jacobian": ior_jacobian,
-                    "polish_spp": polish_spp, "weighted": weighted,
+                    "polish_spp": polish_spp, "polish_jacobian_spp": result.extra.get("polish_jacobian_spp"),
+                    "weighted": weighted,
                     "roi_threshold": roi_threshold if mask is None else None,
                     "ranges": {n: [float(bounds.lo[i]), float(bounds.hi[i])] for i, n in enumerate(names)}}
         result.extra["written"] = [str(p) for p in write_report(out, result, settings)]

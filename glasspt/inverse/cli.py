@@ -36,10 +36,12 @@ def add_fit_parser(sub) -> None:
     f.add_argument("--roi-threshold", type=float, default=0.5,
                    help="without --mask: fit pixels where at least this fraction of paths reach "
                         "a fitted material (default 0.5)")
-    f.add_argument("--polish-spp", type=int, default=2048,
-                   help="spp of the polish (4 Gauss-Newton steps of every parameter with fresh seeds, "
-                        "averaged) and the standard errors; the last ior scan runs at a quarter of it "
-                        "(default 2048; 0: none)")
+    f.add_argument("--polish-spp", type=int, default=8192,
+                   help="spp of the residuals of the polish (4 Gauss-Newton steps of every parameter with "
+                        "fresh seeds, averaged), which gives the estimate and the standard errors "
+                        "(default 8192; 0: none)")
+    f.add_argument("--polish-jacobian-spp", type=int,
+                   help="spp of the polish's Jacobians (default an eighth of --polish-spp, at least --spp)")
     f.add_argument("--unweighted", action="store_true",
                    help="plain least squares (default: each pixel weighted by its inverse render variance)")
     f.add_argument("--out", help="output folder (default out/fit_SCENE)")
@@ -55,6 +57,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
     if args.polish_spp < 0:
         raise UsageError(f"--polish-spp: expected a non-negative integer, got {args.polish_spp}")
+    if args.polish_jacobian_spp is not None and args.polish_jacobian_spp <= 0:
+        raise UsageError(f"--polish-jacobian-spp: expected a positive integer, got {args.polish_jacobian_spp}")
     for flag, v in (("--spp", args.spp), ("--scan-points", args.scan_points), ("--max-steps", args.max_steps),
                     ("--width", args.width), ("--height", args.height)):
         if v is not None and v <= 0:
@@ -81,7 +85,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
               backend=args.backend, devices=args.devices, scan_points=args.scan_points,
               max_steps=args.max_steps,
               roi_threshold=args.roi_threshold, method=args.method, weighted=not args.unweighted,
-              polish_spp=args.polish_spp or None, out_dir=out, progress=progress)
+              polish_spp=args.polish_spp or None, polish_jacobian_spp=args.polish_jacobian_spp,
+              out_dir=out, progress=progress)
     print(res.table())
     print(f"{res.pixels_fitted} pixels fitted; {len(res.iterations)} steps ({res.stop_reason}); "
           f"{res.renders} renders and {res.jacobians} Jacobians in {res.wall_s:.1f} s")

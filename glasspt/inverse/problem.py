@@ -100,8 +100,9 @@ class CompiledResiduals:
         return self._cache["image"]
 
     def residual_and_jacobian(self, entries: tuple[int, ...] | None = None):
-        """jit of ``(theta, select, ids, target, w, seed, jac_seed, n_chunks) -> (r (N,), J (N, P),
-        gain (P,))``: r at ``seed``, J from renders at ``jac_seed`` (forward mode; for the entries
+        """jit of ``(theta, select, ids, target, w, seed, jac_seed, n_chunks, jac_chunks) -> (r (N,),
+        J (N, P), gain (P,))``: r at ``seed`` from ``n_chunks`` chunks, J from renders of
+        ``jac_chunks`` chunks at ``jac_seed`` (forward mode; for the entries
         of ``fd_steps``, the mean of two forward differences from independent seeds, and their
         attenuation gain; see :meth:`FitProblem.residual_and_jacobian`). Only the columns of
         ``entries`` (default all) are computed; the others are 0."""
@@ -112,14 +113,14 @@ class CompiledResiduals:
         fd_steps, params = self.fd_steps, self.params
         offsets = np.cumsum([0] + [q.size for q in params])
 
-        def fn(theta, select, ids, target, w, seed, jac_seed, n_chunks):
+        def fn(theta, select, ids, target, w, seed, jac_seed, n_chunks, jac_chunks):
             p = theta.shape[0]
             wanted = range(p) if entries is None else entries
             mats = set_vector(self.renderer.materials, params, theta)
-            res = lambda m, sd: residual(m, select, ids, target, w, sd, n_chunks)  # noqa: E731
-            r = res(mats, seed)
+            res = lambda m, sd: residual(m, select, ids, target, w, sd, jac_chunks)  # noqa: E731
+            r = residual(mats, select, ids, target, w, seed, n_chunks)
             jac = jnp.zeros((r.shape[0], p), r.dtype)
-            r_jac = None  # the residuals at jac_seed, a by-product of forward mode
+            r_jac = None  # the residuals at jac_seed (and the Jacobian's spp), a by-product of forward mode
             channel = jnp.arange(r.shape[0]) % target.shape[-1]
             for param, lo in zip(params, offsets[:-1]):
                 cols = [k for k in range(lo, lo + param.size) if k in wanted and k not in fd_steps]
@@ -180,6 +181,7 @@ class FitProblem:
     fd_steps: dict = field(default_factory=dict)  # entry -> forward-difference step (see below)
     noise_weights: np.ndarray | None = None  # (K, C) inverse-variance weights, mean 1 (weighting.py)
     compiled: CompiledResiduals | None = None  # shared by the fit's problems; made here if None
+    jacobian_spp: int | None = None  # spp of the Jacobian's renders (default: spp, the residuals')
 
     def __post_init__(self) -> None:
         c = self.target.pixels.shape[-1]
@@ -195,6 +197,7 @@ class FitProblem:
             self.compiled = CompiledResiduals(self.renderer, self.params, self.fd_steps, self.target.luminance_only,
                                               chunk_for(self.spp, ids.size, FIT_CHUNK_PATHS))
         self.spp = self.compiled.spp_of(self.spp)
+        self.jacobian_spp = self.compiled.spp_of(self.jacobian_spp or self.spp)
 
     @property
     def base(self) -> DeviceMaterials:
@@ -251,7 +254,8 @@ class FitProblem:
         matrix is made of cross products of independent Jacobians).
 
         With ``jac_seed`` the Jacobian comes from an independent render (that seed), the
-        residuals from the solve's seed (or ``seed``). Then J^T r is an unbiased estimate of the
+        residuals from the solve's seed (or ``seed``); the Jacobian's renders have
+        ``jacobian_spp`` samples per pixel, the residuals' ``spp``. Then J^T r is an unbiased estimate of the
         gradient of
         0.5 |E[render] - target|^2: with one seed for both, the render noise's own dependence on
         theta adds 0.5 d Var[render] / d theta, which pulls a fit toward parameters that render
@@ -269,7 +273,7 @@ class FitProblem:
         return fn(jnp.asarray(theta, jnp.float32), self.select, self._ids, self._target, self._w,
                   jnp.uint32(self.seed if seed is None else seed),
                   jnp.uint32(self.seed if jac_seed is None else jac_seed),
-                  jnp.int32(self.compiled.chunks_of(self.spp)))
+                  jnp.int32(self.compiled.chunks_of(self.spp)), jnp.int32(self.compiled.chunks_of(self.jacobian_spp)))
 
     def loss(self, residual: Array) -> Array:
         """0.5 * mean of the squared residuals over the N = K * C fitted entries."""

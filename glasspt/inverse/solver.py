@@ -148,7 +148,8 @@ def covariance(jac: np.ndarray, r: np.ndarray, channels: int,
 
 
 FINE_POINTS = 9
-FINAL_SCAN_POLISH_DIVISOR = 4  # the last ior scan renders at polish_spp / this (at least the refining spp)
+NO_POLISH_FINAL_SPP = 512  # spp of the last ior scan without a polish (with one: the refining scans' spp)
+POLISH_JACOBIAN_DIVISOR = 8  # the polish's Jacobians render at polish_spp / this by default
 MAX_DZ = 1.5  # largest change of any unconstrained entry in one step
 Z_LIMIT = 12.0  # |z| beyond this is within 6e-6 of a range's end: the solve stops there
 FINE_SPP_FACTOR = 4  # the refining scans render this many times the solve's spp
@@ -449,20 +450,23 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
             max_steps: int = 40, xtol: float = 1e-4, check_seed: int | None = None,
             method: str = "gauss-newton", decorrelate: bool = True, prefit_steps: int = 6,
             weighted: bool = True, polish_spp: int | None = None, polish_steps: int = POLISH_STEPS,
+            polish_jacobian_spp: int | None = None,
             progress: Callable[[str], None] | None = None,
             on_iteration: Callable[[Iteration], None] | None = None) -> FitResult:
     """Fit the entries of ``params`` from ``theta_init`` (physical, inside ``bounds``).
 
-    ``problem_factory(theta_start, render_spp=None, noise_weights=None)`` builds the
-    :class:`FitProblem` whose lobe choices are made at ``theta_start``, rendering ``render_spp``
-    (default: the fit's spp) with those residual weights. ``scan_entries`` are the indices of
+    ``problem_factory(theta_start, render_spp=None, noise_weights=None, jacobian_spp=None)``
+    builds the :class:`FitProblem` whose lobe choices are made at ``theta_start``, rendering
+    ``render_spp`` (default: the fit's spp; its Jacobians ``jacobian_spp``, default the same)
+    with those residual weights. ``scan_entries`` are the indices of
     the ior entries to place by scanning (see the module docstring): the other entries get
     ``prefit_steps`` solver steps at the initial ior, the ior is scanned and refined, the other
     entries are solved with it held, and a last finer scan refines the ior at their solution.
     With ``weighted``, residuals are weighted by inverse variance from the scanned start on.
-    With ``polish_spp``, every entry then gets ``polish_steps`` Gauss-Newton steps at that spp
-    with fresh seeds, the estimate and its errors coming from those steps (module docstring,
-    5 and 6); it needs at least 3 steps.
+    With ``polish_spp``, every entry then gets ``polish_steps`` Gauss-Newton steps whose residuals
+    render at that spp, with fresh seeds, and their Jacobians at ``polish_jacobian_spp``
+    (default ``polish_spp / POLISH_JACOBIAN_DIVISOR``), the estimate and its errors coming from
+    those steps (module docstring, 5 and 6); it needs at least 3 steps.
     """
     t_start = time.perf_counter()
     names = entry_names(params)
@@ -567,7 +571,7 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
         iterations += its
     if scan_entries:
         fine_problem = problem_factory(theta, fine_spp, weights)
-        final_spp = max(fine_spp, (polish_spp or 0) // FINAL_SCAN_POLISH_DIVISOR)
+        final_spp = fine_spp if polish_spp else max(fine_spp, NO_POLISH_FINAL_SPP)
         final_problem = problem_factory(theta, final_spp, weights) if final_spp != fine_spp else fine_problem
         if progress is not None:
             progress(f"final ior scan at {final_problem.spp} spp")
@@ -577,14 +581,17 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
             theta, its, stop_reason = _solve(problem, bounds, theta, others,
                                              max_steps=max_steps, first_step=len(iterations), **kw)
             iterations += its
-    polished = bool(polish_spp and polish_spp != problem.spp)
+    polished = bool(polish_spp)
     polish_evals: list[dict] = []
+    polish_jac_spp = None
     if polished:
-        polish = problem_factory(theta, polish_spp, weights)
+        jac_spp = polish_jacobian_spp or max(problem.spp, polish_spp // POLISH_JACOBIAN_DIVISOR)
+        polish = problem_factory(theta, polish_spp, weights, jacobian_spp=jac_spp)
+        polish_jac_spp = polish.jacobian_spp
         free = others + scan_entries
         if progress is not None:
-            progress(f"polish: {', '.join(names[k] for k in free)} at {polish.spp} spp, "
-                     f"{polish_steps} steps with fresh seeds")
+            progress(f"polish: {', '.join(names[k] for k in free)} at {polish.spp} spp (Jacobians at "
+                     f"{polish.jacobian_spp}), {polish_steps} steps with fresh seeds")
         theta, its, stop_reason = _solve(polish, bounds, theta, free, max_steps=polish_steps,
                                          first_step=len(iterations), max_dz=POLISH_MAX_DZ,
                                          scale_problem=problem, small_steps_to_stop=polish_steps + 1,
@@ -674,6 +681,7 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
                # only (the target's is common to them), a check on the sandwich's render part
                "stderr_polish_seeds": (np.std([e["proposal"] for e in averaged], axis=0, ddof=1)
                                        / np.sqrt(len(averaged))).tolist() if averaged else None,
+               "polish_jacobian_spp": polish_jac_spp,
                # per polish step, the attenuation gain applied to each Jacobian column (1: none)
                "polish_gains": [None if e["gain"] is None else np.asarray(e["gain"]).tolist()
                                 for e in polish_evals]},
