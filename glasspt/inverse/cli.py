@@ -90,6 +90,6 @@ def cmd_fit(args: argparse.Namespace) -> int:
     print(res.table())
     print(f"{res.pixels_fitted} pixels fitted; {len(res.iterations)} steps ({res.stop_reason}); "
           f"{res.renders} renders and {res.jacobians} Jacobians in {res.wall_s:.1f} s")
-    print(f"loss {res.loss:.6g} at the solve's seed, {res.check_loss:.6g} with a fresh seed")
+    print(f"loss {res.loss:.6g} at the solution, {res.check_loss:.6g} with a fresh seed at {res.check_spp} spp")
     print(f"wrote {out}/ (summary.json, history.json, convergence.png, fitted.exr/png, residual.exr/png)")
     return 0

@@ -150,8 +150,12 @@ class CompiledResiduals:
                 if r_jac is None:
                     r_jac = res(mats, jac_seed)
                 e = jnp.zeros(p, theta.dtype).at[k].set(h)
-                mats_h = set_vector(mats, params, theta + e)
                 seed_2 = jac_seed + jnp.uint32(FD_SECOND_SEED_OFFSET)
+                # Two forward differences, not a centred pair: on scene1 the squared slope of
+                # the residuals in ior is 6 to 37 times larger over [1.235, 1.245] than around
+                # the true 1.25 (the same on both sides there; experiments/fit_ior_slopes.py),
+                # and a backward difference from 1.25 reaches into that.
+                mats_h = set_vector(mats, params, theta + e)
                 c_1 = (res(mats_h, jac_seed) - r_jac) / h
                 c_2 = (res(mats_h, seed_2) - res(mats, seed_2)) / h
                 col = 0.5 * (c_1 + c_2)
@@ -238,16 +242,16 @@ class FitProblem:
         """Residuals (N,) and their Jacobian (N, P) in theta, by forward mode; only the columns
         of ``entries`` (default all) are computed, the others are 0.
 
-        Entries in ``fd_steps`` (ior, by default) get forward differences of the residuals over
-        that step, with the same seed at both ends, instead of forward mode: the forward-mode
+        Entries in ``fd_steps`` (ior, by default) get differences of the residuals over that
+        step, with the same seed at both ends, instead of forward mode: the forward-mode
         derivative in ior leaves out the edges (of the scene seen through the glass) that move as
         ior bends the rays, a bias that pulls a fit off by several standard errors; a
         difference across a step sees those edges cross pixels. The column is the mean of two
-        such differences from independent seeds (``jac_seed``, and that plus
+        forward differences from independent seeds (``jac_seed``, and that plus
         ``FD_SECOND_SEED_OFFSET``; 3 renders, forward mode's render at theta being one). Such a
         column is noisy, and |J_k|^2 then holds its noise too: a Gauss-Newton step in that entry
         falls short by the factor |J_k|^2 / (|J_k|^2 + noise) (attenuation, as in a regression
-        on a regressor with errors; 0.33 to 0.46 for scene1's ior at 2048 spp). With
+        on a regressor with errors; about 0.2 to 0.4 for scene1's ior at 1024 spp). With
         ``corrected`` the column is scaled by ``(c_1 . c_2) / |mean|^2`` (clipped to
         [FD_GAIN_MIN, 1]), whose numerator estimates the noise-free |J_k|^2 without bias: the
         full step is restored. The polish uses it; the standard errors do not (their normal
@@ -255,8 +259,8 @@ class FitProblem:
 
         With ``jac_seed`` the Jacobian comes from an independent render (that seed), the
         residuals from the solve's seed (or ``seed``); the Jacobian's renders have
-        ``jacobian_spp`` samples per pixel, the residuals' ``spp``. Then J^T r is an unbiased estimate of the
-        gradient of
+        ``jacobian_spp`` samples per pixel, the residuals' ``spp``. Then J^T r is an unbiased
+        estimate of the gradient of
         0.5 |E[render] - target|^2: with one seed for both, the render noise's own dependence on
         theta adds 0.5 d Var[render] / d theta, which pulls a fit toward parameters that render
         with less noise (darker glass, in scene1, by far more than the standard errors).
@@ -266,14 +270,16 @@ class FitProblem:
 
     def residual_jacobian_gain(self, theta: Array, jac_seed: int | None = None,
                                entries: tuple[int, ...] | None = None,
-                               seed: int | None = None) -> tuple[Array, Array, Array]:
+                               seed: int | None = None, spp: int | None = None) -> tuple[Array, Array, Array]:
         """:meth:`residual_and_jacobian` uncorrected, with the attenuation gain (P,) of each
-        column (1 but for the forward-difference columns)."""
+        column (1 but for the difference columns); the residuals at ``spp`` (default the
+        problem's)."""
         fn = self.compiled.residual_and_jacobian(None if entries is None else tuple(entries))
         return fn(jnp.asarray(theta, jnp.float32), self.select, self._ids, self._target, self._w,
                   jnp.uint32(self.seed if seed is None else seed),
                   jnp.uint32(self.seed if jac_seed is None else jac_seed),
-                  jnp.int32(self.compiled.chunks_of(self.spp)), jnp.int32(self.compiled.chunks_of(self.jacobian_spp)))
+                  jnp.int32(self.compiled.chunks_of(spp or self.spp)),
+                  jnp.int32(self.compiled.chunks_of(self.jacobian_spp)))
 
     def loss(self, residual: Array) -> Array:
         """0.5 * mean of the squared residuals over the N = K * C fitted entries."""

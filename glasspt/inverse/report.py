@@ -88,7 +88,7 @@ def write_report(out: Path, result: FitResult, settings: dict) -> list[Path]:
                               if result.extra.get(key) is not None}}
                        for i, n in enumerate(result.names)},
         "covariance": result.covariance.tolist(),
-        "loss": result.loss, "check_loss": result.check_loss,
+        "loss": result.loss, "check_loss": result.check_loss, "check_spp": result.check_spp,
         "steps": len(result.iterations), "renders": result.renders, "jacobians": result.jacobians,
         "wall_s": result.wall_s, "stop_reason": result.stop_reason, "settings": settings,
     }

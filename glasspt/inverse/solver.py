@@ -22,26 +22,34 @@ high spp; standard errors from J and r.
    independent one (see problem.py); no step may change an unconstrained variable by more than
    1.5 (a colour channel from 0.5 to 0.82). It stops when optimistix's own test is met, after two
    accepted steps that move every parameter by less than ``xtol``, or after ``max_steps``.
-   Then a last, narrower scan refines each ior at that solution (at a quarter of the polish's
-   spp when there is one), profiled over the other entries, which move with it; without a
-   polish they are solved once more at the refined ior.
+   Then a last, narrower scan refines each ior at that solution (at the refining scans' spp
+   when a polish follows, else at ``NO_POLISH_FINAL_SPP``), profiled over the other entries,
+   which move with it; without a polish they are solved once more at the refined ior.
 5. Polish. With ``polish_spp``, every entry, ior included, gets ``POLISH_STEPS`` (4)
-   Gauss-Newton steps at that spp (Gauss-Newton whatever ``method``: Levenberg-Marquardt's
-   test of each step would compare losses of different seeds), each rendered with fresh
-   seeds, and the estimate is the mean of the proposals of all steps but the first. A
-   Gauss-Newton step from near the solution lands on it up to that step's render noise, so
+   Gauss-Newton steps whose residuals render at that spp (Gauss-Newton whatever ``method``:
+   Levenberg-Marquardt's test of each step would compare losses of different seeds), each
+   with fresh seeds, and the estimate is the mean of the proposals of all steps but the first.
+   A Gauss-Newton step from near the solution lands on it up to that step's render noise, so
    these proposals are independent estimates and their mean has a third of one's variance.
+   That noise is mostly the residuals': a step is A^-1 J^T r, and a column's own noise e
+   adds e^T r, whose variance relative to J^T r's is |e|^2 / |J|^2 (about 0.01 for Kt's
+   forward-mode columns, 1 / gain - 1, about 2, for ior's differences; its attenuation is
+   corrected below). So the Jacobians render at an eighth of the residuals' spp by default:
+   on scene1 a step at 8192 / 1024 spp costs about what one at 2048 / 2048 did (27 s
+   against 23 s), with a quarter of the residuals' variance.
    At one fixed seed the loss along ior is jagged at the scale of a few thousandths (edges
    seen through the glass cross pixels), and Gauss-Newton iterates wander by about that much
    and never settle: the mean over fresh seeds is the estimate that wandering calls for.
    ior's column is the mean of two forward differences from independent seeds, scaled by
    their attenuation gain (see :meth:`FitProblem.residual_and_jacobian`): uncorrected, the
    column's noise inflates its norm and every ior step falls short by about half. From the
-   second step on, every column's gain comes from its cross product with the previous step's
-   column (independent seeds); on scene1 ior's is 0.33 to 0.46 and Kt's 0.99 to 1. ior's
+   second step on, each forward-mode column's gain comes from its cross product with the
+   previous step's column (independent seeds; on scene1 Kt's are 0.98 to 1); ior's keeps its
+   own two-seed gain, its slope changing too fast between points for a cross product. ior's
    step is capped at ``POLISH_MAX_IOR_STEP``. (Parabolas through the scans cannot give ior
-   its last digit: on scene1 the loss rises many times faster below the true ior than above
-   it, and the vertex of a parabola through 5 points 0.0074 apart sits 0.003 to 0.008 high.)
+   its last digit: on scene1 the residuals' slope in ior is 6 to 37 times steeper just below
+   1.245 than around the true 1.25, and the vertex of a parabola through 5 points 0.0074
+   apart sits 0.003 to 0.008 high.)
 6. Errors. With a polish: the sandwich ``A^-1 B A^-1`` at its estimate. A is the mean cross
    product J_i^T J_j (i != j) of the averaged polish steps' Jacobians (from independent
    renders; uncorrected), whose expectation is the noise-free J^T J, and B = sum over pixels
@@ -96,7 +104,7 @@ class FitResult:
     stderr_classical: np.ndarray
     covariance: np.ndarray
     loss: float  # at the solution: of the polish steps' mean residual, else at the solve's seed
-    check_loss: float  # at the solution, a fresh seed
+    check_loss: float  # at the solution, a fresh seed, check_spp samples per pixel
     iterations: list[Iteration]
     scan: dict[str, dict[str, list[float]]]  # entry name -> {"values": [...], "loss": [...]}
     renders: int  # forward renders (scan, check)
@@ -107,6 +115,7 @@ class FitResult:
     fitted_image: np.ndarray | None = None  # (H, W, 3) whole film at the solution, fresh seed
     residual_image: np.ndarray | None = None  # fitted - target (H, W, C)
     extra: dict = field(default_factory=dict)
+    check_spp: int = 0  # spp of the check render (the polish's Jacobian spp, else the solve's)
 
     def table(self) -> str:
         rows = [f"{'parameter':<22} {'initial':>9} {'fitted':>10} {'std err':>9}"]
@@ -150,6 +159,7 @@ def covariance(jac: np.ndarray, r: np.ndarray, channels: int,
 FINE_POINTS = 9
 NO_POLISH_FINAL_SPP = 512  # spp of the last ior scan without a polish (with one: the refining scans' spp)
 POLISH_JACOBIAN_DIVISOR = 8  # the polish's Jacobians render at polish_spp / this by default
+POLISH_FIRST_STEP_DIVISOR = 4  # the polish's first step (not averaged) renders its residuals at polish_spp / this
 MAX_DZ = 1.5  # largest change of any unconstrained entry in one step
 Z_LIMIT = 12.0  # |z| beyond this is within 6e-6 of a range's end: the solve stops there
 FINE_SPP_FACTOR = 4  # the refining scans render this many times the solve's spp
@@ -290,7 +300,7 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
            first_step: int, progress, on_iteration, max_dz: float = MAX_DZ,
            scale_problem: FitProblem | None = None, small_steps_to_stop: int = 2,
            max_dtheta: dict[int, float] | None = None,
-           corrected: bool = False, fresh_seeds: bool = False,
+           corrected: bool = False, fresh_seeds: bool = False, first_step_spp: int | None = None,
            record: list[dict] | None = None) -> tuple[np.ndarray, list[Iteration], str]:
     """Solve for the entries ``free`` of the parameter vector, the others held at ``start``.
 
@@ -302,7 +312,8 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
     offset by ``i * FRESH_SEED_STRIDE`` (residuals and Jacobian alike), so that each step's
     proposal is an independent estimate (see the polish in :func:`run_fit`); ``record`` then
     receives, per evaluation, its residuals, uncorrected Jacobian and gains, and the proposal
-    that followed."""
+    that followed. ``first_step_spp`` renders the first step's residuals at that spp instead
+    of the problem's."""
     free_idx = jnp.asarray(free, jnp.int32)
     z_start = bounds.to_z(start)
     z_full = jnp.asarray(z_start)
@@ -328,7 +339,7 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
     j_struct = jax.ShapeDtypeStruct((n_res, n_par), jnp.float32)
 
     def host_residual(theta, seeds):
-        return np.asarray(problem.residual(theta, seed=int(seeds[0])), np.float32)
+        return np.asarray(problem.residual(theta, seed=int(seeds[0]), spp=int(seeds[2])), np.float32)
 
     last_eval: dict[str, np.ndarray] = {}
     # The first step evaluates at the start, where the scaling's Jacobian was just computed (by
@@ -342,16 +353,19 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
             r, jac = first_eval[1:]  # already corrected if ``corrected``
             raw, gain = np.asarray(jac, np.float64), None
         else:
-            r, raw, gain = problem.residual_jacobian_gain(theta, int(seeds[1]), tuple(free), seed=int(seeds[0]))
+            r, raw, gain = problem.residual_jacobian_gain(theta, int(seeds[1]), tuple(free), seed=int(seeds[0]),
+                                                          spp=int(seeds[2]))
             raw, gain = np.asarray(raw, np.float64), np.asarray(gain, np.float64)
             prev = last_eval.get("raw_jac")
             if corrected and fresh_seeds and prev is not None:
                 # The previous step's Jacobian came from independent seeds at a nearby point:
                 # (J_k . J_k-1) / |J_k|^2 per column is the share of |J_k|^2 that is not J_k's
-                # own noise (a forward-mode Kt column of a dim channel is noisy too).
+                # own noise (a forward-mode Kt column of a dim channel is noisy too). The
+                # difference columns keep their own gain, from two seeds at this point: ior's
+                # slope changes too fast between points for the cross product to measure it.
                 cross = np.einsum("np,np->p", raw, np.asarray(prev, np.float64))
                 norm2 = np.einsum("np,np->p", raw, raw)
-                ok = norm2 > 0
+                ok = (norm2 > 0) & ~np.isin(np.arange(raw.shape[1]), list(problem.fd_steps))
                 gain[ok] = np.clip(cross[ok] / norm2[ok], FD_GAIN_MIN, 1.0)
             jac = raw * gain[None, :] if corrected else raw
         first_eval = None
@@ -377,8 +391,10 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
     base_seeds = (problem.seed, problem.seed if jac_seed is None else jac_seed)
 
     def seeds_of(i: int) -> jax.Array:
+        """Step i's (residual seed, Jacobian seed, residual spp)."""
         off = i * FRESH_SEED_STRIDE if fresh_seeds else 0
-        return jnp.asarray([(base_seeds[0] + off) % 2**32, (base_seeds[1] + off) % 2**32], jnp.uint32)
+        spp = first_step_spp if (i == 0 and first_step_spp) else problem.spp
+        return jnp.asarray([(base_seeds[0] + off) % 2**32, (base_seeds[1] + off) % 2**32, spp], jnp.uint32)
 
     solver = optx.GaussNewton(rtol=1e-6, atol=1e-8) if method == "gauss-newton" else \
         optx.LevenbergMarquardt(rtol=1e-6, atol=1e-8)
@@ -597,6 +613,7 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
                                          scale_problem=problem, small_steps_to_stop=polish_steps + 1,
                                          max_dtheta={k: POLISH_MAX_IOR_STEP for k in scan_entries},
                                          corrected=True, fresh_seeds=True, record=polish_evals,
+                                         first_step_spp=max(jac_spp, polish_spp // POLISH_FIRST_STEP_DIVISOR),
                                          **{**kw, "method": "gauss-newton"})
         iterations += its
         scale_jacobians += 1
@@ -660,7 +677,8 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
                 cov += (v**2 - cov[k, k]) * np.outer(b, b)
     loss = float(problem.loss(r))
     seed_check = problem.seed + 1 if check_seed is None else check_seed
-    check_r = problem.residual(jnp.asarray(value, jnp.float32), seed=seed_check)
+    check_spp = polish_jac_spp or problem.spp  # with a polish, its Jacobians' spp: a check, not a second estimate
+    check_r = problem.residual(jnp.asarray(value, jnp.float32), seed=seed_check, spp=check_spp)
     fitted = problem.render_film(jnp.asarray(value, jnp.float32), seed_check, max(base_problem.spp, 16))
     renders += 2
     model = fitted if not problem.target.luminance_only else np.asarray(luminance(jnp.asarray(fitted)))[..., None]
@@ -668,7 +686,7 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
         names=names, initial=np.asarray(theta_init, np.float64), start=start, value=value,
         stderr=np.sqrt(np.maximum(np.diag(cov_robust), 0.0)),
         stderr_classical=np.sqrt(np.maximum(np.diag(cov_classical), 0.0)),
-        covariance=cov_robust, loss=loss, check_loss=float(problem.loss(check_r)),
+        covariance=cov_robust, loss=loss, check_loss=float(problem.loss(check_r)), check_spp=int(check_spp),
         iterations=iterations, scan=scan, renders=renders,
         jacobians=jacobians + len(iterations) + scale_jacobians + error_jacobians,
         wall_s=time.perf_counter() - t_start, stop_reason=stop_reason,
