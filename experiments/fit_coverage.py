@@ -1,19 +1,19 @@
 """Coverage of the fit's standard errors: do they cover the truth at their nominal rate?
 
-    python experiments/fit_coverage.py [--size 64] [--spp 32] [--polish-spp 8192]
-                                       [--target-spp 1024] [--roi-target-spp 0] [--targets 10]
+    python experiments/fit_coverage.py [--size 128] [--spp 32] [--polish-spp 8192]
+                                       [--target-spp 64] [--roi-target-spp 16384] [--targets 10]
 
 Scene1's red sphere (ior 1.25, Kt (0.9, 0.1, 0.1)). ``--targets`` targets are rendered with
 independent seeds at ``--target-spp``, their pixels that see the sphere at ``--roi-target-spp``
-if it is given (as in experiments/fit_recovery.py; cached); each is fitted (ior scanned, Kt from 0.5) with the
+(as in experiments/fit_recovery.py, cached; 0: none); each is fitted (ior scanned, Kt from 0.5) with the
 solve's seed changed too, so target noise and fit noise are both fresh. For each entry: the
 fraction of fits whose error is within 1 and 2 reported standard errors (nominal 68.3% and
 95.4%), and the mean of z^2 = (error / s.e.)^2 (1 for calibrated errors; with n fits its
 standard deviation is about sqrt(2 / n)). The same for the errors from one Jacobian's J^T J
 instead of the cross products of the polish steps' independent Jacobians (the reported ones,
 see glasspt/inverse/solver.py), and for the spread of the polish's proposals over their seeds,
-which holds render noise only. Writes docs/img/fit_coverage.json (fit_coverage_SIZE.json for
-another --size) and prints the README table, and the mean error with its standard error.
+which holds render noise only. Writes docs/img/fit_coverage.json and prints the README table,
+and the mean error with its standard error.
 """
 
 from __future__ import annotations
@@ -39,12 +39,12 @@ KEYS = {"stderr": "reported", "stderr_one_jacobian": "one Jacobian",
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--size", type=int, default=64)
+    ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--spp", type=int, default=32)
     ap.add_argument("--polish-spp", type=int, default=8192)
-    ap.add_argument("--target-spp", type=int, default=1024)
-    ap.add_argument("--roi-target-spp", type=int, default=0,
-                    help="spp of the target's pixels that see the sphere (default 0: --target-spp everywhere)")
+    ap.add_argument("--target-spp", type=int, default=64)
+    ap.add_argument("--roi-target-spp", type=int, default=16384,
+                    help="spp of the target's pixels that see the sphere (0: --target-spp everywhere)")
     ap.add_argument("--targets", type=int, default=10)
     args = ap.parse_args()
 
@@ -80,8 +80,7 @@ def main() -> None:
            "mean_error_stderr": (err.std(axis=0, ddof=1) / np.sqrt(len(rows))).tolist(),
            "mean_stderr": np.mean([r["stderr"] for r in rows], axis=0).tolist()}
     (ROOT / "docs" / "img").mkdir(parents=True, exist_ok=True)
-    name = "fit_coverage.json" if args.size == 64 else f"fit_coverage_{args.size}.json"
-    (ROOT / "docs" / "img" / name).write_text(json.dumps(out, indent=1))
+    (ROOT / "docs" / "img" / "fit_coverage.json").write_text(json.dumps(out, indent=1))
     print("| errors from | entry | rms error | mean s.e. | within 1 s.e. (68%) | within 2 s.e. (95%) | mean z^2 (1) |")
     print("|---|---|---|---|---|---|---|")
     for key, label in KEYS.items():

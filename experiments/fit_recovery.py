@@ -3,7 +3,7 @@
     python experiments/fit_recovery.py [--scene scene1] [--size 128] [--spp 32]
                                        [--polish-spp 8192] [--target-spp 1024]
                                        [--roi-target-spp 65536] [--starts 3] [--noise 0.05]
-                                       [--scan-points 16]
+                                       [--scan-points 16] [--scan-spp N]
 
 ``--scene scene1`` fits the red sphere (ior 1.25, Kt (0.9, 0.1, 0.1)), ``scene2`` the bunny
 (ior 1.5, Kt (0.9, 0.1, 0.9)). The target is a ``--target-spp`` render of the scene at its own
@@ -84,6 +84,7 @@ def main() -> None:
     ap.add_argument("--starts", type=int, default=3)
     ap.add_argument("--noise", type=float, default=0.05)
     ap.add_argument("--scan-points", type=int, default=16, help="points of the coarse ior scan")
+    ap.add_argument("--scan-spp", type=int, help="spp of the coarse ior scan (default --spp)")
     args = ap.parse_args()
 
     scene = glasspt.load_scene(ROOT / "scenes" / f"{args.scene}.toml")
@@ -98,6 +99,7 @@ def main() -> None:
             t0 = time.perf_counter()
             res = glasspt.fit(with_ior(scene, mat, ior0), tgt, [f"{mat}.ior", f"{mat}.Kt"], init={f"{mat}.Kt": kt0},
                               spp=args.spp, polish_spp=args.polish_spp, seed=0, scan_points=args.scan_points,
+                              scan_spp=args.scan_spp,
                               width=args.size, height=args.size)
             row = {"target": label, "start_ior": ior0, "start_kt": kt0, "value": res.value.tolist(),
                    "stderr": res.stderr.tolist(), "error": (res.value - truth).tolist(),

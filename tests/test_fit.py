@@ -94,6 +94,8 @@ def run_cli(args, capsys) -> tuple[int, str]:
     ("init_form", "expected MATERIAL.FIELD=VALUE"),
     ("range_outside", "must lie inside the physical range"),
     ("devices", "--devices: 64 requested"),
+    ("scan_spp", "--scan-spp: expected a positive integer, got 0"),
+    ("polish_jacobian_spp", "--polish-jacobian-spp: expected a positive integer, got -8"),
 ])
 def test_bad_fit_inputs_are_one_line_errors(case, words, scene_file, tmp_path, capsys):
     target = tmp_path / "target.exr"
@@ -125,6 +127,10 @@ def test_bad_fit_inputs_are_one_line_errors(case, words, scene_file, tmp_path, c
         extra = ["--range", "glass.Kt=0.2,1.5"]
     if case == "devices":
         extra = ["--devices", "64"]
+    if case == "scan_spp":
+        extra = ["--scan-spp", "0"]
+    if case == "polish_jacobian_spp":
+        extra = ["--polish-jacobian-spp", "-8"]
     args = ["fit", str(scene_file), "--target", str(target), "--out", str(tmp_path / "out")]
     for f in fits:
         args += ["--fit", f]

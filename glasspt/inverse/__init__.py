@@ -68,6 +68,7 @@ def fit(
     backend: str | None = None,
     devices: str | int | None = None,
     scan_points: int = 16,
+    scan_spp: int | None = None,
     max_steps: int = 40,
     roi_threshold: float = 0.5,
     pilot_spp: int = 32,
@@ -88,8 +89,10 @@ def fit(
     PNG or an (H, W) array in [0, 1]) weights the pixels; without one, the fitted pixels are
     those where at least ``roi_threshold`` of ``pilot_spp`` pilot paths reach a fitted
     material (the others barely depend on it). ``spp`` samples per pixel per render,
-    one ``seed`` for the whole solve. With ``out_dir`` the report of :mod:`glasspt.inverse.report`
-    is written there. ``progress(line)`` receives one line per scan point and solver step.
+    one ``seed`` for the whole solve. The coarse ior scan (``scan_points`` values over the
+    range) renders at ``scan_spp`` (default ``spp``), the refining scans at 4x that. With
+    ``out_dir`` the report of :mod:`glasspt.inverse.report` is written there.
+    ``progress(line)`` receives one line per scan point and solver step.
     ``method`` is ``"gauss-newton"`` or ``"levenberg-marquardt"`` (optimistix solvers);
     ``devices`` (``"all"``, a count, or None for ``GLASSPT_DEVICES`` / the default device)
     are the local devices each render's passes are split over (see
@@ -113,6 +116,8 @@ def fit(
         raise UsageError(f"--spp: expected a positive integer, got {spp}")
     if polish_spp is not None and polish_spp < 0:
         raise UsageError(f"--polish-spp: expected a non-negative integer, got {polish_spp}")
+    if scan_spp is not None and scan_spp <= 0:
+        raise UsageError(f"--scan-spp: expected a positive integer, got {scan_spp}")
     if polish_jacobian_spp is not None and polish_jacobian_spp <= 0:
         raise UsageError(f"--polish-jacobian-spp: expected a positive integer, got {polish_jacobian_spp}")
     params = parse_params(list(fit), scene.materials, flag="--fit")
@@ -188,7 +193,7 @@ def fit(
     if out_dir is not None:
         out = prepare_folder(Path(out_dir))
         history = HistoryWriter(out, names)
-    result = run_fit(factory, params, bounds, theta0, scan_entries, scan_points=scan_points,
+    result = run_fit(factory, params, bounds, theta0, scan_entries, scan_points=scan_points, scan_spp=scan_spp,
                      max_steps=max_steps, progress=progress, on_iteration=history, method=method,
                      decorrelate=decorrelate, weighted=weighted, polish_spp=polish_spp,
                      polish_jacobian_spp=polish_jacobian_spp)
@@ -196,7 +201,8 @@ def fit(
         settings = {"scene": str(scene.path) if getattr(scene, "path", None) else None,
                     "target": tgt.path, "fit": list(fit), "spp": spp, "seed": seed,
                     "width": r.width, "height": r.height, "max_depth": depth,
-                    "scan_points": scan_points, "max_steps": max_steps, "pixels_fitted": int(pixel_ids.size),
+                    "scan_points": scan_points, "scan_spp": scan_spp, "max_steps": max_steps,
+                    "pixels_fitted": int(pixel_ids.size),
                     "method": method, "decorrelate": decorrelate, "ior_jacobian": ior_jacobian,
                     "polish_spp": polish_spp, "polish_jacobian_spp": result.extra.get("polish_jacobian_spp"),
                     "weighted": weighted,

@@ -32,6 +32,8 @@ def add_fit_parser(sub) -> None:
                    help="optimistix solver for the parameters other than ior before the polish "
                         "(default gauss-newton; the polish is always gauss-newton)")
     f.add_argument("--scan-points", type=int, default=16, help="ior values scanned before the solve (default 16)")
+    f.add_argument("--scan-spp", type=int,
+                   help="spp of the coarse ior scan (default --spp; the refining scans render 4x that)")
     f.add_argument("--max-steps", type=int, default=40, help="solver steps at most (default 40)")
     f.add_argument("--roi-threshold", type=float, default=0.5,
                    help="without --mask: fit pixels where at least this fraction of paths reach "
@@ -59,7 +61,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
         raise UsageError(f"--polish-spp: expected a non-negative integer, got {args.polish_spp}")
     if args.polish_jacobian_spp is not None and args.polish_jacobian_spp <= 0:
         raise UsageError(f"--polish-jacobian-spp: expected a positive integer, got {args.polish_jacobian_spp}")
-    for flag, v in (("--spp", args.spp), ("--scan-points", args.scan_points), ("--max-steps", args.max_steps),
+    for flag, v in (("--spp", args.spp), ("--scan-points", args.scan_points), ("--scan-spp", args.scan_spp),
+                    ("--max-steps", args.max_steps),
                     ("--width", args.width), ("--height", args.height)):
         if v is not None and v <= 0:
             raise UsageError(f"{flag}: expected a positive integer, got {v}")
@@ -82,7 +85,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
     res = fit(scene, args.target, args.fit, init=inits, ranges=ranges, mask=args.mask, spp=args.spp,
               seed=args.seed, width=args.width, height=args.height, max_depth=args.max_depth,
-              backend=args.backend, devices=args.devices, scan_points=args.scan_points,
+              backend=args.backend, devices=args.devices, scan_points=args.scan_points, scan_spp=args.scan_spp,
               max_steps=args.max_steps,
               roi_threshold=args.roi_threshold, method=args.method, weighted=not args.unweighted,
               polish_spp=args.polish_spp or None, polish_jacobian_spp=args.polish_jacobian_spp,

@@ -34,9 +34,10 @@ high spp; standard errors from J and r.
    That noise is mostly the residuals': a step is A^-1 J^T r, and a column's own noise e
    adds e^T r, whose variance relative to J^T r's is |e|^2 / |J|^2 (about 0.01 for Kt's
    forward-mode columns, 1 / gain - 1, about 2, for ior's differences; its attenuation is
-   corrected below). So the Jacobians render at an eighth of the residuals' spp by default:
-   on scene1 a step at 8192 / 1024 spp costs about what one at 2048 / 2048 did (27 s
-   against 23 s), with a quarter of the residuals' variance.
+   corrected below). So the Jacobians render at an eighth of the residuals' spp by default
+   (experiments/bench_polish_step.py times a step at 8192 / 1024 spp against 2048 / 2048).
+   The first step, whose proposal only starts the others, renders its residuals at a
+   quarter of ``polish_spp``.
    At one fixed seed the loss along ior is jagged at the scale of a few thousandths (edges
    seen through the glass cross pixels), and Gauss-Newton iterates wander by about that much
    and never settle: the mean over fresh seeds is the estimate that wandering calls for.
@@ -47,9 +48,9 @@ high spp; standard errors from J and r.
    previous step's column (independent seeds; on scene1 Kt's are 0.98 to 1); ior's keeps its
    own two-seed gain, its slope changing too fast between points for a cross product. ior's
    step is capped at ``POLISH_MAX_IOR_STEP``. (Parabolas through the scans cannot give ior
-   its last digit: on scene1 the residuals' slope in ior is 6 to 37 times steeper just below
-   1.245 than around the true 1.25, and the vertex of a parabola through 5 points 0.0074
-   apart sits 0.003 to 0.008 high.)
+   its last digit: on scene1 the residuals' squared slope in ior is 6 to 37 times larger just
+   below 1.245 than around the true 1.25, and the vertex of a parabola through 5 points
+   0.0074 apart sits 0.003 to 0.008 high.)
 6. Errors. With a polish: the sandwich ``A^-1 B A^-1`` at its estimate. A is the mean cross
    product J_i^T J_j (i != j) of the averaged polish steps' Jacobians (from independent
    renders; uncorrected), whose expectation is the noise-free J^T J, and B = sum over pixels
@@ -463,6 +464,7 @@ def _solve(problem: FitProblem, bounds: Bounds, start: np.ndarray, free: list[in
 
 def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bounds: Bounds,
             theta_init: np.ndarray, scan_entries: list[int], *, scan_points: int = 16,
+            scan_spp: int | None = None,
             max_steps: int = 40, xtol: float = 1e-4, check_seed: int | None = None,
             method: str = "gauss-newton", decorrelate: bool = True, prefit_steps: int = 6,
             weighted: bool = True, polish_spp: int | None = None, polish_steps: int = POLISH_STEPS,
@@ -475,7 +477,8 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
     builds the :class:`FitProblem` whose lobe choices are made at ``theta_start``, rendering
     ``render_spp`` (default: the fit's spp; its Jacobians ``jacobian_spp``, default the same)
     with those residual weights. ``scan_entries`` are the indices of
-    the ior entries to place by scanning (see the module docstring): the other entries get
+    the ior entries to place by scanning (see the module docstring; the coarse scan renders at
+    ``scan_spp``, default the fit's spp, the refining scans at 4x that): the other entries get
     ``prefit_steps`` solver steps at the initial ior, the ior is scanned and refined, the other
     entries are solved with it held, and a last finer scan refines the ior at their solution.
     With ``weighted``, residuals are weighted by inverse variance from the scanned start on.
@@ -499,7 +502,8 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
               progress=progress, on_iteration=on_iteration)
     others = [i for i in range(len(names)) if i not in scan_entries]
     per_point = 2 if jac_seed is not None else 1
-    fine_spp = base_problem.spp * FINE_SPP_FACTOR
+    scan_spp = scan_spp or base_problem.spp
+    fine_spp = scan_spp * FINE_SPP_FACTOR
     fine_problem = problem_factory(theta, fine_spp) if scan_entries else None
 
     def step_range(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -552,7 +556,7 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
             theta, its, _ = _solve(base_problem, bounds, theta, others, max_steps=prefit_steps,
                                    first_step=0, **kw)
             iterations += its
-        scan_problem = problem_factory(theta)
+        scan_problem = problem_factory(theta, scan_spp)
 
         def coarse_profile(t: np.ndarray) -> np.ndarray:
             _, j = scan_problem.residual_and_jacobian(jnp.asarray(t, jnp.float32),
