@@ -61,7 +61,8 @@ high spp; standard errors from J and r.
    Jacobians at the solution, and a scanned ior's variance is replaced by that of its last
    scan's parabola minimum (:func:`parabola_minimum_stderr`, which holds the target's noise
    and the scan's own), the other entries keeping their distribution given ior.
-7. Check. The loss at the solution with a fresh seed is reported next to the solve's.
+7. Check. The loss at the solution with a fresh seed (with a polish, at its Jacobians' spp)
+   is reported next to the solve's.
 """
 
 from __future__ import annotations
