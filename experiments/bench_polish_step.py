@@ -11,22 +11,16 @@ and writes docs/img/bench_polish_step.json.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-import glasspt
-from glasspt.integrator.render import Renderer
-from glasspt.inverse import IOR_FD_STEP, fitted_pixels
-from glasspt.inverse.bounds import bounds_for
-from glasspt.inverse.inputs import Target
-from glasspt.inverse.problem import FIT_CHUNK_PATHS, CompiledResiduals, FitProblem, chunk_for
-from glasspt.params import parse_params, set_vector
+from glasspt.inverse import IOR_FD_STEP
+
+from scene1_problem import TRUTH, scene1_problems
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIGS = [(2048, 2048), (8192, 1024)]  # (residual spp, Jacobian spp)
@@ -37,21 +31,11 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--repeats", type=int, default=2)
     args = ap.parse_args()
-    scene = glasspt.load_scene(ROOT / "scenes" / "scene1.toml")
-    depth = scene.settings.max_depth
-    r = Renderer(scene, width=args.size, height=args.size, max_depth=depth, rr_depth=depth + 1)
-    params = parse_params(["glass_red.ior", "glass_red.Kt"], scene.materials)
-    ids = fitted_pixels(r, params)
-    theta = jnp.asarray([1.25, 0.9, 0.1, 0.1], jnp.float32)
-    sel = jax.lax.stop_gradient(set_vector(r.materials, params, theta))
-    fd = {0: IOR_FD_STEP}
-    compiled = CompiledResiduals(r, params, fd, False, chunk_for(32, ids.size, FIT_CHUNK_PATHS))
-    base = FitProblem(r, params, bounds_for(["ior", "Kt", "Kt", "Kt"], {}),
-                      Target("<zeros>", np.zeros((args.size, args.size, 3), np.float32)),
-                      np.ones((args.size, args.size), np.float32), 32, 0, sel, ids, fd, None, compiled)
+    problems = scene1_problems(args.size, {0: IOR_FD_STEP})
+    theta = jnp.asarray(TRUTH, jnp.float32)
     rows = []
     for spp, jac_spp in CONFIGS:
-        prob = dataclasses.replace(base, spp=spp, jacobian_spp=jac_spp)
+        prob = problems(spp, jacobian_spp=jac_spp)
         jax.block_until_ready(prob.residual_jacobian_gain(theta, 1, (1, 2, 3, 0)))
         best = float("inf")
         for i in range(args.repeats):
@@ -63,7 +47,7 @@ def main() -> None:
         row["ratio"] = row["seconds"] / rows[0]["seconds"]
         print(f"residuals {row['residual_spp']:5d} spp, Jacobian {row['jacobian_spp']:5d} spp: "
               f"{row['seconds']:.1f} s ({row['ratio']:.2f}x)")
-    out = {"size": args.size, "pixels": int(ids.size), "repeats": args.repeats, "rows": rows}
+    out = {"size": args.size, "pixels": int(prob.pixel_ids.size), "repeats": args.repeats, "rows": rows}
     (ROOT / "docs" / "img" / "bench_polish_step.json").write_text(json.dumps(out, indent=1))
 
 

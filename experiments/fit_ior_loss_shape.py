@@ -22,24 +22,19 @@ import json
 import time
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 import glasspt
-from glasspt.integrator.render import Renderer
-from glasspt.inverse import fitted_pixels
-from glasspt.inverse.bounds import bounds_for
-from glasspt.inverse.inputs import Target
-from glasspt.inverse.problem import FIT_CHUNK_PATHS, CompiledResiduals, FitProblem, chunk_for
+from glasspt.inverse.problem import FitProblem
 from glasspt.inverse.solver import parabola_minimum, parabola_minimum_stderr
 from glasspt.inverse.weighting import noise_weights
-from glasspt.params import parse_params, set_vector
 
 from fit_recovery import make_target
+from scene1_problem import TRUTH as SCENE1_TRUTH, scene1_problems
 
 ROOT = Path(__file__).resolve().parent.parent
-TRUTH = np.array([1.25, 0.9, 0.1, 0.1])
+TRUTH = np.array(SCENE1_TRUTH)
 SIZE = 128
 SECOND_SEED = 1_000_003  # the second render of each cross loss, after the first's seed
 
@@ -47,19 +42,12 @@ SECOND_SEED = 1_000_003  # the second render of each cross loss, after the first
 def main() -> None:
     scene = glasspt.load_scene(ROOT / "scenes" / "scene1.toml")
     target = make_target(scene, "glass_red", SIZE, 1024, 65536)
-    depth = scene.settings.max_depth
-    r = Renderer(scene, width=SIZE, height=SIZE, max_depth=depth, rr_depth=depth + 1)
-    params = parse_params(["glass_red.ior", "glass_red.Kt"], scene.materials, flag="--fit")
-    bounds = bounds_for(["ior", "Kt", "Kt", "Kt"], {})
-    ids = fitted_pixels(r, params)
-    tgt = Target("<recovery target>", target.astype(np.float32))
     fd = {0: 0.01}
-    compiled = CompiledResiduals(r, params, fd, False, chunk_for(32, ids.size, FIT_CHUNK_PATHS))
-    sel = jax.lax.stop_gradient(set_vector(r.materials, params, jnp.asarray(TRUTH, jnp.float32)))
+    make = scene1_problems(SIZE, fd, target)
+    ids = make(32).pixel_ids
 
     def problem(spp: int, seed: int, weights=None) -> FitProblem:
-        return FitProblem(r, params, bounds, tgt, np.ones((SIZE, SIZE), np.float32), spp, seed, sel, ids, fd,
-                          weights, compiled)
+        return make(spp, seed, weights)
 
     def residuals(p: FitProblem, ior: float) -> tuple[np.ndarray, np.ndarray]:
         th = TRUTH.copy()

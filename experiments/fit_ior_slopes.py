@@ -18,21 +18,13 @@ import argparse
 import json
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
-import glasspt
-from glasspt.integrator.render import Renderer
-from glasspt.inverse import fitted_pixels
-from glasspt.inverse.bounds import bounds_for
-from glasspt.inverse.inputs import Target
-from glasspt.inverse.problem import FIT_CHUNK_PATHS, CompiledResiduals, FitProblem, chunk_for
-from glasspt.params import parse_params, set_vector
+from scene1_problem import TRUTH, scene1_problems
 
 ROOT = Path(__file__).resolve().parent.parent
 SIZE = 128
-TRUTH = (1.25, 0.9, 0.1, 0.1)
 SEEDS = (1000, 2000)
 
 
@@ -41,16 +33,8 @@ def main() -> None:
     ap.add_argument("--spp", type=int, default=4096)
     ap.add_argument("--step", type=float, default=0.005)
     args = ap.parse_args()
-    scene = glasspt.load_scene(ROOT / "scenes" / "scene1.toml")
-    depth = scene.settings.max_depth
-    r = Renderer(scene, width=SIZE, height=SIZE, max_depth=depth, rr_depth=depth + 1)
-    params = parse_params(["glass_red.ior", "glass_red.Kt"], scene.materials)
-    ids = fitted_pixels(r, params)
-    sel = jax.lax.stop_gradient(set_vector(r.materials, params, jnp.asarray(TRUTH, jnp.float32)))
-    compiled = CompiledResiduals(r, params, {}, False, chunk_for(32, ids.size, FIT_CHUNK_PATHS))
-    prob = FitProblem(r, params, bounds_for(["ior", "Kt", "Kt", "Kt"], {}),
-                      Target("<zeros>", np.zeros((SIZE, SIZE, 3), np.float32)), np.ones((SIZE, SIZE), np.float32),
-                      args.spp, 0, sel, ids, {}, None, compiled)
+    prob = scene1_problems(SIZE, {})(args.spp)
+    ids = prob.pixel_ids
     iors = np.round(TRUTH[0] + args.step * np.arange(-3, 4), 6)
 
     def render(ior: float, seed: int) -> np.ndarray:

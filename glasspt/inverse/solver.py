@@ -604,11 +604,9 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
             iterations += its
     polished = bool(polish_spp)
     polish_evals: list[dict] = []
-    polish_jac_spp = None
     if polished:
         jac_spp = polish_jacobian_spp or max(problem.spp, polish_spp // POLISH_JACOBIAN_DIVISOR)
         polish = problem_factory(theta, polish_spp, weights, jacobian_spp=jac_spp)
-        polish_jac_spp = polish.jacobian_spp
         free = others + scan_entries
         if progress is not None:
             progress(f"polish: {', '.join(names[k] for k in free)} at {polish.spp} spp (Jacobians at "
@@ -682,7 +680,7 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
                 cov += (v**2 - cov[k, k]) * np.outer(b, b)
     loss = float(problem.loss(r))
     seed_check = problem.seed + 1 if check_seed is None else check_seed
-    check_spp = polish_jac_spp or problem.spp  # with a polish, its Jacobians' spp: a check, not a second estimate
+    check_spp = problem.jacobian_spp  # with a polish, its Jacobians' spp: a check, not a second estimate
     check_r = problem.residual(jnp.asarray(value, jnp.float32), seed=seed_check, spp=check_spp)
     fitted = problem.render_film(jnp.asarray(value, jnp.float32), seed_check, max(base_problem.spp, 16))
     renders += 2
@@ -704,7 +702,7 @@ def run_fit(problem_factory: Callable[..., FitProblem], params: list[Param], bou
                # only (the target's is common to them), a check on the sandwich's render part
                "stderr_polish_seeds": (np.std([e["proposal"] for e in averaged], axis=0, ddof=1)
                                        / np.sqrt(len(averaged))).tolist() if averaged else None,
-               "polish_jacobian_spp": polish_jac_spp,
+               "polish_jacobian_spp": problem.jacobian_spp if polished else None,
                # per polish step, the attenuation gain applied to each Jacobian column (1: none)
                "polish_gains": [None if e["gain"] is None else np.asarray(e["gain"]).tolist()
                                 for e in polish_evals]},
