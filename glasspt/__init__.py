@@ -16,7 +16,7 @@ from ._xla import apply_xla_flags
 apply_xla_flags()
 
 from .api import load_scene, render  # noqa: E402 - after the XLA flags
-from .errors import GlassptError  # noqa: E402, ImageError, SceneError, UsageError
+from .errors import GlassptError, ImageError, SceneError, UsageError  # noqa: E402
 from .integrator.render import Renderer, RenderStats  # noqa: E402
 from .io import read_exr, read_exr_rgb, write_exr, write_png  # noqa: E402
 from .inverse import FitResult, fit  # noqa: E402
