@@ -198,3 +198,38 @@ def test_bundled_scenes_render_finite_at_64x64(name):
     assert img.shape == (64, 64, 3)
     assert np.all(np.isfinite(img))
     assert img.mean() > 0.01
+
+
+def test_mis_weights_of_huge_and_zero_pdfs():
+    """The MIS weights stay in [0, 1] and sum to 1 over the two strategies for float32 pdfs
+    whose squares overflow (a tiny or distant light), for zeros and for infinities, and their
+    derivatives stay finite there."""
+    import jax
+    import jax.numpy as jnp
+
+    from glasspt.integrator.path import mis_weight
+
+    big, tiny = 1e30, 1e-30
+    cases = [  # (p_this, p_other, power weight)
+        (1e20, 1e20, 0.5), (3e19, 1e19, 0.9), (big, 1.0, 1.0), (1.0, big, 0.0), (tiny, tiny, 0.5),
+        (0.0, 1.0, 0.0), (1.0, 0.0, 1.0), (0.0, 0.0, 0.0), (np.inf, 1.0, 1.0), (1.0, np.inf, 0.0),
+        (np.inf, np.inf, 0.5), (3.0, 4.0, 9.0 / 25.0),
+    ]
+    p_this = jnp.array([c[0] for c in cases], jnp.float32)
+    p_other = jnp.array([c[1] for c in cases], jnp.float32)
+    w = np.asarray(mis_weight(p_this, p_other, "power"))
+    np.testing.assert_allclose(w, [c[2] for c in cases], rtol=1e-6, atol=1e-7)
+    both = (np.asarray(p_this) > 0) & (np.asarray(p_other) > 0)
+    w_rev = np.asarray(mis_weight(p_other, p_this, "power"))
+    np.testing.assert_allclose((w + w_rev)[both], 1.0, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(mis_weight(p_this, p_other, "balance"))[[0, 1, 11]],
+                               [0.5, 0.75, 3.0 / 7.0], rtol=1e-6)
+
+    finite = np.isfinite(np.asarray(p_this)) & np.isfinite(np.asarray(p_other))
+    for mode in ("power", "balance"):
+        grad = jax.vmap(jax.grad(lambda a, b: mis_weight(a, b, mode), argnums=(0, 1)))
+        ga, gb = (np.asarray(g) for g in grad(p_this[finite], p_other[finite]))
+        assert np.all(np.isfinite(ga)) and np.all(np.isfinite(gb)), (mode, ga, gb)
+    # d w / d p_this at (3, 4): w = a^2 / (a^2 + b^2) -> 2 a b^2 / (a^2 + b^2)^2 = 96 / 625.
+    g34 = jax.grad(lambda a: mis_weight(a, jnp.float32(4.0), "power"))(jnp.float32(3.0))
+    np.testing.assert_allclose(float(g34), 96.0 / 625.0, rtol=1e-5)

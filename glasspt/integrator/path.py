@@ -57,14 +57,26 @@ class TraceConfig(NamedTuple):
         return bsdf.BsdfConfig(self.ndf, self.fresnel)
 
 
+_PDF_MAX = float(jnp.finfo(jnp.float32).max)
+
+
 def mis_weight(p_this: Array, p_other: Array, mode: str) -> Array:
-    """Weight of the strategy with pdf ``p_this`` against the one with ``p_other``."""
-    if mode == "balance":
-        return safe_div(p_this, p_this + p_other)
-    if mode == "power":
-        a, b = p_this * p_this, p_other * p_other
-        return safe_div(a, a + b)
-    return jnp.ones_like(p_this)
+    """Weight of the strategy with pdf ``p_this`` against the one with ``p_other`` (pdfs >= 0).
+
+    The heuristics in ratio form, ``1 / (1 + (p_other / p_this)^k)`` (k = 2: power, k = 1:
+    balance), evaluated as ``logistic(k (log p_this - log p_other))``: no pdf is squared, so
+    pdfs whose squares overflow float32 give the right weight, and the derivatives stay finite
+    for tiny and huge pdfs. A zero ``p_this`` weighs 0, a zero ``p_other`` (with ``p_this > 0``)
+    1; an infinite pdf counts as the largest float32.
+    """
+    if mode not in ("power", "balance"):
+        return jnp.ones_like(p_this)
+    k = 2.0 if mode == "power" else 1.0
+    a = jnp.clip(p_this, 0.0, _PDF_MAX)
+    b = jnp.clip(p_other, 0.0, _PDF_MAX)
+    both = (a > 0.0) & (b > 0.0)
+    log_ratio = jnp.log(jnp.where(both, a, 1.0)) - jnp.log(jnp.where(both, b, 1.0))
+    return jnp.where(both, jax.nn.sigmoid(k * log_ratio), jnp.where(a > 0.0, 1.0, 0.0))
 
 
 def _bsdf_hit_weight(is_light: Array, prev_pdf: Array, p_light: Array, mode: str, i: Array) -> Array:
