@@ -368,3 +368,40 @@ def test_rough_glass_refracts_beyond_the_critical_angle(kind):
     tol = 4 * se + abs(total - coarse)
     assert abs(mc - total) <= tol, (mc, se, total, coarse)
     assert transmitted > 0.02 * total and abs(transmitted_mc - transmitted) <= tol, (transmitted_mc, transmitted)
+
+
+def _ndf_reference(c: np.ndarray, alpha: float, kind: str) -> np.ndarray:
+    """D(m) in float64 straight from its formula (0 at cos_m <= 0, the module's convention)."""
+    up = c > 0
+    c = np.where(up, c, 1.0)
+    a2 = 2.0 / (alpha + 2.0)
+    tan2 = (1.0 - c * c) / (c * c)
+    if kind == "phong":
+        d = (alpha + 2.0) / (2.0 * math.pi) * c**alpha
+    elif kind == "beckmann":
+        d = np.exp(-tan2 / a2) / (math.pi * a2 * c**4)
+    else:
+        d = a2 / (math.pi * c**4 * (a2 + tan2) ** 2)
+    return np.where(up, d, 0.0)
+
+
+@pytest.mark.parametrize("kind", ["phong", "beckmann", "ggx"])
+@pytest.mark.parametrize("alpha", [0.0, 2.0, 50.0, 1e4, 1e8])
+def test_ndf_finite_at_grazing_microfacets(kind, alpha):
+    """D(m) and its derivatives (forward and reverse, in cos_m and alpha) are finite for
+    microfacets down to cos_m = 1e-30, where cos^4 underflows float32, and D agrees with its
+    float64 formula everywhere: rtol 5e-5 covers float32 rounding of exp's argument (up to
+    ~150 before D underflows, times 2^-24 per rounding, a few roundings), and atol 1e-30 x the
+    peak the values that float32 cannot hold."""
+    cos = np.array([0.0, 1e-30, 1e-20, 1e-12, 1e-10, 3e-10, 1e-9, 1e-6, 1e-3, 0.05, 0.3, 0.7,
+                    0.99, 0.999999, 1.0], np.float32)
+    c, a = jnp.asarray(cos), jnp.float32(alpha)
+    d = np.asarray(ndf.distribution(c, a, kind))
+    ref = _ndf_reference(cos.astype(np.float64), float(a), kind)
+    np.testing.assert_allclose(d, ref, rtol=5e-5, atol=1e-30 * ref.max())
+
+    f = lambda cc, aa: ndf.distribution(cc, aa, kind)  # noqa: E731
+    _, tangent = jax.jvp(f, (c, jnp.full_like(c, a)), (jnp.ones_like(c), jnp.ones_like(c)))
+    g_cos, g_alpha = jax.vmap(jax.grad(f, argnums=(0, 1)), (0, None))(c, a)
+    for x in (tangent, g_cos, g_alpha):
+        assert np.all(np.isfinite(np.asarray(x))), (kind, alpha, np.asarray(x))

@@ -40,14 +40,27 @@ def distribution(cos_m: Array, alpha: Array, kind: str) -> Array:
     if kind == "phong":
         d = (alpha + 2.0) / (2.0 * math.pi) * jnp.exp(alpha * safe_log(c))
     elif kind == "beckmann":
-        a2 = width(alpha) ** 2
-        d = jnp.exp(-_tan2(c) / a2) / (math.pi * a2 * c**4)
+        d = _beckmann(c, width(alpha) ** 2)
     elif kind == "ggx":
+        # c^4 (a2 + tan^2)^2 written as (a2 c^2 + sin^2)^2: no c^4 to underflow near cos_m = 0.
         a2 = width(alpha) ** 2
-        d = a2 / (math.pi * c**4 * (a2 + _tan2(c)) ** 2)
+        d = a2 / (math.pi * (a2 * c * c + (1.0 - c) * (1.0 + c)) ** 2)
     else:
         raise ValueError(f"unknown NDF {kind!r}")
     return jnp.where(up, d, 0.0)
+
+
+_BECKMANN_MAX_EXPONENT = 150.0  # beyond, D / D(peak) = exp(-e) (1 + e a2)^2 < 1e-60 (a2 <= 1)
+
+
+def _beckmann(c: Array, a2: Array) -> Array:
+    """Beckmann D = exp(-tan^2 / a2) / (pi a2 c^4) for c in (0, 1], as one exp (log c, not c^4,
+    which underflows below c ~ 3e-10). Where tan^2 / a2 exceeds the largest exponent D is 0, and
+    the formula is fed c = 1 there, so neither the value nor a derivative sees 0 / 0."""
+    live = _tan2(c) < _BECKMANN_MAX_EXPONENT * a2
+    c_live = jnp.where(live, c, 1.0)
+    d = jnp.exp(-_tan2(c_live) / a2 - 4.0 * jnp.log(c_live)) / (math.pi * a2)
+    return jnp.where(live, d, 0.0)
 
 
 def sample_cos_theta(u: Array, alpha: Array, kind: str) -> tuple[Array, Array]:
