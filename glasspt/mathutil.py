@@ -71,7 +71,7 @@ normalize = normalize
 
 
 def safe_log(x: Array, floor: float = 1e-30) -> Array:
-    """log(x) for x > floor, log(floor) below, so exp(t * safe_log(0)) underflows to 0, no NaN."""
+    """log(x) for x > floor, log(floor) below: finite, with a finite derivative (no NaN)."""
     ok = x > floor
     return jnp.where(ok, jnp.log(jnp.where(ok, x, 1.0)), jnp.log(floor))
 

@@ -114,6 +114,56 @@ def test_kt_zero_channel_absorbs_without_nan():
     assert np.all(np.isfinite(img))
 
 
+def test_kt_zero_channel_absorbs_fully_in_thin_glass():
+    """A smooth glass sphere of radius 0.01 with Kt = (1, 0, 1) in a uniform emitter, seen along a
+    diameter (chord 0.02): every path that enters the glass loses its green, so green is the
+    surface reflection alone, F0 = 0.04 at normal incidence (Schlick at cos = 1; the 8x8 film
+    spans +-0.005 deg, so 1 - cos < 1e-4 and the (1 - cos)^5 term is nil). Red and blue, which
+    nothing absorbs, stay near 1.
+
+    Tolerance: the 64 pixels are independent estimates of the same value, so the film's mean has
+    standard error std(pixels) / 8; 4.5 of them, plus 1e-3 for the alpha = 1e5 lobe's spread
+    (as in the compression test). A floored log would transmit exp(-69 x 0.02) = 0.25 of the
+    green: about 0.27 in all."""
+    scene = parse_scene({
+        "film": {"width": 8, "height": 8},
+        "camera": {"eye": [0, 0, 1.0], "target": [0, 0, 0], "up": [0, 1, 0], "fov": 0.01},
+        "render": {"spp": 16, "max_depth": 8, "seed": 0},
+        "materials": {"glass": {"Ks": 1.0, "Kt": [1.0, 0.0, 1.0], "ior": 1.5, "alpha": 1e5},
+                      "furnace": {"emission": 1.0}},
+        "shapes": [
+            {"type": "sphere", "center": [0, 0, 0], "radius": 0.01, "material": "glass"},
+            {"type": "sphere", "center": [0, 0, 0], "radius": 8.0, "material": "furnace"},
+        ],
+    })
+    img, _ = Renderer(scene).render(256, seed=6)
+    mean, se = mean_and_se(img)
+    f0 = 0.04
+    assert abs(mean[1] - f0) < Z * se[1] + 1e-3, (mean, se)
+    assert np.all(mean[[0, 2]] > 0.95), mean
+
+
+def test_beer_transmittance_of_zero_and_tiny_channels():
+    """exp(t log Kt) per channel: exactly 0 for a 0 channel at any length t > 0, Kt^t otherwise
+    (float64 reference), with finite derivatives in Kt and t for every Kt in (0, 1]."""
+    import jax
+    import jax.numpy as jnp
+
+    from glasspt.integrator.path import beer_transmittance
+
+    kt = np.array([0.0, 1e-37, 1e-30, 1e-10, 0.5, 1.0], np.float32)
+    for t in (1e-3, 0.02, 1.0, 100.0):
+        tr = np.asarray(beer_transmittance(jnp.float32(t), jnp.asarray(kt)))
+        np.testing.assert_allclose(tr, kt.astype(np.float64) ** t, rtol=1e-5, atol=1e-38)
+        assert tr[0] == 0.0
+        g_kt, g_t = jax.vmap(jax.grad(beer_transmittance, argnums=(0, 1)), (None, 0))(
+            jnp.float32(t), jnp.asarray(kt[1:]))
+        assert np.all(np.isfinite(np.asarray(g_kt))) and np.all(np.isfinite(np.asarray(g_t))), (t, g_kt, g_t)
+        _, tangent = jax.jvp(lambda k: beer_transmittance(jnp.float32(t), k), (jnp.asarray(kt),),
+                             (jnp.ones(len(kt), jnp.float32),))
+        assert np.all(np.isfinite(np.asarray(tangent))), (t, tangent)
+
+
 def _mis_scene(mis: str):
     """A small room with diffuse walls, a glossy sphere and a rough glass sphere: every MIS
     strategy converges here with modest variance."""

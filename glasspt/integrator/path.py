@@ -33,12 +33,12 @@ from jax import Array
 from .. import bsdf
 from ..lights.table import (LightTable, emitter_pdf, environment_radiance, light_table, light_visible,
                             sample_light)
-from ..mathutil import dot, max3, safe_div, safe_log
+from ..mathutil import dot, max3, safe_div
 from .device_scene import DeviceGeometry, DeviceMaterials
 from .intersect import closest_hit
 from .rng import hash32, uniforms
 
-__all__ = ["LightTable", "PathState", "TraceConfig", "bounce", "light_table", "mis_weight",
+__all__ = ["LightTable", "PathState", "TraceConfig", "beer_transmittance", "bounce", "light_table", "mis_weight",
            "offset_origin", "start_state", "trace"]
 
 
@@ -77,6 +77,21 @@ def mis_weight(p_this: Array, p_other: Array, mode: str) -> Array:
     both = (a > 0.0) & (b > 0.0)
     log_ratio = jnp.log(jnp.where(both, a, 1.0)) - jnp.log(jnp.where(both, b, 1.0))
     return jnp.where(both, jax.nn.sigmoid(k * log_ratio), jnp.where(a > 0.0, 1.0, 0.0))
+
+
+_EXP_UNDERFLOW = -150.0  # exp of less is 0 in float32
+
+
+def beer_transmittance(t: Array, kt: Array) -> Array:
+    """Beer's law: the fraction ``exp(t log Kt)`` (3,) of each channel left after a segment of
+    ``t`` scene units inside a medium whose ``Kt`` (3,) is the fraction left per unit. A channel
+    of 0 leaves exactly 0 (for t > 0), at any length. Where the fraction underflows to 0 (a 0
+    channel included) its derivatives are 0, so a tiny Kt never gives 0 * inf."""
+    ok = kt > 0.0
+    x = t * jnp.log(jnp.where(ok, kt, 1.0))
+    live = ok & (x > _EXP_UNDERFLOW)
+    gone = jnp.where(ok | (t > 0.0), 0.0, 1.0)
+    return jnp.where(live, jnp.exp(jnp.where(live, x, 0.0)), gone)
 
 
 def _bsdf_hit_weight(is_light: Array, prev_pdf: Array, p_light: Array, mode: str, i: Array) -> Array:
@@ -182,7 +197,7 @@ def bounce(
 
     inside = dot(s.d, hit.ng) > 0.0
     dielectric = max3(mat.Kt) > 0.0
-    beer = jnp.exp(jnp.where(alive, hit.t, 0.0) * safe_log(mat.Kt))  # t = inf on a miss
+    beer = beer_transmittance(jnp.where(alive, hit.t, 0.0), mat.Kt)  # t = inf on a miss
     beta = jnp.where(inside & dielectric & alive, s.beta * beer, s.beta)
 
     # Emission found by the previous BSDF sample (or the camera ray), MIS-weighted against the
