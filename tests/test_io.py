@@ -249,3 +249,53 @@ def test_written_files_get_the_ordinary_mode_not_the_temporary_files(tmp_path):
         os.umask(old)
     for name in ("a.exr", "a.png"):
         assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o644, name
+
+
+def _record_fsyncs(monkeypatch, target: Path) -> list[tuple[str, bool]]:
+    """Patch os.fsync to log, per call, what the descriptor is ("dir" for ``target``'s folder,
+    "file" for a regular file) and whether the new file had been renamed to ``target`` by then
+    (``target`` exists beforehand, so: whether its inode is no longer the old file's)."""
+    import os
+    import stat
+
+    old = os.stat(target)
+    calls: list[tuple[str, bool]] = []
+    real = os.fsync
+
+    def fsync(fd):
+        st = os.fstat(fd)
+        renamed = not os.path.samestat(os.stat(target), old)
+        if stat.S_ISDIR(st.st_mode):
+            assert os.path.samestat(st, os.stat(target.parent))
+            calls.append(("dir", renamed))
+        else:
+            assert not os.path.samestat(st, old)
+            calls.append(("file", renamed))
+        real(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    return calls
+
+
+@pytest.mark.parametrize("writer", ["atomic_path", "exr", "png", "checkpoint"])
+def test_atomic_writes_fsync_the_file_before_the_rename_and_the_folder_after(tmp_path, monkeypatch, writer):
+    """A power cut after the rename must not leave an empty file: the data reaches the disk
+    (fsync of the temporary file) before the rename, and the rename itself (fsync of the folder)
+    right after it."""
+    from glasspt.integrator.accumulator import Accumulator
+    from glasspt.io.atomic import atomic_path
+
+    target = tmp_path / {"atomic_path": "a.json", "exr": "a.exr", "png": "a.png", "checkpoint": "a.ckpt.npz"}[writer]
+    target.write_bytes(b"the last good file")  # replacing an existing file, as a checkpoint does
+    calls = _record_fsyncs(monkeypatch, target)
+    if writer == "atomic_path":
+        with atomic_path(target) as tmp, open(tmp, "w") as f:
+            f.write("{}")
+    elif writer == "exr":
+        write_exr(target, image())
+    elif writer == "png":
+        write_png(target, image())
+    else:
+        Accumulator.empty(4, 1, 0, "fingerprint").save(target)
+    assert calls == [("file", False), ("dir", True)]
+    assert target.read_bytes() != b"the last good file"

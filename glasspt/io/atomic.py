@@ -3,7 +3,9 @@
 ``tempfile.mkstemp`` creates its file readable by its owner only (mode 0600); a file renamed
 into place from it would keep that mode. :func:`publish` gives the temporary file the mode an
 ordinary ``open(path, "w")`` would have (0666 less the process's umask) and renames it, so a
-reader sees either the old file or the complete new one, never a half-written one.
+reader sees either the old file or the complete new one, never a half-written one. The file's
+data is flushed to disk (``fsync``) before the rename and the folder after it, so a power cut
+cannot leave an empty file in place of the last good one.
 :func:`atomic_path` wraps the whole pattern for a writer.
 """
 
@@ -23,10 +25,37 @@ def default_file_mode() -> int:
     return 0o666 & ~umask
 
 
+def fsync_file(path: str | Path) -> None:
+    """Flush a closed file's data to disk (a read-only descriptor suffices on POSIX)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def fsync_folder(folder: str | Path) -> None:
+    """Flush a folder's entries (a rename in it) to disk, where the OS lets a folder be opened
+    (not on Windows, where this does nothing)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass  # some filesystems refuse fsync on a folder; the rename has still happened
+    finally:
+        os.close(fd)
+
+
 def publish(tmp: str | Path, path: str | Path) -> None:
-    """Give ``tmp`` the default file mode and rename it to ``path`` (atomic on one filesystem)."""
+    """Flush ``tmp`` to disk, give it the default file mode and rename it to ``path`` (atomic on
+    one filesystem), then flush the folder that holds the new name."""
+    fsync_file(tmp)
     os.chmod(tmp, default_file_mode())
     os.replace(tmp, path)
+    fsync_folder(Path(path).parent)
 
 
 @contextmanager
