@@ -53,6 +53,17 @@ def _progress_bar(total: int, desc: str):
     return bar, update
 
 
+def check_output(flag: str, path: Path, folder: bool = False) -> None:
+    """Raise a one-line :class:`UsageError` now, before any sample, if the file ``path`` (with
+    ``folder``: the folder ``path``) cannot be written; missing folders are created."""
+    from .io.atomic import check_writable_file, check_writable_folder
+
+    try:
+        (check_writable_folder if folder else check_writable_file)(path)
+    except OSError as e:
+        raise UsageError(f"{flag}: cannot write {path}: {e.strerror or e}") from None
+
+
 def _positive_float(text: str) -> float:
     try:
         v = float(text)
@@ -72,6 +83,8 @@ def cmd_render(args: argparse.Namespace) -> int:
 
         initialize_distributed(args.coordinator, args.num_processes, args.process_id)
 
+    import jax
+
     from .api import load_scene
     from .integrator.render import Renderer
     from .render_job import RenderJob, default_checkpoint_path, run_render_job
@@ -80,13 +93,17 @@ def cmd_render(args: argparse.Namespace) -> int:
     out = Path(args.output) if args.output else Path("out") / (Path(args.scene).stem + ".exr")
     if out.suffix.lower() != ".exr":
         raise UsageError(f"-o/--output: expected a path ending in .exr, got {str(out)!r}")
+    keep_checkpoint = args.checkpoint or args.resume or args.time_limit or args.preview_every
+    checkpoint = Path(args.checkpoint) if args.checkpoint else (default_checkpoint_path(out) if keep_checkpoint else None)
+    if jax.process_index() == 0:  # the process that writes
+        check_output("-o/--output", out)
+        check_output("-o/--output", out.with_suffix(".png"))
+        if checkpoint is not None:
+            check_output("--checkpoint", checkpoint)
     spp = args.spp or scene.settings.spp
     seed = scene.settings.seed if args.seed is None else args.seed
     r = Renderer(scene, width=args.width, height=args.height, max_depth=args.max_depth,
                  mis=args.mis, backend=args.backend, devices=args.devices, batch_paths=args.batch_paths)
-    keep_checkpoint = args.checkpoint or args.resume or args.time_limit or args.preview_every
-    checkpoint = Path(args.checkpoint) if args.checkpoint else (default_checkpoint_path(out) if keep_checkpoint else None)
-    out.parent.mkdir(parents=True, exist_ok=True)
     job = RenderJob(r, spp, seed, out, exposure=args.exposure, time_limit=args.time_limit,
                     preview_every=args.preview_every, checkpoint=checkpoint, resume=args.resume,
                     header={"glasspt_scene": str(args.scene)})

@@ -51,6 +51,7 @@ def add_fit_parser(sub) -> None:
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
+    from ..cli import check_output
     from ..errors import UsageError
     from ..scene import load_scene
     from . import fit
@@ -79,6 +80,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
         lo, hi = (float(x) for x in text.replace(",", " ").split())
         ranges[name.strip()] = (lo, hi)
     out = Path(args.out) if args.out else Path("out") / f"fit_{Path(args.scene).stem}"
+    check_output("--out", out, folder=True)
 
     def progress(line: str) -> None:
         print(line, file=sys.stderr, flush=True)

@@ -11,6 +11,7 @@ cannot leave an empty file in place of the last good one.
 
 from __future__ import annotations
 
+import errno
 import os
 import tempfile
 from collections.abc import Iterator
@@ -77,3 +78,23 @@ def atomic_path(path: str | Path, suffix: str = ".tmp") -> Iterator[str]:
                 os.unlink(tmp)
             except OSError:
                 pass
+
+
+def check_writable_folder(folder: str | Path) -> None:
+    """Create ``folder`` (and its parents) if missing and prove that a file can be created in
+    it, as :func:`atomic_path` will: a temporary file is made there and removed at once. Raises
+    OSError (a path component that is a file, no permission, a read-only filesystem)."""
+    f = Path(folder)
+    f.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".glasspt-write-check.", dir=f)
+    os.close(fd)
+    os.unlink(tmp)
+
+
+def check_writable_file(path: str | Path) -> None:
+    """:func:`check_writable_folder` for ``path``'s folder, and ``path`` itself must not be a
+    folder. Raises OSError."""
+    p = Path(path)
+    if p.is_dir():
+        raise IsADirectoryError(errno.EISDIR, os.strerror(errno.EISDIR), str(p))
+    check_writable_folder(p.parent)
