@@ -606,3 +606,130 @@ def test_mesh_inverted_file_normals_are_flipped_out(tmp_path):
     assert s.meshes[0].had_vertex_normals
     assert signed_volume(t.vertices) == pytest.approx(1.0)
     assert np.all(np.einsum("tkc,tkc->tk", t.normals, t.vertices - 0.5) > 0)
+
+
+# --------------------------------------------------------------------------------------------
+# dielectric shapes must not overlap, touch or nest
+
+
+def glass_scene(tmp_path: Path, *shapes: dict) -> dict:
+    """:func:`base` with these shapes after its glass sphere (r = 1 at the origin) and floor."""
+    d = base()
+    d["materials"]["clear"] = {"Ks": 1.0, "Kt": 1.0, "ior": 1.33}
+    d["shapes"] += list(shapes)
+    return d
+
+
+def sphere(center, radius, material="clear", **kw) -> dict:
+    return dict({"type": "sphere", "center": list(center), "radius": radius, "material": material}, **kw)
+
+
+def cube(translate=(0, 0, 0), scale=1.0, rotate=(0, 0, 0), material="clear", **kw) -> dict:
+    return dict({"type": "mesh", "file": "cube.obj", "material": material, "translate": list(translate),
+                 "scale": scale, "rotate": list(rotate)}, **kw)
+
+
+SUFFIX = ": dielectric shapes must not overlap, touch or nest (each is rendered as its own medium in air)"
+
+
+@pytest.mark.parametrize("shape, message", [
+    (sphere([1.5, 0, 0], 1.0, name="b"), 'sphere "b" overlaps shapes[0] (sphere)'),
+    (sphere([0.2, 0, 0], 0.5), "sphere is inside shapes[0] (sphere)"),
+    (sphere([0, 0, 0], 1.0), "sphere overlaps shapes[0] (sphere)"),  # the same sphere twice
+    (sphere([0.5, 0, 0], 3.0), "sphere contains shapes[0] (sphere)"),
+    (sphere([0, 0, 1.25], 0.25), "sphere overlaps shapes[0] (sphere)"),  # touching from outside
+    (sphere([0, 0.75, 0], 0.25), "sphere overlaps shapes[0] (sphere)"),  # touching from inside
+    (cube([0.5, -0.5, -0.5]), "mesh overlaps shapes[0] (sphere)"),
+    (cube([-0.25, -0.25, -0.25], 0.5), "mesh is inside shapes[0] (sphere)"),
+    (cube([-2, -2, -2], 4.0), "mesh contains shapes[0] (sphere)"),
+    ({"type": "box", "min": [-3, -3, -3], "max": [3, 3, 3], "material": "clear", "name": "tank"},
+     'box "tank" contains shapes[0] (sphere)'),
+    ({"type": "box", "min": [0.9, -0.1, -0.1], "max": [2, 0.1, 0.1], "material": "clear"},
+     "box overlaps shapes[0] (sphere)"),
+])
+def test_dielectrics_that_meet_or_nest_are_an_error(tmp_path, shape, message):
+    write_obj(tmp_path / "cube.obj")
+    err = error_of(glass_scene(tmp_path, shape), tmp_path / "scene.toml")
+    assert str(err) == f"{tmp_path / 'scene.toml'}: shapes[2]: {message}{SUFFIX}"
+
+
+@pytest.mark.parametrize("shape", [
+    sphere([2.001, 0, 0], 1.0),  # a gap of 1e-3
+    sphere([0, 0.5, 0], 2.0, material="white"),  # a glass sphere inside an opaque one
+    sphere([0, 0, 0], 0.5, material="white"),  # an opaque sphere inside the glass
+    cube([0.75, 0.75, -0.5]),  # bounds overlap the sphere's; the nearest corner lies 0.06 outside
+    cube([1.1, 0.385, -0.5], rotate=(0, 0, 45)),  # likewise; its edge x + y = 1.485 lies 0.05 outside
+])
+def test_dielectrics_apart_load(tmp_path, shape):
+    write_obj(tmp_path / "cube.obj")
+    parse_scene(glass_scene(tmp_path, shape), tmp_path / "scene.toml")
+
+
+@pytest.mark.parametrize("second, how", [
+    (cube([0.5, 0.5, 0.5]), "overlaps"),
+    (cube([1.0, 0.0, 0.0]), "overlaps"),  # sharing a face
+    (cube([1.0, 1.0, 1.0]), "overlaps"),  # sharing a corner
+    (cube([0.25, 0.25, 0.25], 0.5), "is inside"),
+    (cube([-1, -1, -1], 3.0), "contains"),
+    (cube([1.0 + 1e-4, 0.0, 0.0]), None),
+    (cube([1.55, 0.5, 0.0], rotate=(0, 0, 45)), None),  # bounds overlap, the faces do not meet
+    (cube([1.45, 0.5, 0.0], rotate=(0, 0, 45)), "overlaps"),
+])
+def test_dielectric_meshes_meet_at_triangle_level(tmp_path, second, how):
+    """Two glass cubes (the first at [0, 1]^3): whatever their bounds, only triangles that meet
+    (or a cube inside the other) make an error. The cube turned 45 deg about z (about the
+    origin) and moved by (1.55, 0.5) has bounds from x = 0.84, but its near edge is the line
+    x + y = 2.05, 0.035 beyond the first cube's edge at (1, 1); moved by 1.45 that line cuts it.
+    Both keep faces coplanar with the first cube's at z = 0 and 1."""
+    write_obj(tmp_path / "cube.obj")
+    d = glass_scene(tmp_path)
+    d["shapes"] = [cube(name="one", material="glass"), dict(second, name="two")]
+    if how is None:
+        parse_scene(d, tmp_path / "scene.toml")
+    else:
+        err = error_of(d, tmp_path / "scene.toml")
+        assert str(err) == f'{tmp_path / "scene.toml"}: shapes[1]: mesh "two" {how} shapes[0] (mesh "one"){SUFFIX}'
+
+
+def test_triangles_meet_exactly():
+    """The triangle-triangle test on cases whose answer is known: crossing, touching at a vertex
+    or along an edge, coplanar overlapping / touching / apart, and apart in parallel planes."""
+    from glasspt.scene.overlaps import triangles_meet
+
+    t = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
+    cases = [
+        (np.array([[0.2, 0.2, -1], [0.2, 0.2, 1], [0.3, 0.3, 1]]), True),  # pierces t
+        (np.array([[0.5, 0.5, 0], [0.5, 0.5, 1], [1, 1, 1]]), True),  # a vertex on t's long edge
+        (np.array([[1, 0, 0], [2, 0, 1], [2, 1, 1]]), True),  # shares t's corner (1, 0, 0)
+        (np.array([[0.6, 0.6, -1], [0.6, 0.6, 1], [1, 1, 1]]), False),  # passes beyond the long edge
+        (np.array([[0.1, 0.1, 0], [2, 0.1, 0], [0.1, 2, 0]]), True),  # coplanar, overlapping
+        (np.array([[0.1, 0.1, 0], [0.2, 0.1, 0], [0.1, 0.2, 0]]), True),  # coplanar, inside t
+        (np.array([[0.5, 0.5, 0], [1, 1, 0], [0, 2, 0]]), True),  # coplanar, touching at a point
+        (np.array([[0.6, 0.6, 0], [1, 1, 0], [0.6, 2, 0]]), False),  # coplanar, apart
+        (np.array([[0, 0, 1e-9], [1, 0, 1e-9], [0, 1, 1e-9]]), False),  # parallel plane
+    ]
+    q = np.stack([c for c, _ in cases])
+    p = np.broadcast_to(t, q.shape)
+    expected = np.array([m for _, m in cases])
+    np.testing.assert_array_equal(triangles_meet(p, q), expected)
+    np.testing.assert_array_equal(triangles_meet(q, p), expected)
+
+
+def test_overlap_check_of_the_bunny_is_fast(bunny_scene):
+    """The bundled bunny (69k triangles) against a glass sphere crossing it, a sphere inside it,
+    and a copy of itself shifted by a fraction of its size: errors, each within a second."""
+    import time
+
+    from glasspt.scene.overlaps import Solid, pair_relation
+
+    t = bunny_scene.triangles
+    tri = t.vertices[t.material == bunny_scene.materials.index("bunny")].astype(np.float64)
+    lo, hi = tri.reshape(-1, 3).min(0), tri.reshape(-1, 3).max(0)
+    bunny = Solid(0, "mesh", triangles=tri)
+    cases = [(Solid(1, "sphere", center=0.5 * (lo + hi) + [0, 0, hi[2] - lo[2]], radius=0.6 * (hi[2] - lo[2])), "overlaps"),
+             (Solid(1, "mesh", triangles=tri + 0.05 * (hi - lo)), "overlaps"),
+             (Solid(1, "sphere", center=np.array([0.10, 0.6, -0.35]), radius=0.05), "is inside")]  # 0.2 deep
+    for other, how in cases:
+        start = time.perf_counter()
+        assert pair_relation(bunny, other) == how
+        assert time.perf_counter() - start < 1.0

@@ -16,7 +16,8 @@ the next segment and Russian roulette.
   found by BSDF sampling.
 - Media: a segment that ends on the *back* of a dielectric surface (the ray travels along the
   outward normal, so it was inside that object) is attenuated by ``exp(t log Kt)`` of that
-  object's material. This makes every closed object its own medium; objects must not overlap.
+  object's material. This makes every closed object its own medium, in air: there is no stack
+  of media, so dielectrics must not overlap, touch or nest (the scene loader rejects them).
 - Derivatives: lobe choice, light choice and Russian roulette use stop-gradient values; sampled
   directions are attached (see :mod:`glasspt.bsdf.bsdf`). The loop is a rolled ``fori_loop``
   with an alive mask, which has a reverse-mode derivative.

@@ -49,6 +49,11 @@ File format (every key listed; any other key, anywhere, is an error)::
                                  # translate = [x, y, z], normals = "vertex" | "face"
     material = "NAME"            # every shape: a name from [materials]
 
+Dielectric shapes (a material with some Kt channel > 0: spheres, boxes, meshes) must not
+overlap, touch or lie one inside another: glasspt has no stack of media, so each is rendered as
+its own medium in air, and a pair that meets or nests is an error naming both
+(:mod:`glasspt.scene.overlaps`).
+
 Numbers: integers are accepted where floats are expected, booleans never; NaN and Inf are
 errors. Vectors have exactly 3 components. Every problem raises
 :class:`~glasspt.errors.SceneError` naming the file and the dotted field, e.g.
@@ -68,6 +73,7 @@ from glasspt.errors import ImageError, SceneError
 from glasspt.io.exr import read_exr_rgb
 
 from .meshes import load_mesh, rotation_matrix
+from .overlaps import Solid, find_overlap
 from .types import (
     COLOUR_FIELDS,
     FRESNELS,
@@ -455,6 +461,7 @@ def _parse_shapes(ck: _Checker, data: dict[str, Any], materials: Materials, base
     q_c, q_e1, q_e2, q_m = [], [], [], []
     t_v, t_n, t_m, t_s = [], [], [], []
     infos: list[MeshInfo] = []
+    solids: list[Solid] = []
 
     for i, shape in enumerate(shapes):
         field = f"shapes[{i}]"
@@ -472,11 +479,15 @@ def _parse_shapes(ck: _Checker, data: dict[str, Any], materials: Materials, base
             known = ", ".join(materials.names) if materials.names else "none defined"
             raise ck.fail(f"{field}.material", f"unknown material {mname!r} (known: {known})")
         mat = materials.index(mname)
+        dielectric = bool(np.max(materials.Kt[mat]) > 0)
+        name = t.get("name")
 
         if kind == "sphere":
             sph_c.append(ck.vec3(t["center"], f"{field}.center"))
             sph_r.append(ck.real(t["radius"], f"{field}.radius", gt=0.0))
             sph_m.append(mat)
+            if dielectric:
+                solids.append(Solid(i, kind, name, center=_as_float32(sph_c[-1]), radius=float(_as_float32(sph_r[-1]))))
         elif kind == "quad":
             corner = ck.vec3(t["corner"], f"{field}.corner")
             e1 = ck.vec3(t["edge1"], f"{field}.edge1")
@@ -494,11 +505,14 @@ def _parse_shapes(ck: _Checker, data: dict[str, Any], materials: Materials, base
                 if not hi[axis] > lo[axis]:
                     raise ck.fail(f"{field}.max", f"must exceed min on every axis (axis {'xyz'[axis]}: {hi[axis]:g} <= {lo[axis]:g})")
             rot = ck.vec3(t["rotate"], f"{field}.rotate") if "rotate" in t else np.zeros(3)
-            for corner, e1, e2 in _box_quads(lo, hi, rot):
+            faces = _box_quads(lo, hi, rot)
+            for corner, e1, e2 in faces:
                 q_c.append(corner)
                 q_e1.append(e1)
                 q_e2.append(e2)
                 q_m.append(mat)
+            if dielectric:
+                solids.append(Solid(i, kind, name, triangles=_quad_triangles(faces)))
         else:  # mesh
             fname = ck.string(t["file"], f"{field}.file")
             if not fname:
@@ -531,6 +545,8 @@ def _parse_shapes(ck: _Checker, data: dict[str, Any], materials: Materials, base
             t_m.append(np.full(len(placed.vertices), mat, dtype=np.int32))
             t_s.append(np.full(len(placed.vertices), placed.smooth, dtype=bool))
             infos.append(placed.info)
+            if dielectric:
+                solids.append(Solid(i, kind, name, triangles=_as_float32(placed.vertices)))
 
     def vecs(rows: list[np.ndarray]) -> np.ndarray:
         return np.array(rows, dtype=np.float32).reshape(len(rows), 3)
@@ -563,7 +579,32 @@ def _parse_shapes(ck: _Checker, data: dict[str, Any], materials: Materials, base
     for name, arr in (("center", spheres.center), ("radius", spheres.radius), ("corner", quads.corner), ("edge1", quads.edge1), ("edge2", quads.edge2)):
         if not np.all(np.isfinite(arr)):
             raise ck.fail("shapes", f"a {name} overflows float32")
+    _check_overlaps(ck, solids)
     return spheres, quads, triangles, infos
+
+
+def _as_float32(x) -> np.ndarray:
+    """``x`` rounded to float32 as the renderer stores it, in float64 for exact tests."""
+    return np.asarray(x, np.float32).astype(np.float64)
+
+
+def _quad_triangles(quads: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> np.ndarray:
+    """(2Q, 3, 3) triangles of the parallelograms (corner, edge1, edge2), in float32 values."""
+    tris = []
+    for corner, e1, e2 in quads:
+        c, a, b = _as_float32(corner), _as_float32(e1), _as_float32(e2)
+        tris += [(c, c + a, c + a + b), (c, c + a + b, c + b)]
+    return np.array(tris, np.float64)
+
+
+def _check_overlaps(ck: _Checker, solids: list[Solid]) -> None:
+    """Raise for the first pair of dielectric shapes that meet or nest (see the module doc)."""
+    found = find_overlap(solids)
+    if found is not None:
+        first, second, how = found
+        raise ck.fail(f"shapes[{second.index}]",
+                      f"{second.what} {how} {first.label}: dielectric shapes must not "
+                      "overlap, touch or nest (each is rendered as its own medium in air)")
 
 
 # --------------------------------------------------------------------------------------------
