@@ -1,5 +1,7 @@
-"""``glasspt fit``: bad inputs get one-line errors; the bounds keep parameters physical; the
-standard errors follow from J and r; a small fit recovers ior and Kt."""
+"""``glasspt fit``: each stage on a problem with a known answer (the global step on a synthetic
+loss with known basins and noise, the loop and its errors on a linear model with known noise,
+the seed streams, the pixel draws, the coordinates), the residual model's columns, every bad
+input's one-line error, and a small end-to-end fit."""
 
 from __future__ import annotations
 
@@ -10,8 +12,12 @@ import OpenEXR
 import pytest
 
 from glasspt.cli import main
-from glasspt.inverse.bounds import bounds_for
-from glasspt.inverse.solver import bounded_step, covariance, parabola_minimum, parabola_minimum_stderr
+from glasspt.inverse.basin import Scan, bounded_step, margin
+from glasspt.inverse.config import FitConfig
+from glasspt.inverse.coords import Coordinates
+from glasspt.inverse.errors import sandwich_covariance
+from glasspt.inverse.pixels import PixelData, draw
+from glasspt.inverse.seeds import Stream, seed_of
 
 SCENE = """
 [film]
@@ -94,12 +100,16 @@ def run_cli(args, capsys) -> tuple[int, str]:
     ("init_form", "expected MATERIAL.FIELD=VALUE"),
     ("range_outside", "must lie inside the physical range"),
     ("devices", "--devices: 64 requested"),
-    ("scan_spp", "--scan-spp: expected a positive integer, got 0"),
-    ("polish_jacobian_spp", "--polish-jacobian-spp: expected a positive integer, got -8"),
+    ("scan_spp", "--scan-spp: expected a positive number, got 0"),
+    ("scan_max_spp", "--scan-max-spp: 16 is below --scan-spp 32"),
+    ("average", "--average: expected a positive number, got 0"),
+    ("jacobian_fraction", "--jacobian-fraction: expected a fraction in (0, 1], got 2.0"),
+    ("max_steps", "--max-steps: 4 leaves no room for 3 burn-in and 6 averaged steps"),
+    ("step_paths", "--step-paths: expected a positive number, got -5"),
+    ("roi", "--roi-threshold: expected a fraction in (0, 1], got 0.0"),
 ])
 def test_bad_fit_inputs_are_one_line_errors(case, words, scene_file, tmp_path, capsys):
     target = tmp_path / "target.exr"
-    mask = None
     fits = ["glass.ior", "glass.Kt"]
     extra: list[str] = []
     if case == "size":
@@ -112,25 +122,17 @@ def test_bad_fit_inputs_are_one_line_errors(case, words, scene_file, tmp_path, c
         write_raw(target, ch)
     else:
         write_raw(target, rgb())
-    if case == "mask_size":
-        mask = write_raw(tmp_path / "mask.exr", {"Y": np.ones((4, 4), np.float32)})
-        extra = ["--mask", str(mask)]
+    extra = {"mask_size": ["--mask", str(write_raw(tmp_path / "mask.exr", {"Y": np.ones((4, 4), np.float32)}))],
+             "init_range": ["--init", "glass.ior=3.5"], "init_form": ["--init", "glass.ior"],
+             "range_outside": ["--range", "glass.Kt=0.2,1.5"], "devices": ["--devices", "64"],
+             "scan_spp": ["--scan-spp", "0"], "scan_max_spp": ["--scan-max-spp", "16"],
+             "average": ["--average", "0"], "jacobian_fraction": ["--jacobian-fraction", "2"],
+             "max_steps": ["--max-steps", "4"], "step_paths": ["--step-paths", "-5"],
+             "roi": ["--roi-threshold", "0"]}.get(case, [])
     if case == "material":
         fits = ["nope.ior"]
     if case == "field":
         fits = ["glass.roughness"]
-    if case == "init_range":
-        extra = ["--init", "glass.ior=3.5"]
-    if case == "init_form":
-        extra = ["--init", "glass.ior"]
-    if case == "range_outside":
-        extra = ["--range", "glass.Kt=0.2,1.5"]
-    if case == "devices":
-        extra = ["--devices", "64"]
-    if case == "scan_spp":
-        extra = ["--scan-spp", "0"]
-    if case == "polish_jacobian_spp":
-        extra = ["--polish-jacobian-spp", "-8"]
     args = ["fit", str(scene_file), "--target", str(target), "--out", str(tmp_path / "out")]
     for f in fits:
         args += ["--fit", f]
@@ -142,78 +144,80 @@ def test_bad_fit_inputs_are_one_line_errors(case, words, scene_file, tmp_path, c
         assert str(target) in err
 
 
-def test_bounds_keep_values_inside_and_round_trip():
-    b = bounds_for(["ior", "Kt", "Kt", "Kt", "alpha"], {0: (1.1, 2.0)})
-    theta = np.array([1.37, 0.9, 0.1, 1.0, 250.0])
-    z = b.to_z(theta)
-    back = np.asarray(b.to_theta(z), np.float64)
-    np.testing.assert_allclose(back[:3], theta[:3], rtol=1e-5)
-    assert back[3] == pytest.approx(1.0, abs=2e-6)  # the open end, moved inside by 1e-6
-    assert back[4] == pytest.approx(250.0, rel=1e-5)
-    wild = np.asarray(b.to_theta(np.array([40.0, -40.0, 40.0, 0.0, -30.0], np.float32)))
-    assert 1.1 <= wild[0] <= 2.0 and 0.0 <= wild[1] <= 1.0 and wild[4] >= 0.0
+def test_config_rejects_unknown_settings():
+    import glasspt
+    from glasspt.errors import UsageError
+
+    with pytest.raises(UsageError, match="unexpected keyword argument 'polish_spp'"):
+        glasspt.fit("scene.toml", np.zeros((2, 2, 3)), ["glass.ior"], polish_spp=8)
 
 
-def test_covariance_matches_ordinary_least_squares():
-    """For a linear model with independent noise, the classical covariance is s^2 (X^T X)^-1 and
-    the robust one agrees with it to sampling error when the noise is homoscedastic."""
+def test_coordinates_round_trip_and_fold_back_into_range():
+    """Kt maps to sigma = -log Kt, alpha to log alpha, ior stays; a step past an end is reflected
+    back (d theta / d u changes sign there, keeping its size)."""
+    import jax.numpy as jnp
+
+    c = Coordinates(("ior", "Kt", "Kt", "alpha"), np.array([1.0, 0.0, 0.0, 0.0]), np.array([3.0, 1.0, 1.0, np.inf]))
+    theta = np.array([1.25, 0.9, 1.0, 1e4])
+    u = c.to_internal(theta)
+    np.testing.assert_allclose(u, [1.25, -np.log(0.9), 0.0, np.log(1e4)], rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(c.to_theta(jnp.asarray(u, jnp.float32))), theta, rtol=1e-5)
+    out = np.asarray(c.to_theta(jnp.asarray([3.2, -0.1, 0.05, 9.0], jnp.float32)))
+    np.testing.assert_allclose(out, [2.8, np.exp(-0.1), np.exp(-0.05), np.exp(9.0)], rtol=1e-5)
+    d = np.asarray(c.dtheta_du(jnp.asarray([3.2, -0.1, 0.05, 9.0], jnp.float32)))
+    np.testing.assert_allclose(d, [-1.0, np.exp(-0.1), -np.exp(-0.05), np.exp(9.0)], rtol=1e-5)
+
+
+def test_seed_streams_are_distinct_and_reproducible():
+    """Each (stream, index) names its own seed, the same pair the same one; over all streams and
+    64 indices of two fit seeds no two of the 2 x 10 x 64 seeds coincide (for independent
+    uniform uint32 seeds a collision has probability about 1280^2 / 2^33 = 2e-4)."""
+    seeds = {(fs, s, i): seed_of(fs, s, i) for fs in (0, 1) for s in Stream for i in range(64)}
+    assert len(set(seeds.values())) == len(seeds)
+    assert seed_of(0, Stream.RESIDUAL, 3) == seeds[(0, Stream.RESIDUAL, 3)]
+
+
+def test_seed_streams_give_independent_renders(scene_file):
+    """Two streams' renders of the same pixels: their noise (render minus the mean of many)
+    is uncorrelated. For independent renders the sample correlation over N pixel-channels has
+    standard deviation 1 / sqrt(N); |rho| < 4 / sqrt(N) fails with probability 6e-5. The same
+    seed twice gives the same render (correlation 1)."""
+    import glasspt
+    from glasspt.integrator.render import Renderer
+
+    scene = glasspt.load_scene(scene_file)
+    r = Renderer(scene, rr_depth=scene.settings.max_depth + 1)
+    ids = np.arange(r.npix)
+    render = lambda seed: np.asarray(r.render_pixels_jax(r.materials, ids, 8, seed), np.float64)  # noqa: E731
+    a, b = render(seed_of(0, Stream.RESIDUAL, 0)), render(seed_of(0, Stream.JACOBIAN, 0))
+    mean = np.mean([render(seed_of(5, Stream.CHECK, i)) for i in range(6)], axis=0)
+    na, nb = (a - mean).reshape(-1), (b - mean).reshape(-1)
+    live = (np.abs(na) + np.abs(nb)) > 0
+    rho = np.corrcoef(na[live], nb[live])[0, 1]
+    assert abs(rho) < 4.0 / np.sqrt(live.sum()), rho
+    np.testing.assert_array_equal(render(seed_of(0, Stream.RESIDUAL, 0)), a)
+
+
+def test_stratified_draw_covers_every_stratum_with_equal_probability():
+    """1000 positions, draws of 100: one per stratum of 10 consecutive positions, each position
+    drawn in 10% of 2000 draws: counts Binomial(2000, 0.1), mean 200, s.d. 13.4; all 1000
+    within 5 s.d. fails with probability below 1e-3. Fewer positions than the draw: all of
+    them, padded and marked invalid."""
     rng = np.random.default_rng(0)
-    x = rng.standard_normal((3000, 2))
-    r = 0.1 * rng.standard_normal(3000)
-    robust, classical = covariance(x, r, channels=1)
-    expected = (r @ r / (3000 - 2)) * np.linalg.inv(x.T @ x)
-    np.testing.assert_allclose(classical, expected, rtol=1e-10)
-    # The robust variance is a mean of x^2 r^2 over n = 3000 rows; for Gaussian x and r its
-    # relative standard deviation is sqrt((E[x^4] E[r^4] - 1) / n) = sqrt(8 / n) = 5.2%, so
-    # 15% is a 3-sigma bound (the seed is fixed).
-    np.testing.assert_allclose(np.diag(robust), np.diag(classical), rtol=0.15)
-
-
-def test_covariance_of_several_jacobians_uses_their_cross_products():
-    """With noisy Jacobian estimates J_i = X + E_i, the normal matrix is the mean of J_i^T J_j
-    over pairs i != j (each unbiased for X^T X), not J^T J (which adds E^T E). Checked against
-    the explicit pair mean, and against X^T X: the noise (0.7 per entry, as large as the
-    signal) would inflate a single J^T J by 1.5x, while one pair's diagonal has relative error
-    sqrt((2 * 0.49 + 0.49^2) / 3000) = 2.0% (x e_1 + x e_2 + e_1 e_2 per row), and the mean
-    of the 3 pairs no more, so 8% is a 4-sigma bound."""
-    rng = np.random.default_rng(1)
-    x = rng.standard_normal((3000, 2))
-    jacs = [x + 0.7 * rng.standard_normal(x.shape) for _ in range(3)]
-    r = 0.1 * rng.standard_normal(3000)
-    _, classical = covariance(jacs[0], r, 1, jacs[1:])
-    pairs = [jacs[i].T @ jacs[j] for i in range(3) for j in range(3) if i != j]
-    a = np.mean(pairs, axis=0)
-    s2 = r @ r / (3000 - 2)
-    np.testing.assert_allclose(classical, s2 * np.linalg.inv(a), rtol=1e-9)
-    np.testing.assert_allclose(np.diag(a), np.diag(x.T @ x), rtol=0.08)
-    assert np.all(np.diag(jacs[0].T @ jacs[0]) > 1.3 * np.diag(x.T @ x))
-
-
-def test_scan_minimum_stderr_matches_the_spread_of_minima():
-    """Each of K = 300 pixels has a loss 0.5 (a_p (x - 1.25) + e_p)^2 along x, e_p ~ N(0, 1), on
-    5 points: the minimum is the least-squares x, whose variance is 1 / sum a_p^2. Over 400
-    replicates (fixed seed) the mean estimated variance must match the spread of the minima;
-    the spread's own relative error is sqrt(2 / 399) = 7%, so 25% is a 3.5-sigma bound, and
-    the mean z^2 (relative error about sqrt(2 / 400) = 7% too) must be within 25% of 1."""
-    rng = np.random.default_rng(3)
-    x = np.linspace(1.22, 1.28, 5)
-    a = rng.normal(0.0, 10.0, 300)  # s.d. of the minimum 0.006, inside the 0.03 half-width
-    minima, variances = [], []
-    for _ in range(400):
-        e = rng.normal(0.0, 1.0, a.size)
-        per_pixel = 0.5 * (a[None, :] * (x[:, None] - 1.25) + e[None, :]) ** 2
-        minima.append(parabola_minimum(x, per_pixel.sum(1)))
-        variances.append(parabola_minimum_stderr(x, per_pixel) ** 2)
-    minima, variances = np.array(minima), np.array(variances)
-    truth = 1.0 / np.sum(a**2)
-    assert np.all(np.isfinite(variances))
-    assert abs(minima.var() / truth - 1.0) < 0.25
-    assert abs(variances.mean() / minima.var() - 1.0) < 0.25
-    assert abs(np.mean((minima - 1.25) ** 2 / variances) - 1.0) < 0.25
+    positions = np.arange(1000)
+    counts = np.zeros(1000)
+    for _ in range(2000):
+        pick, valid = draw(positions, 100, rng)
+        assert valid.all() and np.all(pick // 10 == np.arange(100))
+        counts[pick] += 1
+    assert np.all(np.abs(counts - 200) < 5 * 13.4)
+    pick, valid = draw(np.arange(7), 10, rng)
+    np.testing.assert_array_equal(pick[:7], np.arange(7))
+    assert valid.tolist() == [True] * 7 + [False] * 3
 
 
 def test_bounded_step_matches_a_bounded_least_squares_solver():
-    """The profiled scans' step of the other entries, kept in their ranges, against scipy's
+    """The global step's profile of the other entries, kept in their ranges, against scipy's
     lsq_linear on random problems where no bound, one bound or two bounds bind."""
     from scipy.optimize import lsq_linear
 
@@ -225,6 +229,140 @@ def test_bounded_step_matches_a_bounded_least_squares_solver():
         got = bounded_step(jac, r, lo, hi)
         want = lsq_linear(jac, -r, bounds=(lo, hi)).x
         np.testing.assert_allclose(got, want, atol=1e-6)
+
+
+def test_margin_is_the_gap_over_the_noise_of_two_renders():
+    """Candidate 1 is best; the best two or more steps away is 3 (loss 5 against 1: gap 4). The
+    two renders' per-block margins differ by (1, -1) in two blocks: noise variance
+    (1 + 1) / 4 = 0.5, so z = 4 / sqrt(0.5)."""
+    loss = np.array([3.0, 1.0, 2.0, 5.0, 9.0])
+    d_a = np.zeros((5, 2))
+    d_b = np.zeros((5, 2))
+    d_a[3] = [3.0, 2.0]
+    d_b[3] = [2.0, 3.0]
+    assert margin(loss, d_a, d_b, 1) == pytest.approx(4.0 / np.sqrt(0.5))
+    assert margin(loss[:3], d_a[:3], d_b[:3], 1) == float("inf")
+
+
+class _ShiftModel:
+    """A stand-in for the renderer with a known loss along ior: a 1-D film of 256 pixels whose
+    image g(x) = sin(2 pi x / 8) + 0.6 sin(2 pi x / 64) moves by 40 px per unit of ior, the
+    target being the image at ior 1.5. The fine pattern realigns every 0.2 in ior (shallow
+    false basins at 1.3, 1.7, ...), the coarse one does not: the true basin is the only deep
+    one, and much narrower than the first level's 0.087 spacing at the single-pixel scale.
+    Render noise: standard deviation ``noise`` at 32 spp, falling as 1 / sqrt(spp), the same at
+    every ior for one seed (common random numbers) plus a fifth of it that is not."""
+
+    pixels = 256
+
+    def __init__(self, noise: float):
+        self.noise = noise
+        self.renders = []
+
+    def spp_of(self, spp):
+        return int(spp)
+
+    def select_table(self, theta):
+        return None
+
+    def image(self, theta, select, ids, seed, spp):
+        self.renders.append(spp)
+        x = ids.astype(np.float64) + 40.0 * (theta[0] - 1.5)
+        g = np.sin(2 * np.pi * x / 8) + 0.6 * np.sin(2 * np.pi * x / 64)
+        common = np.random.default_rng(seed).normal(size=ids.size)
+        own = np.random.default_rng([seed, int(theta[0] * 1e6)]).normal(size=ids.size)
+        value = g + self.noise * np.sqrt(32.0 / spp) * (common + 0.2 * own)
+        return np.repeat(value[:, None], 3, axis=1)
+
+
+def _shift_scan(noise: float, seed: int) -> tuple[float, list]:
+    model = _ShiftModel(noise)
+    ids = np.arange(256)
+    x = ids.astype(np.float64)
+    target = np.sin(2 * np.pi * x / 8) + 0.6 * np.sin(2 * np.pi * x / 64)
+    data = PixelData(ids, np.repeat(target[:, None], 3, axis=1), np.ones((256, 3)))
+    coords = Coordinates(("ior",), np.array([1.0]), np.array([3.0]))
+    scan = Scan(model, data, coords, width=256, config=FitConfig(seed=seed, scan_max_spp=4096))
+    theta, levels = scan.find(np.array([2.0]), 0, [], np.arange(256))
+    return float(theta[0]), levels, model
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_global_step_finds_the_narrow_true_basin(seed):
+    """From ior 2.0, with noise that swamps the fine false basins at 32 spp, the global step
+    lands within its finest spacing (0.0125) of the true 1.5 for every seed, and it raised the
+    spp of some level to get there."""
+    value, levels, model = _shift_scan(noise=3.0, seed=seed)
+    assert abs(value - 1.5) <= 0.0125, [(lv.best, lv.spp, lv.margin_z) for lv in levels]
+    assert levels[-1].block == 1 and max(lv.spp for lv in levels) > 32
+
+
+def test_global_step_without_noise_spends_the_least_spp():
+    value, levels, _ = _shift_scan(noise=1e-4, seed=0)
+    assert abs(value - 1.5) <= 0.0125
+    assert all(lv.spp == 32 for lv in levels)
+
+
+_LINEAR = {}
+
+
+def _linear_fit(replicate: int, n_steps: int = 40):
+    """The loop and its errors on a linear model with known noise: K = 300 pixels of one
+    channel, r = X theta - y, y = X truth + target noise (s.d. 0.05, fixed per replicate) +
+    render noise (s.d. 0.1, fresh per step), and a Jacobian with its own noise (s.d. 0.3 per
+    entry, fresh per step, the difference column's kind)."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+    import optimistix as optx
+
+    from glasspt.inverse.solver import StepCap, StochasticGaussNewton
+
+    k, p = 300, 2
+    rng = np.random.default_rng(1000 + replicate)
+    x = jnp.asarray(rng.normal(size=(k, p)), jnp.float32)
+    truth = jnp.asarray([0.4, -0.7], jnp.float32)
+    y = x @ truth + jnp.asarray(0.05 * rng.normal(size=k), jnp.float32)
+
+    class Args(eqx.Module):
+        step: jax.Array
+        key: jax.Array
+        x: jax.Array
+        y: jax.Array
+
+    def fn(theta, args):
+        key = jax.random.fold_in(args.key, args.step)
+        k1, k2 = jax.random.split(key)
+        fixed = jax.lax.stop_gradient(theta)
+        x, y = args.x, args.y
+        r = x @ fixed - y + 0.1 * jax.random.normal(k1, (k,))
+        jac = x + 0.3 * jax.random.normal(k2, (k, p))
+        aux = {"count": jnp.ones(k), "r": r[:, None], "jac": jac[:, None, :], "theta": fixed,
+               "normal": jac.T @ jac - k * 0.09 * jnp.eye(p)}
+        return r + x @ (theta - fixed), aux
+
+    solver = StochasticGaussNewton(average=n_steps, burn_in=2, settle=1, search=StepCap(10.0))
+    sol = optx.least_squares(fn, solver, jnp.zeros(p), Args(jnp.int32(0), jax.random.key(replicate), x, y),
+                             has_aux=True, max_steps=n_steps + 10, throw=False)
+    steps = {key: np.asarray(v, np.float64) for key, v in sol.stats["late_aux"].items()}
+    value = np.asarray(sol.value, np.float64)
+    return value, sandwich_covariance(steps, k, value), np.asarray(truth, np.float64)
+
+
+def test_loop_estimate_and_errors_on_a_linear_model():
+    """Over 40 replicates (fixed seeds), the mean of the averaged iterates is unbiased and its
+    sandwich errors are calibrated: the mean z^2 over 40 x 2 entries (each chi^2_1 for
+    calibrated errors) has standard deviation sqrt(2 / 80) = 0.16, so [0.6, 1.5] is a 2.5-sigma
+    band; the mean error is within 4 standard errors of 0."""
+    z2, errs = [], []
+    for rep in range(40):
+        value, cov, truth = _linear_fit(rep)
+        se = np.sqrt(np.diag(cov))
+        z2.append(((value - truth) / se) ** 2)
+        errs.append((value - truth) / se)
+    z2 = np.array(z2)
+    assert 0.6 < z2.mean() < 1.5, z2.mean(axis=0)
+    assert np.all(np.abs(np.mean(errs, axis=0)) < 4.0 / np.sqrt(40))
 
 
 def test_chunked_pixel_render_is_the_same_estimator(scene_file):
@@ -257,8 +395,6 @@ def test_chunked_pixel_render_is_the_same_estimator(scene_file):
     assert float(jnp.max(v1)) > 0 and float(jnp.max(jnp.abs(t1))) > 0
     np.testing.assert_allclose(np.asarray(v2), np.asarray(v1), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(t2), np.asarray(t1), rtol=1e-4, atol=1e-6)
-    # Kt is channel-separable (the fit takes its three Jacobian columns from the one tangent of
-    # ones above): channel c of Kt moves channel c of the render only.
     for c in range(3):
         _, tc = jax.jvp(plain, (kt,), (jnp.eye(3)[c],))
         others = [d for d in range(3) if d != c]
@@ -266,119 +402,69 @@ def test_chunked_pixel_render_is_the_same_estimator(scene_file):
         np.testing.assert_allclose(np.asarray(tc[:, c]), np.asarray(t1[:, c]), rtol=1e-5, atol=1e-7)
 
 
+def test_ior_column_is_the_mean_of_two_independent_differences(scene_file):
+    """The ior column is the mean of two forward differences at independent seeds, c_1 (the
+    Jacobian's seed) and c_2 (the second seed), with their cross product c_1 . c_2 returned as
+    its noise-free squared norm; the Kt columns (forward mode) at the Jacobian's spp and the
+    residuals at their own seed and spp. Rebuilt here from plain renders at the same seeds, so a
+    wrong seed, step, spp or formula shows (one estimator; only float summation order differs)."""
+    import glasspt
+    from glasspt.integrator.render import Renderer
+    from glasspt.inverse.problem import PixelModel
+    from glasspt.params import parse_params
+
+    scene = glasspt.load_scene(scene_file)
+    r = Renderer(scene, rr_depth=scene.settings.max_depth + 1)
+    params = parse_params(["glass.ior", "glass.Kt"], scene.materials, flag="--fit")
+    ids = np.arange(60, 200)
+    model = PixelModel(r, params, {0: 0.01}, False, ids.size)
+    theta = np.array([1.5, 0.7, 0.5, 0.3])
+    sel = model.select_table(theta)
+    target = np.full((ids.size, 3), 0.3, np.float32)
+    w = np.ones((ids.size, 3), np.float32)
+    seeds = (3, 11, 12)
+    res, jac, cross, _ = model.residual_jacobian(theta, sel, ids, target, w, seeds, 24, 8)
+    plain = lambda th, s, spp: (model.image(th, sel, ids, s, spp) - target).reshape(-1)  # noqa: E731
+    th_h = theta + np.array([0.01, 0, 0, 0])
+    c = [(plain(th_h, s, 8) - plain(theta, s, 8)) / 0.01 for s in seeds[1:]]
+    mean = 0.5 * (c[0] + c[1])
+    assert np.linalg.norm(mean) > 0
+    np.testing.assert_allclose(jac[:, 0], mean, rtol=1e-3, atol=1e-3 * np.abs(mean).max())
+    assert cross[0] == pytest.approx(float(c[0] @ c[1]), rel=1e-3)
+    np.testing.assert_allclose(res, plain(theta, 3, 24), rtol=1e-5, atol=1e-6)
+    assert not np.allclose(res, plain(theta, 3, 8), rtol=1e-3)
+    kt_fd = (plain(theta + np.array([0, 1e-3, 0, 0]), 11, 8) - plain(theta - np.array([0, 1e-3, 0, 0]), 11, 8)) / 2e-3
+    np.testing.assert_allclose(jac[:, 1], kt_fd, rtol=2e-2, atol=2e-2 * np.abs(kt_fd).max())
+
+
 @pytest.mark.slow
 def test_small_fit_recovers_ior_and_kt(scene_file, tmp_path):
-    """32x32, a smooth glass sphere before a red/blue backdrop. Target: 1024 spp at the scene's
-    values (ior 1.5, Kt (0.7, 0.5, 0.3)); fit: 16 spp (64 in the polish and the errors) from ior
-    scanned over (1, 3) and Kt 0.5, residuals weighted by inverse variance.
-    Each fitted value must lie within 4 of its reported (robust) standard errors of the truth:
-    for a calibrated error that fails with probability 6e-5 per entry. The output folder must
-    hold every file the report promises."""
+    """32x32, a smooth glass sphere before a red/blue backdrop. Target: 4096 spp at the scene's
+    values (ior 1.5, Kt (0.7, 0.5, 0.3)); fit from ior 2.0 and Kt 0.5 with the global step, a
+    small loop (64 spp per step). Each fitted value must lie within 4 of its reported standard
+    errors of the truth: for a calibrated error that fails with probability 6e-5 per entry.
+    The output folder must hold every file the report promises."""
+    import json
+
     import glasspt
     from glasspt.integrator.render import Renderer
 
     text = scene_file.read_text().replace("width = 16", "width = 32").replace("height = 16", "height = 32")
     scene_file.write_text(text)
     scene = glasspt.load_scene(scene_file)
-    target, _ = Renderer(scene).render(1024, seed=12345)
+    target, _ = Renderer(scene).render(4096, seed=12345)
     out = tmp_path / "fit"
-    res = glasspt.fit(scene, target, ["glass.ior", "glass.Kt"], init={"glass.Kt": 0.5}, spp=16,
-                      polish_spp=64, seed=0, out_dir=out)
+    res = glasspt.fit(scene, target, ["glass.ior", "glass.Kt"], init={"glass.Kt": 0.5, "glass.ior": 2.0},
+                      step_paths=64 * 329, seed=0, out_dir=out)
     truth = np.array([1.5, 0.7, 0.5, 0.3])
     err = np.abs(res.value - truth)
     assert np.all(err <= 4.0 * res.stderr), (res.value.tolist(), res.stderr.tolist())
     assert np.all(res.stderr > 0) and np.all(np.isfinite(res.stderr))
-    import json
-
+    np.testing.assert_allclose(res.sigma[1:], -np.log(res.value[1:]), rtol=1e-6)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["parameters"]["glass.ior"]["stderr"] == pytest.approx(res.stderr[0])
-    assert "stderr_jacobian" in summary["parameters"]["glass.ior"]
-    assert summary["parameters"]["glass.ior"]["stderr_polish_seeds"] > 0
-    assert summary["stop_reason"].startswith("mean of the last 3 of 4 polish steps")
+    assert summary["parameters"]["glass.Kt[0]"]["sigma"] == pytest.approx(res.sigma[1])
+    assert summary["stop_reason"].startswith("mean of 6 averaged iterates")
     for name in ("summary.json", "history.json", "scan.json", "convergence.png", "scan.png",
                  "fitted.exr", "fitted.png", "residual.exr", "residual.png"):
         assert (out / name).is_file(), name
-
-
-def test_ior_column_is_the_mean_of_two_independent_differences(scene_file):
-    """The ior column is the mean of two forward differences with independent seeds, c_1 (at the
-    Jacobian's seed) and c_2 (that plus FD_SECOND_SEED_OFFSET); its gain is (c_1 . c_2) / |mean|^2
-    clipped to [FD_GAIN_MIN, 1], and ``corrected`` scales the column by it and nothing else.
-    Rebuilt here from plain residual renders at the same seeds, so a wrong seed, step or
-    formula shows (the two sides are one estimator; only float summation order differs)."""
-    import jax
-    import jax.numpy as jnp
-
-    import glasspt
-    from glasspt.inverse.inputs import Target
-    from glasspt.inverse.problem import FD_GAIN_MIN, FD_SECOND_SEED_OFFSET, FitProblem
-    from glasspt.inverse.bounds import bounds_for
-    from glasspt.integrator.render import Renderer
-    from glasspt.params import parse_params, set_vector
-
-    scene = glasspt.load_scene(scene_file)
-    r = Renderer(scene, rr_depth=scene.settings.max_depth + 1)
-    params = parse_params(["glass.ior", "glass.Kt"], scene.materials, flag="--fit")
-    theta = np.array([1.5, 0.7, 0.5, 0.3])
-    sel = jax.lax.stop_gradient(set_vector(r.materials, params, jnp.asarray(theta, jnp.float32)))
-    target = np.full((16, 16, 3), 0.3, np.float32)
-    h = 0.01
-    prob = FitProblem(r, params, bounds_for(["ior", "Kt", "Kt", "Kt"], {}), Target("<t>", target),
-                      np.ones((16, 16), np.float32), 8, 3, sel, np.arange(60, 200), {0: h})
-    jac_seed = 11
-    res, jac, gain = prob.residual_jacobian_gain(jnp.asarray(theta, jnp.float32), jac_seed)
-    th_h = theta.copy()
-    th_h[0] += h
-    cols = []
-    for s in (jac_seed, jac_seed + FD_SECOND_SEED_OFFSET):
-        r0 = np.asarray(prob.residual(jnp.asarray(theta, jnp.float32), seed=s), np.float64)
-        r1 = np.asarray(prob.residual(jnp.asarray(th_h, jnp.float32), seed=s), np.float64)
-        cols.append((r1 - r0) / h)
-    mean = 0.5 * (cols[0] + cols[1])
-    assert np.linalg.norm(mean) > 0
-    np.testing.assert_allclose(np.asarray(jac)[:, 0], mean, rtol=1e-3, atol=1e-3 * np.abs(mean).max())
-    want_gain = np.clip(cols[0] @ cols[1] / (mean @ mean), FD_GAIN_MIN, 1.0)
-    assert float(gain[0]) == pytest.approx(want_gain, rel=1e-3)
-    np.testing.assert_array_equal(np.asarray(gain)[1:], 1.0)
-    np.testing.assert_allclose(np.asarray(prob.residual(jnp.asarray(theta, jnp.float32))), np.asarray(res),
-                               rtol=1e-5, atol=1e-6)
-    _, jac_c = prob.residual_and_jacobian(jnp.asarray(theta, jnp.float32), jac_seed, corrected=True)
-    np.testing.assert_allclose(np.asarray(jac_c)[:, 0], np.asarray(jac)[:, 0] * float(gain[0]), rtol=1e-6)
-    np.testing.assert_allclose(np.asarray(jac_c)[:, 1:], np.asarray(jac)[:, 1:], rtol=1e-6)
-
-
-def test_jacobian_renders_at_its_own_spp(scene_file):
-    """A problem with ``jacobian_spp`` below its ``spp`` (the polish's) gives the residuals of a
-    render at ``spp`` and the Jacobian (forward mode and ior's differences alike) of renders at
-    ``jacobian_spp``: the same as two problems at those spp, each computing both. Deterministic
-    (fixed seeds); only float summation order could differ."""
-    import dataclasses
-
-    import jax
-    import jax.numpy as jnp
-
-    import glasspt
-    from glasspt.inverse.inputs import Target
-    from glasspt.inverse.problem import FitProblem
-    from glasspt.inverse.bounds import bounds_for
-    from glasspt.integrator.render import Renderer
-    from glasspt.params import parse_params, set_vector
-
-    scene = glasspt.load_scene(scene_file)
-    r = Renderer(scene, rr_depth=scene.settings.max_depth + 1)
-    params = parse_params(["glass.ior", "glass.Kt"], scene.materials, flag="--fit")
-    theta = jnp.asarray([1.5, 0.7, 0.5, 0.3], jnp.float32)
-    sel = jax.lax.stop_gradient(set_vector(r.materials, params, theta))
-    low = FitProblem(r, params, bounds_for(["ior", "Kt", "Kt", "Kt"], {}), Target("<t>", np.full((16, 16, 3), 0.3,
-                     np.float32)), np.ones((16, 16), np.float32), 8, 3, sel, np.arange(60, 200), {0: 0.01})
-    high = dataclasses.replace(low, spp=24, jacobian_spp=None)
-    split = dataclasses.replace(low, spp=24, jacobian_spp=8)
-    assert (split.spp, split.jacobian_spp, high.jacobian_spp) == (24, 8, 24)
-    r_low, j_low, g_low = low.residual_jacobian_gain(theta, 11)
-    r_high, j_high, _ = high.residual_jacobian_gain(theta, 11)
-    r_split, j_split, g_split = split.residual_jacobian_gain(theta, 11)
-    assert not np.allclose(np.asarray(r_low), np.asarray(r_high), rtol=1e-3)
-    assert not np.allclose(np.asarray(j_low), np.asarray(j_high), rtol=1e-3)
-    np.testing.assert_allclose(np.asarray(r_split), np.asarray(r_high), rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(np.asarray(j_split), np.asarray(j_low), rtol=1e-4, atol=1e-5 * np.abs(j_low).max())
-    np.testing.assert_allclose(np.asarray(g_split), np.asarray(g_low), rtol=1e-4)

@@ -1,10 +1,14 @@
-"""``glasspt fit``: the command line of :func:`glasspt.fit`."""
+"""``glasspt fit``: the command line of :func:`glasspt.fit` (settings: :class:`FitConfig`)."""
 
 from __future__ import annotations
 
 import argparse
 import sys
 from pathlib import Path
+
+from .config import FitConfig
+
+_DEFAULT = FitConfig()
 
 
 def add_fit_parser(sub) -> None:
@@ -14,36 +18,42 @@ def add_fit_parser(sub) -> None:
     f.add_argument("--fit", action="append", required=True, metavar="MATERIAL.FIELD",
                    help="a parameter to fit (repeat for several), e.g. red_glass.ior")
     f.add_argument("--init", action="append", default=[], metavar="MATERIAL.FIELD=VALUE",
-                   help="initial value (a colour takes 1 or 3 comma-separated numbers); "
-                        "an ior given here is not scanned")
+                   help="initial value (a colour takes 1 or 3 comma-separated numbers); an ior given here is "
+                        "where its global search starts")
     f.add_argument("--range", action="append", default=[], metavar="MATERIAL.FIELD=LO,HI",
                    help="search range (default: ior (1, 3), colours (0, 1))")
     f.add_argument("--mask", help="per-pixel weights in [0, 1] (EXR or PNG); default: the pixels "
                                   "whose paths reach the fitted materials")
-    f.add_argument("--spp", type=int, default=32, help="samples per pixel of each fit render (default 32)")
-    f.add_argument("--seed", type=int, default=0, help="random seed of the solve (default 0)")
+    f.add_argument("--seed", type=int, default=_DEFAULT.seed, help="seed of every render of the fit (default 0)")
     f.add_argument("--width", type=int, help="film width (default: the scene's)")
     f.add_argument("--height", type=int, help="film height (default: the scene's)")
     f.add_argument("--max-depth", type=int, help="maximum number of bounces (default: the scene's)")
     f.add_argument("--backend", choices=("auto", "brute", "embree", "bvh"), help="mesh intersection backend")
     f.add_argument("--devices", help="local devices to split each render over: 'all' or a count "
                                      "(default: GLASSPT_DEVICES, else one)")
-    f.add_argument("--method", default="gauss-newton", choices=("gauss-newton", "levenberg-marquardt"),
-                   help="optimistix solver for the parameters other than ior before the polish "
-                        "(default gauss-newton; the polish is always gauss-newton)")
-    f.add_argument("--scan-points", type=int, default=16, help="ior values scanned before the solve (default 16)")
-    f.add_argument("--scan-spp", type=int,
-                   help="spp of the coarse ior scan (default --spp; the refining scans render 4x that)")
-    f.add_argument("--max-steps", type=int, default=40, help="solver steps at most (default 40)")
-    f.add_argument("--roi-threshold", type=float, default=0.5,
+    f.add_argument("--step-paths", type=int, default=_DEFAULT.step_paths,
+                   help=f"paths of each loop step's residual render (default {_DEFAULT.step_paths:,})")
+    f.add_argument("--max-pixels", type=int, default=_DEFAULT.max_pixels,
+                   help=f"pixels per render; larger objects are drawn as a fresh subset each step "
+                        f"(default {_DEFAULT.max_pixels})")
+    f.add_argument("--jacobian-fraction", type=float, default=_DEFAULT.jacobian_fraction,
+                   help="Jacobian spp as a share of the residuals' (default 0.25)")
+    f.add_argument("--average", type=int, default=_DEFAULT.average,
+                   help=f"late loop iterates averaged into the estimate (default {_DEFAULT.average})")
+    f.add_argument("--max-steps", type=int, default=_DEFAULT.max_steps,
+                   help=f"loop steps at most (default {_DEFAULT.max_steps})")
+    f.add_argument("--scan-points", type=int, default=_DEFAULT.scan_points,
+                   help=f"ior candidates of the global step's first level (default {_DEFAULT.scan_points})")
+    f.add_argument("--scan-spp", type=int, default=_DEFAULT.scan_spp,
+                   help=f"first spp of each global-step level (default {_DEFAULT.scan_spp}; it doubles until "
+                        "the best basin stands out of the noise)")
+    f.add_argument("--scan-max-spp", type=int, default=_DEFAULT.scan_max_spp,
+                   help=f"most spp of a global-step level (default {_DEFAULT.scan_max_spp})")
+    f.add_argument("--no-global-step", action="store_true",
+                   help="start the loop at the initial values, with no search for each ior's basin")
+    f.add_argument("--roi-threshold", type=float, default=_DEFAULT.roi_threshold,
                    help="without --mask: fit pixels where at least this fraction of paths reach "
                         "a fitted material (default 0.5)")
-    f.add_argument("--polish-spp", type=int, default=8192,
-                   help="spp of the residuals of the polish (4 Gauss-Newton steps of every parameter with "
-                        "fresh seeds, averaged), which gives the estimate and the standard errors "
-                        "(default 8192; 0: none)")
-    f.add_argument("--polish-jacobian-spp", type=int,
-                   help="spp of the polish's Jacobians (default an eighth of --polish-spp, at least --spp)")
     f.add_argument("--unweighted", action="store_true",
                    help="plain least squares (default: each pixel weighted by its inverse render variance)")
     f.add_argument("--out", help="output folder (default out/fit_SCENE)")
@@ -53,48 +63,38 @@ def add_fit_parser(sub) -> None:
 def cmd_fit(args: argparse.Namespace) -> int:
     from ..cli import check_output
     from ..errors import UsageError
+    from ..params import parse_params
     from ..scene import load_scene
     from . import fit
-    from .inputs import parse_inits, parse_ranges
-    from ..params import parse_params
+    from .inputs import parse_assignments, parse_inits, parse_ranges
 
-    if args.polish_spp < 0:
-        raise UsageError(f"--polish-spp: expected a non-negative integer, got {args.polish_spp}")
-    if args.polish_jacobian_spp is not None and args.polish_jacobian_spp <= 0:
-        raise UsageError(f"--polish-jacobian-spp: expected a positive integer, got {args.polish_jacobian_spp}")
-    for flag, v in (("--spp", args.spp), ("--scan-points", args.scan_points), ("--scan-spp", args.scan_spp),
-                    ("--max-steps", args.max_steps),
-                    ("--width", args.width), ("--height", args.height)):
+    for flag, v in (("--width", args.width), ("--height", args.height), ("--max-depth", args.max_depth)):
         if v is not None and v <= 0:
             raise UsageError(f"{flag}: expected a positive integer, got {v}")
-    if args.seed < 0:
-        raise UsageError(f"--seed: expected a non-negative integer, got {args.seed}")
+    config = FitConfig(step_paths=args.step_paths, max_pixels=args.max_pixels,
+                       jacobian_fraction=args.jacobian_fraction, average=args.average, max_steps=args.max_steps,
+                       scan_points=args.scan_points, scan_spp=args.scan_spp, scan_max_spp=args.scan_max_spp,
+                       global_step=not args.no_global_step, roi_threshold=args.roi_threshold,
+                       weighted=not args.unweighted, seed=args.seed)
     scene = load_scene(args.scene)
     params = parse_params(args.fit, scene.materials, flag="--fit")
     inits = parse_inits(args.init, params)
-    ranges_by_entry = parse_ranges(args.range, params)  # checked here, passed by name below
-    del ranges_by_entry
-    ranges = {}
-    for item in args.range:
-        name, _, text = item.partition("=")
-        lo, hi = (float(x) for x in text.replace(",", " ").split())
-        ranges[name.strip()] = (lo, hi)
+    parse_ranges(args.range, params)  # checked here (one-line errors), passed by name below
+    ranges = {name: tuple(float(x) for x in text.replace(",", " ").split())
+              for name, text in parse_assignments(args.range, "--range").items()}
     out = Path(args.out) if args.out else Path("out") / f"fit_{Path(args.scene).stem}"
     check_output("--out", out, folder=True)
 
     def progress(line: str) -> None:
         print(line, file=sys.stderr, flush=True)
 
-    res = fit(scene, args.target, args.fit, init=inits, ranges=ranges, mask=args.mask, spp=args.spp,
-              seed=args.seed, width=args.width, height=args.height, max_depth=args.max_depth,
-              backend=args.backend, devices=args.devices, scan_points=args.scan_points, scan_spp=args.scan_spp,
-              max_steps=args.max_steps,
-              roi_threshold=args.roi_threshold, method=args.method, weighted=not args.unweighted,
-              polish_spp=args.polish_spp or None, polish_jacobian_spp=args.polish_jacobian_spp,
-              out_dir=out, progress=progress)
+    res = fit(scene, args.target, args.fit, init=inits, ranges=ranges, mask=args.mask, config=config,
+              width=args.width, height=args.height, max_depth=args.max_depth, backend=args.backend,
+              devices=args.devices, out_dir=out, progress=progress)
     print(res.table())
-    print(f"{res.pixels_fitted} pixels fitted; {len(res.iterations)} steps ({res.stop_reason}); "
-          f"{res.renders} renders and {res.jacobians} Jacobians in {res.wall_s:.1f} s")
-    print(f"loss {res.loss:.6g} at the solution, {res.check_loss:.6g} with a fresh seed at {res.check_spp} spp")
+    print(f"{res.pixels_fitted} pixels fitted ({res.extra['pixels_per_step']} per step, {res.extra['spp']} spp); "
+          f"{len(res.iterations)} loop steps ({res.stop_reason}); {res.paths / 1e6:.1f}M paths in {res.wall_s:.1f} s")
+    print(f"loss {res.loss:.6g} over the averaged steps, {res.check_loss:.6g} at the estimate with a fresh seed "
+          f"at {res.check_spp} spp")
     print(f"wrote {out}/ (summary.json, history.json, convergence.png, fitted.exr/png, residual.exr/png)")
     return 0

@@ -2,10 +2,11 @@
 place), and the iteration history is rewritten after every iteration, so an interrupted fit
 leaves complete files: the history so far, and whatever else it had finished.
 
-- ``summary.json``: fitted values, standard errors (robust and classical), covariance, losses,
-  counts of renders and Jacobians, wall time, stop reason, settings;
-- ``history.json``: one record per solver step; ``scan.json``: the loss along each scanned ior;
-- ``convergence.png``: loss and parameters against the step; ``scan.png``: the scan;
+- ``summary.json``: fitted values and standard errors (Kt also as sigma = -log Kt),
+  covariance, losses, paths traced, wall time, stop reason, settings;
+- ``history.json``: one record per loop step; ``scan.json``: the global step's levels (the
+  profiled loss of each candidate ior, the spp it took and its margin);
+- ``convergence.png``: loss and parameters against the step; ``scan.png``: the levels;
 - ``fitted.exr`` / ``fitted.png``: the render at the solution (fresh seed);
 - ``residual.exr`` / ``residual.png``: fitted minus target (PNG in false colour: red where the
   render is brighter, blue where darker).
@@ -22,7 +23,8 @@ import numpy as np
 from ..errors import ImageError
 from ..io import write_exr, write_png
 from ..io.atomic import atomic_path
-from .solver import FitResult, Iteration
+from .loop import Iteration
+from .result import FitResult
 
 
 def write_json(path: Path, data) -> None:
@@ -82,14 +84,14 @@ def write_report(out: Path, result: FitResult, settings: dict) -> list[Path]:
     summary = {
         "parameters": {n: {"initial": float(result.initial[i]), "start": float(result.start[i]),
                            "value": float(result.value[i]), "stderr": float(result.stderr[i]),
-                           "stderr_classical": float(result.stderr_classical[i]),
-                           **{key: float(result.extra[key][i])
-                              for key in ("stderr_jacobian", "stderr_one_jacobian", "stderr_polish_seeds")
-                              if result.extra.get(key) is not None}}
+                           "stderr_iterates": float(result.extra["stderr_iterates"][i]),
+                           **({"sigma": float(result.sigma[i]), "sigma_stderr": float(result.sigma_stderr[i])}
+                              if np.isfinite(result.sigma[i]) else {})}
                        for i, n in enumerate(result.names)},
         "covariance": result.covariance.tolist(),
         "loss": result.loss, "check_loss": result.check_loss, "check_spp": result.check_spp,
-        "steps": len(result.iterations), "renders": result.renders, "jacobians": result.jacobians,
+        "steps": len(result.iterations), "paths": result.paths, "spp": result.extra["spp"],
+        "jacobian_spp": result.extra["jacobian_spp"], "pixels_per_step": result.extra["pixels_per_step"],
         "wall_s": result.wall_s, "stop_reason": result.stop_reason, "settings": settings,
     }
     write_json(out / "summary.json", summary)
@@ -98,14 +100,15 @@ def write_report(out: Path, result: FitResult, settings: dict) -> list[Path]:
         write_json(out / "scan.json", result.scan)
         written.append(out / "scan.json")
         fig, ax = plt.subplots(figsize=(4.5, 3.2))
-        for name, stages in result.scan.items():
-            for stage, s in stages.items():
-                order = np.argsort(s["values"])
-                ax.plot(np.asarray(s["values"])[order], np.asarray(s["loss"])[order], "o-", ms=3,
-                        label=f"{name} ({stage})")
+        for name, levels in result.scan.items():
+            for i, lv in enumerate(levels):
+                loss = np.asarray(lv["loss"])
+                span = max(float(loss.max() - loss.min()), 1e-30)
+                ax.plot(lv["values"], (loss - loss.min()) / span + i, "o-", ms=3,
+                        label=f"{name} level {i + 1} ({lv['block']} px blocks, {lv['spp']} spp)")
         ax.set_xlabel("ior")
-        ax.set_ylabel("loss (cross product of two seeds)")
-        ax.legend(fontsize=7)
+        ax.set_ylabel("profiled loss, scaled per level (offset by level)")
+        ax.legend(fontsize=6)
         fig.tight_layout()
         _png_to(out / "scan.png", fig)
         plt.close(fig)
@@ -113,13 +116,13 @@ def write_report(out: Path, result: FitResult, settings: dict) -> list[Path]:
 
     steps = [it.step for it in result.iterations]
     fig, axes = plt.subplots(1, 2, figsize=(8, 3.2))
-    axes[0].semilogy(steps, [it.accepted_loss for it in result.iterations], "o-", ms=3)
-    axes[0].set_xlabel("solver step")
-    axes[0].set_ylabel("loss (last accepted)")
+    axes[0].semilogy(steps, [it.loss for it in result.iterations], "o-", ms=3)
+    axes[0].set_xlabel("loop step")
+    axes[0].set_ylabel("loss (each step's own draw)")
     thetas = np.array([it.theta for it in result.iterations]) if result.iterations else np.zeros((0, len(result.names)))
     for i, n in enumerate(result.names):
         axes[1].plot(steps, thetas[:, i] if len(thetas) else [], "o-", ms=3, label=n)
-    axes[1].set_xlabel("solver step")
+    axes[1].set_xlabel("loop step")
     axes[1].set_ylabel("value")
     axes[1].legend(fontsize=7)
     fig.tight_layout()

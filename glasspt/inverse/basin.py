@@ -1,0 +1,203 @@
+"""The global step: the basin of each free ior, found coarse to fine, with few samples.
+
+Refraction makes the loss multimodal in ior (each ior puts the refracted image of the scene
+somewhere else): a sharp true minimum, and shallow false ones. Each free ior is scanned over
+candidate values in levels. A level compares the candidates' residuals summed over square
+blocks of pixels (``scan_block`` a side at the coarsest level, halved at each finer one, to
+single pixels): a refracted image that moves within a block barely changes the block's sum,
+so the coarse loss is wide and smooth in ior, and its true basin is found before the fine
+loss's narrow one is searched.
+
+At every candidate the other non-ior entries are profiled: a linearised least-squares step of
+theirs (kept inside their ranges), from their Jacobian at that candidate, in the internal
+coordinates of :mod:`glasspt.inverse.coords`. (At fixed Kt the ior minimum moves with Kt's
+error.) The loss is the cross product 0.5 sum R_A . R_B of two independent renders, an
+unbiased estimate of the noise-free loss; every candidate of a level is rendered with the same
+two seeds (common random numbers), so their differences carry less noise than each loss.
+
+A level starts at ``scan_spp`` and doubles its samples (new seeds, averaged in) until the
+margin of the best candidate over the best one outside its neighbourhood (two grid steps or
+more away) exceeds ``scan_z`` times the margin's noise. That noise is measured from the two
+renders: each gives a same-seed margin per block, D_A and D_B, whose difference is pure noise,
+E[(D_A - D_B)^2] = 2 Var(D); the cross product's margin carries about half of Var(D) (its
+first-order noise is the mean of two independent ones), so Var(margin) ~ sum (D_A - D_B)^2 / 4.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import jax.numpy as jnp
+import numpy as np
+
+from .config import FitConfig
+from .coords import Coordinates
+from .pixels import PixelData, draw
+from .problem import PixelModel
+from .seeds import Stream, rng_of, seed_of
+
+FINE_POINTS = 9  # candidates of every level after the first
+FINEST_SPACING = 0.0125  # the last level's candidates are at most this far apart in ior
+MAX_SHIFTS = 3  # re-centrings of a level whose best candidate is at an end of its window
+
+
+@dataclass
+class Level:
+    """One level of a scan: its candidates, their profiled loss, and how sure it was."""
+
+    block: int
+    values: list[float]
+    loss: list[float]
+    spp: int
+    best: float
+    margin_z: float
+
+
+def bounded_step(jac: np.ndarray, r: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The step s (F,) minimising |r + J s|^2 with lo <= s <= hi (J (N, F)): the unconstrained
+    least-squares solution, then entries that leave their range are held at its end and the
+    rest solved again (at most F times; exact when at most one bound binds)."""
+    s = -np.linalg.lstsq(jac, r, rcond=None)[0]
+    held = np.zeros(s.shape, bool)
+    for _ in range(s.size):
+        out = ~held & ((s < lo) | (s > hi))
+        if not out.any():
+            break
+        s = np.clip(s, lo, hi)
+        held |= out
+        if held.all():
+            break
+        s[~held] = -np.linalg.lstsq(jac[:, ~held], r + jac[:, held] @ s[held], rcond=None)[0]
+    return np.clip(s, lo, hi)
+
+
+def block_sums(rows: np.ndarray, unit: np.ndarray, units: int) -> np.ndarray:
+    """(U, ...) sums of ``rows`` (M, ...) over the block ``unit`` (M,) each row belongs to."""
+    out = np.zeros((units,) + rows.shape[1:])
+    np.add.at(out, unit, rows)
+    return out
+
+
+def margin(loss: np.ndarray, d_a: np.ndarray, d_b: np.ndarray, best: int) -> float:
+    """z of the best candidate's margin over the best one two or more grid steps away, from
+    the candidates' cross-product ``loss`` (N,) and same-seed per-block losses ``d_a``, ``d_b``
+    (N, U) (module docstring); inf when every candidate is in the best one's neighbourhood."""
+    far = np.abs(np.arange(loss.size) - best) >= 2
+    if not far.any():
+        return float("inf")
+    comp = int(np.flatnonzero(far)[np.argmin(loss[far])])
+    noise = np.sum(((d_a[comp] - d_a[best]) - (d_b[comp] - d_b[best])) ** 2) / 4.0
+    gap = float(loss[comp] - loss[best])
+    return gap / np.sqrt(noise) if noise > 0 else float("inf") if gap > 0 else 0.0
+
+
+class Scan:
+    """The scans of one fit's free iors (see the module docstring)."""
+
+    def __init__(self, model: PixelModel, data: PixelData, coords: Coordinates, width: int, config: FitConfig,
+                 progress: Callable[[str], None] | None = None) -> None:
+        self.model, self.data, self.coords, self.config, self.progress = model, data, coords, config, progress
+        self.xy = np.stack([data.ids % width, data.ids // width], axis=1)
+        self.width = width
+        self.paths = 0
+
+    def find(self, theta: np.ndarray, k: int, others: list[int], positions: np.ndarray
+             ) -> tuple[np.ndarray, list[Level]]:
+        """``theta`` with entry ``k`` (an ior) in its best basin, to about 0.01, and the others
+        at their profiled step there; ``positions`` are the data rows of the pixels that see
+        ior ``k``'s material."""
+        cfg, m = self.config, self.model.pixels
+        rng = rng_of(cfg.seed, Stream.SCAN_PIXELS, k) if positions.size > m else None
+        pos, valid = draw(positions, m, rng)
+        theta = np.asarray(theta, np.float64).copy()
+        lo, hi = self.coords.lo[k] + 1e-3, self.coords.hi[k] - 1e-3
+        grid = np.linspace(lo, hi, cfg.scan_points)
+        block, levels, shifts = cfg.scan_block, [], 0
+        while True:
+            level, theta = self._level(theta, k, others, grid, block, pos, valid, len(levels))
+            levels.append(level)
+            i = int(np.argmin(level.loss))
+            spacing = grid[1] - grid[0]
+            at_end = (i == 0 and grid[0] > lo + 1e-9) or (i == grid.size - 1 and grid[-1] < hi - 1e-9)
+            if at_end and len(levels) > 1 and shifts < MAX_SHIFTS:
+                shifts += 1
+                grid = np.clip(grid + (grid[i] - grid[grid.size // 2]), lo, hi)
+                continue
+            if block == 1 and spacing <= FINEST_SPACING + 1e-12:
+                return theta, levels
+            block = max(1, block // 2)
+            half = 2.0 * spacing
+            grid = np.linspace(max(lo, grid[i] - half), min(hi, grid[i] + half), FINE_POINTS)
+
+    def _level(self, theta, k, others, grid, block, pos, valid, index) -> tuple[Level, np.ndarray]:
+        cfg, model, data = self.config, self.model, self.data
+        c = data.target.shape[-1]
+        ids, target, w = data.ids[pos], data.target[pos], data.w[pos] * valid[:, None]
+        bx = self.xy[pos] // block
+        nbx = self.width // block + 1
+        unit = bx[:, 1] * nbx + bx[:, 0]
+        uniq, unit = np.unique(unit, return_inverse=True)
+        n, f = grid.size, len(others)
+        sum_a, sum_b = np.zeros((n, uniq.size, c)), np.zeros((n, uniq.size, c))
+        sum_j = np.zeros((n, uniq.size, c, f))
+        select = model.select_table(theta)
+        total, spp, rnd = 0, model.spp_of(cfg.scan_spp), 0
+        while True:
+            seeds = [seed_of(cfg.seed, s, (k * 64 + index) * 64 + rnd) for s in (Stream.SCAN_A, Stream.SCAN_B)]
+            for j, v in enumerate(grid):
+                t = theta.copy()
+                t[k] = v
+                if others:
+                    r_a, jac, _, r_b = model.residual_jacobian(t, select, ids, target, w, (seeds[0], seeds[1], seeds[1]),
+                                                               spp, spp, tuple(others))
+                    jac_u = jac[:, others] * np.asarray(self.coords.dtheta_du(
+                        jnp.asarray(self.coords.to_internal(t), jnp.float32)), np.float64)[others]
+                    sum_j[j] += spp * block_sums(jac_u.reshape(-1, c, f), unit, uniq.size)
+                    self.paths += 3 * spp * model.pixels
+                else:
+                    r_a, r_b = (((model.image(t, select, ids, s, spp) - target) * w).reshape(-1) for s in seeds)
+                    self.paths += 2 * spp * model.pixels
+                sum_a[j] += spp * block_sums(r_a.reshape(-1, c), unit, uniq.size)
+                sum_b[j] += spp * block_sums(r_b.reshape(-1, c), unit, uniq.size)
+            total += spp
+            loss, d_a, d_b, steps = self._profile(theta, others, sum_a / total, sum_b / total, sum_j / total)
+            best = int(np.argmin(loss))
+            z = margin(loss, d_a, d_b, best)
+            if self.progress is not None:
+                self.progress(f"scan {self._name(k)}: level {index + 1} (blocks of {block} px), {grid.size} values "
+                              f"{grid[0]:.4f}..{grid[-1]:.4f} at {total} spp: best {grid[best]:.4f}, margin z {z:.1f}")
+            if z >= cfg.scan_z or total * 2 > cfg.scan_max_spp:
+                break
+            spp, rnd = model.spp_of(total), rnd + 1
+        theta = theta.copy()
+        theta[k] = grid[best]
+        if others:
+            u = self.coords.to_internal(theta)
+            u[others] += steps[best]
+            theta[others] = np.asarray(self.coords.to_theta(jnp.asarray(u, jnp.float32)), np.float64)[others]
+        return Level(block, grid.tolist(), loss.tolist(), total, float(grid[best]), float(z)), theta
+
+    def _profile(self, theta, others, mean_a, mean_b, mean_j):
+        """Each candidate's profiled cross-product loss (N,), same-seed per-block losses (N, U)
+        of the two renders, and the others' step (N, F) in internal units."""
+        n, units = mean_a.shape[:2]
+        f = len(others)
+        steps = np.zeros((n, f))
+        u = self.coords.to_internal(theta)[others] if others else np.zeros(0)
+        lo_s = self.coords.u_lo[others] - u if others else None
+        hi_s = np.minimum(self.coords.u_hi[others], u + 40.0) - u if others else None
+        loss, d_a, d_b = np.zeros(n), np.zeros((n, units)), np.zeros((n, units))
+        for j in range(n):
+            ra, rb = mean_a[j].reshape(-1), mean_b[j].reshape(-1)
+            if f:
+                jac = mean_j[j].reshape(-1, f)
+                steps[j] = bounded_step(jac, 0.5 * (ra + rb), lo_s, hi_s)
+                ra, rb = ra + jac @ steps[j], rb + jac @ steps[j]
+            loss[j] = 0.5 * float(ra @ rb)
+            d_a[j] = 0.5 * np.sum(ra.reshape(units, -1) ** 2, axis=1)
+            d_b[j] = 0.5 * np.sum(rb.reshape(units, -1) ** 2, axis=1)
+        return loss, d_a, d_b, steps
+
+    def _name(self, k: int) -> str:
+        return getattr(self, "names", [f"entry {k}"] * (k + 1))[k]

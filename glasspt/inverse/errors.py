@@ -1,0 +1,70 @@
+"""Standard errors of the loop's estimate, from the averaged steps' own renders.
+
+The estimate is the mean of n late iterates, each a Gauss-Newton step from the one before on
+a draw of M of the K fitted pixels: to first order theta - A^-1 (K / (n M)) sum_p G_p, with A
+the noise-free normal matrix of all K pixels and G_p = Jbar_p^T sum_i r_ip, the sum over the
+steps i that drew pixel p of its residuals (moved from the step's point to the estimate along
+the pixel's Jacobian), times its mean Jacobian over those steps. Pixels carry independent
+noise (the target's and each step's render noise; a pixel's channels share their paths, so
+the pixel is the unit), so the covariance is the sandwich
+
+    A^-1 B A^-1,   B = (K / (n M))^2 sum_p G_p G_p^T,
+
+which holds the render noise of all the averaged steps once each and what they share (the
+target's noise, the model's misfit) in full. Scores are made with the mean Jacobian, not each
+step's: ior's difference column has heavy-tailed per-pixel noise (a few paths that change
+structure across the difference step), and scores of single steps made the sandwich's own
+scatter over seeds larger than the errors it estimates (measured on the tests' small scene:
+ior s.e. from 0.004 to 0.046 over 8 seeds). The move to the estimate uses the mean of the
+*other* steps' Jacobians of the pixel, so that no column's noise is squared.
+
+A must be the noise-free normal matrix: a column's own squared norm holds its noise too (for
+ior's difference column about as much as its signal). Each pixel drawn by two or more steps
+contributes the mean of the cross products J_ip^T J_jp over pairs of distinct steps (each
+unbiased; the steps' renders are independent); the sum over those pixels is scaled up to
+all K (they are a random share of them). When no pixel was drawn twice (an object far larger than a step's
+draw), the steps' own normal matrices are used, their difference diagonals from the halves'
+cross products, scaled by K / M.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def sandwich_covariance(steps: dict, pixels_per_step: int, theta_hat: np.ndarray) -> np.ndarray:
+    """(P, P) covariance of the loop's estimate ``theta_hat`` from its n averaged steps'
+    renders, stacked (see :func:`glasspt.inverse.loop.run_loop`): ``count`` (n, K) 1 where
+    the step drew the pixel, ``r`` (n, K, C), ``jac`` (n, K, C, P) (0 where not drawn),
+    ``theta`` (n, P) the step's point and ``normal`` (n, P, P)."""
+    count, r, jac = steps["count"], steps["r"], steps["jac"]
+    n, k = count.shape
+    share = k / min(pixels_per_step, k)
+    drawn = count.sum(axis=0)
+    others = np.maximum(drawn[None, :] - count, 1.0)
+    jac_others = (jac.sum(axis=0)[None] - jac) / others[..., None, None]  # (n, K, C, P)
+    lone = (drawn[None, :] - count) < 1  # a pixel no other step drew: its own Jacobian
+    jac_move = np.where(lone[..., None, None], jac, jac_others)
+    moved = r + np.einsum("ikcp,ip->ikc", jac_move, theta_hat[None, :] - steps["theta"]) * count[..., None]
+    jac_mean = jac.sum(axis=0) / np.maximum(drawn, 1.0)[:, None, None]
+    g = np.einsum("kcp,kc->kp", jac_mean, moved.sum(axis=0)) * (share / n)
+    b = g.T @ g
+    a = _normal_matrix(steps, share)
+    a_inv = np.linalg.pinv(a)
+    return a_inv @ b @ a_inv
+
+
+def _normal_matrix(steps: dict, share: float) -> np.ndarray:
+    """(P, P) noise-free estimate of J^T J over all K pixels (module docstring)."""
+    count, jac, normal = steps["count"], steps["jac"], steps["normal"]
+    n, k = count.shape
+    drawn = count.sum(axis=0)
+    twice = drawn >= 2
+    if not twice.any():
+        return normal.mean(axis=0) * share
+    total = jac.sum(axis=0)[twice]  # (K2, C, P)
+    own = np.einsum("ikcp,ikcq->kpq", jac[:, twice], jac[:, twice])
+    pairs = np.einsum("kcp,kcq->kpq", total, total) - own
+    d = drawn[twice]
+    a = np.sum(pairs / (d * (d - 1.0))[:, None, None], axis=0)
+    return a * (k / twice.sum())

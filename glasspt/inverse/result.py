@@ -1,0 +1,44 @@
+"""What a fit returns."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .loop import Iteration
+
+
+@dataclass
+class FitResult:
+    """A fit's answer. Values are physical (ior, Kt channels, ...), by entry name; ``sigma`` and
+    ``sigma_stderr`` give each Kt entry as the absorption coefficient -log Kt per scene unit
+    (NaN for the other entries)."""
+
+    names: list[str]
+    initial: np.ndarray  # where the fit started (the scene's values or --init)
+    start: np.ndarray  # where the loop started (after the global step)
+    value: np.ndarray
+    stderr: np.ndarray  # from the sandwich of the averaged steps (glasspt.inverse.errors)
+    covariance: np.ndarray
+    sigma: np.ndarray
+    sigma_stderr: np.ndarray
+    loss: float  # mean over the averaged steps of 0.5 * mean squared residual (each its own draw)
+    check_loss: float  # the same at the estimate, every fitted pixel, a fresh seed, check_spp
+    check_spp: int
+    iterations: list[Iteration]
+    scan: dict  # entry name -> list of the global step's levels (glasspt.inverse.basin.Level)
+    paths: int  # paths traced by the whole fit (a forward-mode path counted once)
+    wall_s: float
+    stop_reason: str
+    pixels_fitted: int = 0
+    fitted_image: np.ndarray | None = None  # (H, W, 3) whole film at the estimate, fresh seed
+    residual_image: np.ndarray | None = None  # fitted - target (H, W, C)
+    extra: dict = field(default_factory=dict)
+
+    def table(self) -> str:
+        rows = [f"{'parameter':<22} {'initial':>9} {'fitted':>10} {'std err':>9}   sigma = -log Kt"]
+        for i, n in enumerate(self.names):
+            s = "" if not np.isfinite(self.sigma[i]) else f"   {self.sigma[i]:.4f} +- {self.sigma_stderr[i]:.2g}"
+            rows.append(f"{n:<22} {self.initial[i]:>9.4f} {self.value[i]:>10.5f} {self.stderr[i]:>9.2g}{s}")
+        return "\n".join(rows)
