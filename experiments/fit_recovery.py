@@ -99,7 +99,7 @@ def main() -> None:
                "stderr_iterates": res.extra["stderr_iterates"], "loop_start": res.start.tolist(),
                "steps": len(res.iterations), "paths": res.paths, "pixels": res.pixels_fitted,
                "scan_spp": {n: [lv["spp"] for lv in lvs] for n, lvs in res.scan.items()},
-               "stop_reason": res.stop_reason, "wall_s": time.perf_counter() - t0}
+               "stop_reason": res.stop_reason, "stage_s": res.extra["stage_s"], "wall_s": time.perf_counter() - t0}
         rows.append(row)
         print(json.dumps(row), flush=True)
     out = {**vars(args), "materials": mats, "truth": truth.tolist(), "rows": rows}

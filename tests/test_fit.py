@@ -231,17 +231,20 @@ def test_bounded_step_matches_a_bounded_least_squares_solver():
         np.testing.assert_allclose(got, want, atol=1e-6)
 
 
-def test_margin_is_the_gap_over_the_noise_of_two_renders():
-    """Candidate 1 is best; the best two or more steps away is 3 (loss 5 against 1: gap 4). The
-    two renders' per-block margins differ by (1, -1) in two blocks: noise variance
-    (1 + 1) / 4 = 0.5, so z = 4 / sqrt(0.5)."""
-    loss = np.array([3.0, 1.0, 2.0, 5.0, 9.0])
-    d_a = np.zeros((5, 2))
-    d_b = np.zeros((5, 2))
-    d_a[3] = [3.0, 2.0]
-    d_b[3] = [2.0, 3.0]
-    assert margin(loss, d_a, d_b, 1) == pytest.approx(4.0 / np.sqrt(0.5))
-    assert margin(loss[:3], d_a[:3], d_b[:3], 1) == float("inf")
+def test_margin_is_the_gap_to_the_best_other_basin_over_its_noise():
+    """Candidates 0..5 with losses (3, 1, 2, 5, 4, 9): the best (1) climbs to 2 and 5, then
+    falls to 4: the best basin is candidates 0 to 3, the other basin's best is candidate 4
+    (loss 4, gap 3). Its two renders' per-block margins differ by (1, -1): noise
+    sqrt((1 + 1) / 4), so z = 3 / sqrt(0.5). A window whose loss only climbs from its best
+    holds one basin: z is inf."""
+    loss = np.array([3.0, 1.0, 2.0, 5.0, 4.0, 9.0])
+    d_a, d_b = np.zeros((6, 2)), np.zeros((6, 2))
+    d_a[4], d_b[4] = [3.0, 2.0], [2.0, 3.0]
+    z, noise, basin = margin(loss, d_a, d_b, 1)
+    assert basin.tolist() == [True, True, True, True, False, False]
+    assert z == pytest.approx(3.0 / np.sqrt(0.5)) and noise[4] == pytest.approx(np.sqrt(0.5))
+    z, _, basin = margin(np.array([3.0, 1.0, 2.0, 5.0]), np.zeros((4, 2)), np.zeros((4, 2)), 1)
+    assert z == float("inf") and basin.all()
 
 
 class _ShiftModel:
@@ -282,16 +285,16 @@ def _shift_scan(noise: float, seed: int) -> tuple[float, list]:
     target = np.sin(2 * np.pi * x / 8) + 0.6 * np.sin(2 * np.pi * x / 64)
     data = PixelData(ids, np.repeat(target[:, None], 3, axis=1), np.ones((256, 3)))
     coords = Coordinates(("ior",), np.array([1.0]), np.array([3.0]))
-    scan = Scan(model, data, coords, width=256, config=FitConfig(seed=seed, scan_max_spp=4096))
+    scan = Scan(model, data, coords, width=256, config=FitConfig(seed=seed))
     theta, levels = scan.find(np.array([2.0]), 0, [], np.arange(256))
     return float(theta[0]), levels, model
 
 
 @pytest.mark.parametrize("seed", range(8))
 def test_global_step_finds_the_narrow_true_basin(seed):
-    """From ior 2.0, with noise that swamps the fine false basins at 32 spp, the global step
-    lands within its finest spacing (0.0125) of the true 1.5 for every seed, and it raised the
-    spp of some level to get there."""
+    """From ior 2.0, with noise that swamps the basins at 32 spp, the global step lands within
+    its finest spacing (0.0125) of the true 1.5 for every seed, and it raised the spp of some
+    level to get there."""
     value, levels, model = _shift_scan(noise=3.0, seed=seed)
     assert abs(value - 1.5) <= 0.0125, [(lv.best, lv.spp, lv.margin_z) for lv in levels]
     assert levels[-1].block == 1 and max(lv.spp for lv in levels) > 32

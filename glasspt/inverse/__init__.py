@@ -62,9 +62,14 @@ def fit(scene: Scene | str | Path, target: str | Path, fit: list[str], *,
                            devices, progress)
     out = prepare_folder(Path(out_dir)) if out_dir is not None else None
     history = HistoryWriter(out, setup.names) if out is not None else None
+    t_scan = time.perf_counter()
     start, scan, scan_paths = stages.global_step(setup, config, progress)
+    t_loop = time.perf_counter()
     loop = stages.weighted_loop(setup, start, config, progress, history)
+    t_end = time.perf_counter()
     result = stages.summarise(setup, start, loop, scan, scan_paths, config, t_start)
+    result.extra["stage_s"] = {"inputs": t_scan - t_start, "global_step": t_loop - t_scan, "loop": t_end - t_loop,
+                               "summary": time.perf_counter() - t_end}
     if out is not None:
         settings_out = {"scene": str(scene.path) if getattr(scene, "path", None) else None,
                         "target": setup.target.path, "fit": list(fit), "width": setup.renderer.width,

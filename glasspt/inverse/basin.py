@@ -15,12 +15,17 @@ error.) The loss is the cross product 0.5 sum R_A . R_B of two independent rende
 unbiased estimate of the noise-free loss; every candidate of a level is rendered with the same
 two seeds (common random numbers), so their differences carry less noise than each loss.
 
-A level starts at ``scan_spp`` and doubles its samples (new seeds, averaged in) until the
-margin of the best candidate over the best one outside its neighbourhood (two grid steps or
-more away) exceeds ``scan_z`` times the margin's noise. That noise is measured from the two
+A level starts at ``scan_spp`` and doubles its samples (new seeds, averaged in) until the best
+basin's margin over the best candidate of any other basin exceeds ``scan_z`` times that
+margin's noise (or ``scan_max_spp`` is reached); the best basin is the run of candidates
+around the best along which the loss climbs, so a window whose loss is seen to climb both
+ways from its best costs one round. The next level's window covers the
+best basin and every candidate whose loss is within ``scan_z`` noise of the best: two basins
+the noise cannot yet tell apart are both searched at the finer scale. That noise is measured from the two
 renders: each gives a same-seed margin per block, D_A and D_B, whose difference is pure noise,
 E[(D_A - D_B)^2] = 2 Var(D); the cross product's margin carries about half of Var(D) (its
-first-order noise is the mean of two independent ones), so Var(margin) ~ sum (D_A - D_B)^2 / 4.
+first-order noise is the mean of two independent ones), so Var(margin) ~ sum (D_A - D_B)^2 / 4
+over the blocks.
 """
 
 from __future__ import annotations
@@ -37,9 +42,11 @@ from .pixels import PixelData, draw
 from .problem import PixelModel
 from .seeds import Stream, rng_of, seed_of
 
-FINE_POINTS = 9  # candidates of every level after the first
+FINE_POINTS = 9  # least candidates of a level after the first
+MAX_POINTS = 33  # most candidates of a level after the first
 FINEST_SPACING = 0.0125  # the last level's candidates are at most this far apart in ior
 MAX_SHIFTS = 3  # re-centrings of a level whose best candidate is at an end of its window
+MAX_LEVELS = 12  # levels of one scan at most (noise that keeps two basins plausible ends here)
 
 
 @dataclass
@@ -79,17 +86,40 @@ def block_sums(rows: np.ndarray, unit: np.ndarray, units: int) -> np.ndarray:
     return out
 
 
-def margin(loss: np.ndarray, d_a: np.ndarray, d_b: np.ndarray, best: int) -> float:
-    """z of the best candidate's margin over the best one two or more grid steps away, from
-    the candidates' cross-product ``loss`` (N,) and same-seed per-block losses ``d_a``, ``d_b``
-    (N, U) (module docstring); inf when every candidate is in the best one's neighbourhood."""
-    far = np.abs(np.arange(loss.size) - best) >= 2
-    if not far.any():
-        return float("inf")
-    comp = int(np.flatnonzero(far)[np.argmin(loss[far])])
-    noise = np.sum(((d_a[comp] - d_a[best]) - (d_b[comp] - d_b[best])) ** 2) / 4.0
+def pair_noise(d_a: np.ndarray, d_b: np.ndarray, best: int) -> np.ndarray:
+    """(N,) the noise (standard deviation) of each candidate's cross-product loss margin over
+    the best, from the two renders' same-seed per-block losses ``d_a``, ``d_b`` (N, U)
+    (module docstring)."""
+    diff = (d_a - d_a[best]) - (d_b - d_b[best])
+    return np.sqrt(np.sum(diff**2, axis=1) / 4.0)
+
+
+def best_basin(loss: np.ndarray, best: int) -> np.ndarray:
+    """(N,) which candidates lie in the best one's basin: walking out from the best, the loss
+    climbs; any fall starts another basin (under noise a basin may look split in two: the
+    margin between the two halves is then small, and the level renders more samples)."""
+    inside = np.zeros(loss.size, bool)
+    inside[best] = True
+    for step in (-1, 1):
+        j = best + step
+        while 0 <= j < loss.size and loss[j] >= loss[j - step]:
+            inside[j] = True
+            j += step
+    return inside
+
+
+def margin(loss: np.ndarray, d_a: np.ndarray, d_b: np.ndarray, best: int) -> tuple[float, np.ndarray, np.ndarray]:
+    """(z, noise, basin): the best basin's margin over the best candidate of any other basin in
+    units of that margin's noise (inf when the window holds one basin), each candidate's
+    margin noise (N,) and the best basin's candidates (N,) (see :func:`best_basin`)."""
+    noise = pair_noise(d_a, d_b, best)
+    basin = best_basin(loss, best)
+    if basin.all():
+        return float("inf"), noise, basin
+    others = np.flatnonzero(~basin)
+    comp = int(others[np.argmin(loss[others])])
     gap = float(loss[comp] - loss[best])
-    return gap / np.sqrt(noise) if noise > 0 else float("inf") if gap > 0 else 0.0
+    return (gap / noise[comp] if noise[comp] > 0 else float("inf") if gap > 0 else 0.0), noise, basin
 
 
 class Scan:
@@ -115,22 +145,27 @@ class Scan:
         grid = np.linspace(lo, hi, cfg.scan_points)
         block, levels, shifts = cfg.scan_block, [], 0
         while True:
-            level, theta = self._level(theta, k, others, grid, block, pos, valid, len(levels))
+            spacing = grid[1] - grid[0]
+            level, theta, plausible = self._level(theta, k, others, grid, block, pos, valid, len(levels))
             levels.append(level)
             i = int(np.argmin(level.loss))
-            spacing = grid[1] - grid[0]
             at_end = (i == 0 and grid[0] > lo + 1e-9) or (i == grid.size - 1 and grid[-1] < hi - 1e-9)
             if at_end and len(levels) > 1 and shifts < MAX_SHIFTS:
                 shifts += 1
                 grid = np.clip(grid + (grid[i] - grid[grid.size // 2]), lo, hi)
                 continue
-            if block == 1 and spacing <= FINEST_SPACING + 1e-12:
+            if (block == 1 and spacing <= FINEST_SPACING + 1e-12) or len(levels) >= MAX_LEVELS:
                 return theta, levels
             block = max(1, block // 2)
-            half = 2.0 * spacing
-            grid = np.linspace(max(lo, grid[i] - half), min(hi, grid[i] + half), FINE_POINTS)
+            # The next window covers every candidate the noise leaves plausible (and two steps
+            # either side of the best), at half the spacing.
+            a = min(grid[i] - 2.0 * spacing, grid[plausible].min() - spacing)
+            b = max(grid[i] + 2.0 * spacing, grid[plausible].max() + spacing)
+            a, b = max(lo, a), min(hi, b)
+            points = int(np.clip(np.ceil((b - a) / (0.5 * spacing)) + 1, FINE_POINTS, MAX_POINTS))
+            grid = np.linspace(a, b, points)
 
-    def _level(self, theta, k, others, grid, block, pos, valid, index) -> tuple[Level, np.ndarray]:
+    def _level(self, theta, k, others, grid, block, pos, valid, index) -> tuple[Level, np.ndarray, np.ndarray]:
         cfg, model, data = self.config, self.model, self.data
         c = data.target.shape[-1]
         ids, target, w = data.ids[pos], data.target[pos], data.w[pos] * valid[:, None]
@@ -163,7 +198,7 @@ class Scan:
             total += spp
             loss, d_a, d_b, steps = self._profile(theta, others, sum_a / total, sum_b / total, sum_j / total)
             best = int(np.argmin(loss))
-            z = margin(loss, d_a, d_b, best)
+            z, noise, basin = margin(loss, d_a, d_b, best)
             if self.progress is not None:
                 self.progress(f"scan {self._name(k)}: level {index + 1} (blocks of {block} px), {grid.size} values "
                               f"{grid[0]:.4f}..{grid[-1]:.4f} at {total} spp: best {grid[best]:.4f}, margin z {z:.1f}")
@@ -176,7 +211,8 @@ class Scan:
             u = self.coords.to_internal(theta)
             u[others] += steps[best]
             theta[others] = np.asarray(self.coords.to_theta(jnp.asarray(u, jnp.float32)), np.float64)[others]
-        return Level(block, grid.tolist(), loss.tolist(), total, float(grid[best]), float(z)), theta
+        plausible = basin | (loss <= loss[best] + cfg.scan_z * noise)
+        return Level(block, grid.tolist(), loss.tolist(), total, float(grid[best]), float(z)), theta, plausible
 
     def _profile(self, theta, others, mean_a, mean_b, mean_j):
         """Each candidate's profiled cross-product loss (N,), same-seed per-block losses (N, U)

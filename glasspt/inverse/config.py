@@ -42,11 +42,11 @@ class FitConfig:
       neighbours, to 0.01 apart at the finest.
     - ``scan_block`` (8): the coarsest level compares residuals summed over blocks of this
       many pixels a side (a loss that is wide and smooth in ior); each level halves it, to 1.
-    - ``scan_spp`` (``--scan-spp``, 32) and ``scan_max_spp`` (1024): a level starts at
-      ``scan_spp`` and doubles its samples until the best candidate's margin over the best one
-      outside its neighbourhood exceeds ``scan_z`` (3) of the margin's own noise, measured
-      from two independent renders; at ``scan_max_spp`` it goes on with the best it has and
-      says so.
+    - ``scan_spp`` (``--scan-spp``, 32) and ``scan_max_spp`` (``--scan-max-spp``, 256): a level
+      that tells basins apart starts at ``scan_spp`` and doubles its samples until the best
+      candidate's margin over the best one outside its neighbourhood exceeds ``scan_z`` (3) of
+      the margin's own noise, measured from two independent renders; at ``scan_max_spp`` it
+      goes on, and the next level searches every candidate the noise left plausible.
     - ``global_step`` (``--no-global-step`` turns it off): an ior given with ``--init`` is
       where the search starts, not a reason to skip it.
 
@@ -72,7 +72,7 @@ class FitConfig:
     scan_points: int = 24
     scan_block: int = 8
     scan_spp: int = 32
-    scan_max_spp: int = 1024
+    scan_max_spp: int = 256
     scan_z: float = 3.0
     global_step: bool = True
     roi_threshold: float = 0.5
