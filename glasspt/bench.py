@@ -60,10 +60,31 @@ def bench_backends(scene_path: str, backends: list[str], width=None, height=None
     return results
 
 
+def run_against(args: argparse.Namespace) -> None:
+    """``glasspt bench --against mitsuba``: see :mod:`glasspt.reference.against`."""
+    import json
+
+    from .api import load_scene
+    from .reference.against import bench_against_mitsuba, check_mitsuba
+
+    check_mitsuba(args.variant)  # before the scene's compile: a missing Mitsuba is reported at once
+    scene = load_scene(args.scene)
+    rep = bench_against_mitsuba(scene, width=args.width, height=args.height, spp=args.spp,
+                                max_depth=args.max_depth, rounds=args.rounds, variant=args.variant,
+                                backend=args.backend, progress=lambda m: print(m, file=sys.stderr, flush=True))
+    print(rep.table())
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(rep.as_dict(), f, indent=1)
+
+
 def run_bench(args: argparse.Namespace) -> None:
     from .api import load_scene
     from .geometry.backend import embree_available
 
+    if getattr(args, "against", None):
+        run_against(args)
+        return
     scene = load_scene(args.scene)  # validates before any child starts
     has_mesh = len(scene.triangles.material) > 0
     if args.backends == "all":

@@ -156,11 +156,20 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--process-id", type=_nonneg_int, help="multi-process render: this process's index")
     r.set_defaults(func=cmd_render)
 
-    b = sub.add_parser("bench", help="samples/s, compile time and peak memory per mesh backend")
+    b = sub.add_parser("bench", help="samples/s, compile time and peak memory per mesh backend, or "
+                                     "against Mitsuba 3 (--against mitsuba)")
     b.add_argument("scene", help="scene file (TOML)")
     _add_film_args(b)
     b.add_argument("--backends", default="all", help="comma-separated backends, or 'all' (default)")
     b.add_argument("--repeats", type=_positive_int, default=3, help="timed renders per backend (best is kept)")
+    b.add_argument("--against", choices=("mitsuba",),
+                   help="time glasspt against another renderer on the same scene, in alternating rounds, "
+                        "and compare their efficiency on the glass pixels")
+    b.add_argument("--rounds", type=_positive_int, default=3,
+                   help="--against: alternating rounds (each a render in both; default 3)")
+    b.add_argument("--variant", default="llvm_ad_rgb", choices=("llvm_ad_rgb", "scalar_rgb"),
+                   help="--against mitsuba: Mitsuba's variant (default llvm_ad_rgb, which needs libLLVM 19)")
+    b.add_argument("--json", metavar="PATH", help="--against: also write the numbers to this JSON file")
     b.set_defaults(func=cmd_bench)
 
     from .gradcheck import add_gradcheck_parser
