@@ -198,3 +198,34 @@ def test_bundled_scenes_render_finite_at_64x64(name):
     assert img.shape == (64, 64, 3)
     assert np.all(np.isfinite(img))
     assert img.mean() > 0.01
+
+
+def test_russian_roulette_keeps_the_expected_value():
+    """Roulette from the first vertex, with the survival probability that sees eta^2 (default)
+    and the plain throughput one, against no roulette: same expected image. Rough absorbing
+    glass (ior 1.5) in a furnace, so that most paths spend several vertices inside glass, where
+    the two survival rules differ most. R = 8 independent replicates per rule; 6x6-pixel tile
+    means compared by a z whose variance comes from the replicates' spread (Student's t with
+    2 (R - 1) dof), at a two-sided 1e-4 over all tiles, channels and rules."""
+    from dataclasses import replace
+
+    from scipy import stats
+
+    reps, spp, size = 8, 16, 24
+    glass = {"Kd": 0.0, "Ks": 1.0, "alpha": 40.0, "Kt": [0.8, 0.6, 0.4], "ior": 1.5}
+    scene = furnace_scene(glass, size=size, max_depth=10)
+    scene = replace(scene, settings=replace(scene.settings, fresnel="exact"))
+    tiles = {}
+    for name, rr_depth, roulette in (("none", 11, "eta"), ("eta", 0, "eta"), ("throughput", 0, "throughput")):
+        r = Renderer(scene, rr_depth=rr_depth)
+        r.cfg = r.cfg._replace(roulette=roulette)
+        imgs = np.stack([r.render(spp, seed=200 + k)[0] for k in range(reps)])
+        assert np.all(np.isfinite(imgs))
+        t = imgs.reshape(reps, 4, 6, 4, 6, 3).mean(axis=(2, 4))
+        tiles[name] = (t.mean(0), t.std(0, ddof=1) / math.sqrt(reps))
+    m0, s0 = tiles["none"]
+    bound = stats.t.ppf(1.0 - 1e-4 / (2 * 2 * 4 * 4 * 3), df=2 * (reps - 1))
+    for name in ("eta", "throughput"):
+        m, s = tiles[name]
+        z = np.abs(m - m0) / np.sqrt(s * s + s0 * s0 + 1e-12)
+        assert z.max() < bound, (name, float(z.max()), bound)

@@ -75,6 +75,10 @@ class Sample(NamedTuple):
     # () int32 discrete outcome: lobe + 3 * refracted (not TIR) + 6 * valid + 12 * basis branch
     # (which of the two tangent frames of mathutil.orthonormal_basis mapped u to a direction)
     structure: Array
+    # () (eta_l / eta_v)^2 for a refraction, 1 otherwise (stop-gradient): the factor by which
+    # radiance-mode transport scales a path's throughput in crossing the surface, which pbrt-v4's
+    # etaScale accumulates for Russian roulette
+    eta_scale: Array
 
 
 class _Frame(NamedTuple):
@@ -268,5 +272,6 @@ def sample(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial, u: Array, cfg: 
     branch = fm.n[2] >= 0.0
     structure = (lobe + 3 * refracted.astype(jnp.int32) + 6 * valid.astype(jnp.int32)
                  + 12 * branch.astype(jnp.int32))
+    eta_scale = jnp.where(refracted & valid, jax.lax.stop_gradient((fm.eta_l / fm.eta_v) ** 2), 1.0)
     return Sample(l, jnp.where(valid, f, 0.0), jnp.where(valid, p, 0.0), lobe.astype(jnp.int32),
-                  structure.astype(jnp.int32))
+                  structure.astype(jnp.int32), eta_scale)

@@ -3,7 +3,9 @@
 Per vertex: Beer's law on the segment that reached it (when that segment ran inside a
 dielectric), emission seen by the BSDF-sampled ray (MIS-weighted against light sampling), a
 light sample (next-event estimation, MIS-weighted against BSDF sampling), then a BSDF sample for
-the next segment and Russian roulette.
+the next segment and Russian roulette (from vertex ``rr_depth`` on; survival probability
+``max3(beta * eta_scale)`` clipped to [0.05, 1], ``eta_scale`` the product of
+``(eta_l / eta_v)^2`` over the path's refractions, as pbrt-v4's ``etaScale``).
 
 - ``max_depth`` counts scattering events: a path has at most ``max_depth + 1`` segments, and
   light sampling is done at every vertex that may still scatter (as in pbrt), so every light
@@ -51,6 +53,9 @@ class TraceConfig(NamedTuple):
     ndf: str = "phong"
     fresnel: str = "schlick"
     light_select: str = "power"  # power | uniform (see glasspt.lights.table)
+    # Russian roulette's survival probability: "eta" max3(beta * eta_scale) (the throughput with
+    # the eta^2 factors of its refractions divided out, as pbrt-v4), "throughput" max3(beta)
+    roulette: str = "eta"
 
     @property
     def bsdf(self) -> bsdf.BsdfConfig:
@@ -104,13 +109,14 @@ class PathState(NamedTuple):
     signature: Array  # () uint32 hash of the path's discrete structure so far
     lobe_w: Array  # (3,) lobe weights used at the last vertex (zero before the first)
     touched: Array  # () uint32 bit m set once the path has hit material m (m < 32)
+    eta_scale: Array  # () product of (eta_l / eta_v)^2 over the path's refractions (stop-gradient)
 
 
 def start_state(o: Array, d: Array) -> PathState:
     """The state of a new camera path with ray ``o + t d``."""
     zero3 = jnp.zeros(3, jnp.float32)
     return PathState(o, d, jnp.ones(3, jnp.float32), zero3, jnp.asarray(True), o, jnp.float32(0.0),
-                     jnp.uint32(0), zero3, jnp.uint32(0))
+                     jnp.uint32(0), zero3, jnp.uint32(0), jnp.float32(1.0))
 
 
 def _structure_code(hit_kind: Array, hit_index: Array, nee: Array, light_branch: Array,
@@ -212,8 +218,12 @@ def bounce(
     beta = beta * weight
     alive = scatter & (smp.pdf > 0.0)
 
-    # Russian roulette on the stop-gradient throughput.
-    q = jnp.clip(max3(jax.lax.stop_gradient(beta)), 0.05, 1.0)
+    # Russian roulette on the stop-gradient throughput. Radiance entering glass of index n is
+    # scaled by about (1 - F) / n^2 and leaving it by n^2; eta_scale undoes that factor so that
+    # paths inside glass are not killed for it (they carry the light that leaves it).
+    eta_scale = s.eta_scale * smp.eta_scale
+    rr_beta = jax.lax.stop_gradient(beta) * (eta_scale if cfg.roulette == "eta" else 1.0)
+    q = jnp.clip(max3(rr_beta), 0.05, 1.0)
     roulette = i >= cfg.rr_depth
     alive = alive & jnp.where(roulette, u[6] < q, True)
     beta = jnp.where(roulette, beta / q, beta)
@@ -227,7 +237,7 @@ def bounce(
     signature = jnp.where(s.alive, hash32(s.signature ^ hash32(code)), s.signature)
     bit = jnp.left_shift(jnp.uint32(1), jnp.minimum(hit.material, 31).astype(jnp.uint32))
     touched = jnp.where(s.alive & hit.found, s.touched | bit, s.touched)
-    return PathState(o, d, beta, radiance, alive, hit.p, smp.pdf, signature, lobe_w, touched)
+    return PathState(o, d, beta, radiance, alive, hit.p, smp.pdf, signature, lobe_w, touched, eta_scale)
 
 
 def trace(
