@@ -40,9 +40,12 @@ def _sample_batch(v, mat, u, cfg=CFG):
     return s.direction, s.pdf, s.f
 
 
-@jax.jit
-def _pdf_batch(v, mat, dirs):
-    return jax.vmap(lambda l: bsdf.pdf(v, l, N_UP, N_UP, mat, CFG))(dirs)
+@partial(jax.jit, static_argnums=3)
+def _pdf_batch(v, mat, dirs, cfg=CFG):
+    return jax.vmap(lambda l: bsdf.pdf(v, l, N_UP, N_UP, mat, cfg))(dirs)
+
+
+SAMPLING = [BsdfConfig(dielectric_sampling="microfacet"), BsdfConfig(dielectric_sampling="macro")]
 
 
 @jax.jit
@@ -65,29 +68,41 @@ CHI2_CASES = [
     (75.0, False, 0.0, 0.8, 40.0, 0.0, 1.0),   # opaque glossy at grazing incidence
     (20.0, True, 0.2, 1.0, 15.0, 0.9, 2.0),    # dense glass with a diffuse coat, inside
 ]
-ALPHA_FAMILY = 0.01 / len(CHI2_CASES)
+ALPHA_FAMILY = 0.01 / (len(CHI2_CASES) * len(SAMPLING))
 
 
+@pytest.mark.parametrize("cfg", SAMPLING, ids=lambda c: c.dielectric_sampling)
 @pytest.mark.parametrize("case", CHI2_CASES, ids=lambda c: f"th{c[0]:.0f}{'in' if c[1] else 'out'}a{c[4]:.0f}n{c[6]}")
-def test_chi2_three_lobe_sampling_matches_pdf(case):
+def test_chi2_three_lobe_sampling_matches_pdf(case, cfg):
+    """Both ways of sampling a dielectric (microfacet first, lobe at the macro normal first)."""
     th, inside, kd, ks, alpha, kt, ior = case
     v = direction(th, inside)
     mat = material(kd, ks, alpha, kt, ior)
     pval, integral, stat, dof = run_chi2(
-        lambda u: _sample_batch(v, mat, u)[:2], lambda d: _pdf_batch(v, mat, d), n=400_000
+        lambda u: _sample_batch(v, mat, u, cfg)[:2], lambda d: _pdf_batch(v, mat, d, cfg), n=400_000
     )
     assert integral <= 1.0 + 5e-3, f"pdf integrates to {integral}"
     assert pval > ALPHA_FAMILY, f"chi2={stat:.1f} dof={dof} p={pval:.2e}"
 
 
-def test_sampled_pdf_equals_pdf_function():
-    v = direction(35.0, True)
-    mat = material(0.2, 1.0, 30.0, 1.0, 1.5)
+@pytest.mark.parametrize("cfg", SAMPLING, ids=lambda c: c.dielectric_sampling)
+@pytest.mark.parametrize("inside", [True, False])
+def test_sampled_pdf_equals_pdf_function(cfg, inside):
+    """The pdf a sample reports is pdf() of its direction (microfacet-first sampling: the
+    reflection probability at the sampled m equals the one at the direction's half vector), and
+    f is evaluate() of it."""
+    v = direction(35.0, inside)
+    mat = material(0.2, 0.8, 30.0, 1.0, 1.5)
     u = jax.random.uniform(jax.random.PRNGKey(3), (20000, 3))
-    d, p, _ = _sample_batch(v, mat, u)
-    p2 = _pdf_batch(v, mat, d)
+    d, p, f = _sample_batch(v, mat, u, cfg)
+    p2 = _pdf_batch(v, mat, d, cfg)
     ok = np.asarray(p) > 0
-    np.testing.assert_allclose(np.asarray(p)[ok], np.asarray(p2)[ok], rtol=1e-5)
+    assert ok.mean() > 0.5
+    # pdf() rebuilds the half vector from l in float32: near the critical angle, where F(v.m)
+    # is steep, that moves the reflection probability by up to a few 1e-4 (measured 3.4e-4).
+    np.testing.assert_allclose(np.asarray(p)[ok], np.asarray(p2)[ok], rtol=1e-3)
+    f2 = np.asarray(_eval_batch(v, mat, d))
+    np.testing.assert_allclose(np.asarray(f)[ok], f2[ok], rtol=1e-4, atol=1e-7)  # float32 rounding (3e-5 seen)
 
 
 @pytest.mark.parametrize("kind", ["phong", "beckmann", "ggx"])
@@ -277,16 +292,41 @@ def test_zero_scattering_material_gives_invalid_sample():
 
 
 def test_lobe_weights_sum_to_one_and_follow_fresnel():
+    macro = BsdfConfig(dielectric_sampling="macro")
     mat = material(0.5, 1.0, 20.0, 1.0, 1.5)
-    w_normal = np.asarray(bsdf.lobe_weights(direction(0.0), N_UP, N_UP, mat, CFG))
-    w_grazing = np.asarray(bsdf.lobe_weights(direction(85.0), N_UP, N_UP, mat, CFG))
+    w_normal = np.asarray(bsdf.lobe_weights(direction(0.0), N_UP, N_UP, mat, macro))
+    w_grazing = np.asarray(bsdf.lobe_weights(direction(85.0), N_UP, N_UP, mat, macro))
     np.testing.assert_allclose(w_normal.sum(), 1.0, rtol=1e-6)
     assert w_grazing[1] > w_normal[1]  # more reflection at grazing angles (Fresnel)
-    w_tir = np.asarray(bsdf.lobe_weights(direction(60.0, True), N_UP, N_UP, mat, CFG))
+    w_tir = np.asarray(bsdf.lobe_weights(direction(60.0, True), N_UP, N_UP, mat, macro))
     # Inside beyond the critical angle the macro Fresnel is 1, but the transmission lobe keeps
     # its floor: rough microfacets still refract there.
     np.testing.assert_allclose(w_tir[2], bsdf.bsdf.TRANSMIT_FLOOR / (0.5 + 1.0 + bsdf.bsdf.TRANSMIT_FLOOR),
                                rtol=1e-6)
+    # Microfacet first: one weight for both microfacet lobes, split at m by Fresnel there.
+    micro = BsdfConfig(dielectric_sampling="microfacet")
+    w_micro = np.asarray(bsdf.lobe_weights(direction(0.0), N_UP, N_UP, mat, micro))
+    np.testing.assert_allclose(w_micro, [w_normal[0], w_normal[1] + w_normal[2], 0.0], rtol=1e-6)
+
+
+@pytest.mark.parametrize("inside", [False, True])
+def test_microfacet_first_reflects_with_fresnel_at_m(inside):
+    """With Kd = 0 and Ks = 1 the probability of a reflection, given m, is F(v.m): the fraction
+    of reflected samples equals the mean of F(v.m) over the sampled microfacets (4.5 binomial
+    standard errors), beyond the critical angle from inside too."""
+    mat = material(0.0, 1.0, 20.0, 1.0, 1.5)
+    v = direction(50.0 if inside else 30.0, inside)
+    cfg = BsdfConfig(dielectric_sampling="microfacet")
+    n = 200_000
+    u = jax.random.uniform(jax.random.PRNGKey(11), (n, 3))
+    smp = jax.jit(jax.vmap(lambda uu: bsdf.sample(v, N_UP, N_UP, mat, uu, cfg)))(u)
+    p_reflect = np.asarray(smp.weights[:, 1])
+    reflected = np.asarray(smp.lobe) == bsdf.REFLECT
+    mean_p = p_reflect.mean()
+    assert 0.0 < mean_p < 1.0
+    assert abs(reflected.mean() - mean_p) < 4.5 * math.sqrt(mean_p * (1 - mean_p) / n)
+    # Each sample's weights are (0, F(v.m), 1 - F(v.m)) at its own microfacet.
+    np.testing.assert_allclose(np.asarray(smp.weights).sum(axis=1), 1.0, rtol=1e-6)
 
 
 def test_phong_smith_table_matches_its_integral():

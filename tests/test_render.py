@@ -229,3 +229,38 @@ def test_russian_roulette_keeps_the_expected_value():
         m, s = tiles[name]
         z = np.abs(m - m0) / np.sqrt(s * s + s0 * s0 + 1e-12)
         assert z.max() < bound, (name, float(z.max()), bound)
+
+
+def test_microfacet_first_sampling_keeps_the_expected_value():
+    """Microfacet-first dielectric sampling against the default lobe choice at the macro normal:
+    same expected image, light sampling and MIS included (their pdfs weigh the lobes at the
+    light direction's own half vector). Rough glass (alpha 40, ior 1.5) in a furnace whose
+    inner sphere is lit by a small bright light, so that reflections of the light on the glass
+    come from both strategies. Replicates and bound as in the roulette test above."""
+    from scipy import stats
+
+    reps, spp = 8, 16
+    scene = parse_scene({
+        "film": {"width": 24, "height": 24},
+        "camera": {"eye": [0.0, 0.0, 2.5], "target": [0.0, 0.0, 0.0], "up": [0, 1, 0], "fov": 40.0},
+        "render": {"spp": spp, "max_depth": 8, "seed": 0, "fresnel": "exact"},
+        "materials": {"glass": {"Kd": 0.0, "Ks": 1.0, "alpha": 40.0, "Kt": [0.8, 0.6, 0.4], "ior": 1.5},
+                      "sky": {"emission": 0.5}, "lamp": {"emission": 40.0}},
+        "shapes": [
+            {"type": "sphere", "center": [0, 0, 0], "radius": 1.0, "material": "glass"},
+            {"type": "sphere", "center": [1.2, 1.5, 1.5], "radius": 0.25, "material": "lamp"},
+            {"type": "sphere", "center": [0, 0, 0], "radius": 8.0, "material": "sky"},
+        ],
+    })
+    tiles = {}
+    for mode in ("macro", "microfacet"):
+        r = Renderer(scene)
+        r.cfg = r.cfg._replace(dielectric_sampling=mode)
+        imgs = np.stack([r.render(spp, seed=300 + k)[0] for k in range(reps)])
+        assert np.all(np.isfinite(imgs))
+        t = imgs.reshape(reps, 4, 6, 4, 6, 3).mean(axis=(2, 4))
+        tiles[mode] = (t.mean(0), t.std(0, ddof=1) / math.sqrt(reps))
+    (m0, s0), (m1, s1) = tiles["macro"], tiles["microfacet"]
+    bound = stats.t.ppf(1.0 - 1e-4 / (2 * 4 * 4 * 3), df=2 * (reps - 1))
+    z = np.abs(m1 - m0) / np.sqrt(s1 * s1 + s0 * s0 + 1e-12)
+    assert z.max() < bound, (float(z.max()), bound)

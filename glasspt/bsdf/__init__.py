@@ -5,6 +5,7 @@ from .bsdf import (
     REFLECT,
     TRANSMIT,
     BsdfConfig,
+    direction_weights,
     Sample,
     SurfaceMaterial,
     eval_and_pdf,
@@ -17,5 +18,5 @@ from .eta import compute_eta
 
 __all__ = [
     "DIFFUSE", "REFLECT", "TRANSMIT", "BsdfConfig", "Sample", "SurfaceMaterial",
-    "compute_eta", "eval_and_pdf", "evaluate", "lobe_weights", "pdf", "sample",
+    "compute_eta", "direction_weights", "eval_and_pdf", "evaluate", "lobe_weights", "pdf", "sample",
 ]

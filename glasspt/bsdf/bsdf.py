@@ -20,13 +20,19 @@ single pair of unit directions (vmap them for batches). Conventions:
   integrator along segments inside the medium.
 - The lobe is picked with probabilities proportional to the magnitudes of the lobes:
   mean(Kd), mean(Ks) (times F for a dielectric) and max(1 - F, 0.1) for a dielectric's
-  transmission (F is taken at the macro normal, where it is 1 beyond the critical angle even
-  though a rough surface still refracts there).
+  transmission, F at the macro normal (the default, ``"macro"``: F there is 1 beyond the
+  critical angle although a rough surface still refracts, hence the 0.1). With microfacet-first
+  sampling (``BsdfConfig.dielectric_sampling = "microfacet"``) a dielectric's two microfacet
+  lobes share one weight; the sampler draws m first and then reflects with probability
+  ``Ks F(v.m) / (Ks F(v.m) + 1 - F(v.m))``, and the pdf of a direction uses that probability
+  at the direction's own half vector.
   Those probabilities are stop-gradient values, detached from the material *and* from the
-  geometry (v, n) they are computed at: f |l.n| / pdf is an unbiased estimate for any fixed
+  geometry (v, n, m) they are computed at: f |l.n| / pdf is an unbiased estimate for any fixed
   weights, so its derivative with the weights held fixed is an unbiased derivative, and no
   derivative flows through the discrete choice. :func:`pdf` is the matching mixture,
-  :func:`evaluate` the sum of the lobes.
+  :func:`evaluate` the sum of the lobes. An array of weights (3,) passed as ``select`` is used
+  as the probabilities at the direction in question (the integrator replays the ones a path
+  used, ``Sample.weights``, that way).
 - Total internal reflection: when the Snell radicand 1 - eta^2 (1 - (v.m)^2) is negative the
   transmission lobe reflects about m. The sampler, pdf and eval make that same test.
 - Sampled directions are *attached*: they are differentiable functions of ``alpha`` and ``ior``
@@ -50,11 +56,23 @@ from .eta import compute_eta
 DIFFUSE, REFLECT, TRANSMIT = 0, 1, 2
 
 
+DIELECTRIC_SAMPLING = ("microfacet", "macro")
+
+
 class BsdfConfig(NamedTuple):
-    """Static (compile-time) choices of models."""
+    """Static (compile-time) choices of models.
+
+    ``dielectric_sampling`` is how a dielectric's sampler splits reflection from refraction:
+    ``"microfacet"`` draws the microfacet normal m first and then reflects with probability
+    ``Ks F(v.m) / (Ks F(v.m) + 1 - F(v.m))`` (mean Ks), so f/pdf carries no Fresnel ratio;
+    ``"macro"`` (the default: the more efficient of the two on scene1, scene2 and sky_glass, see
+    the README's Speed section) picks the lobe with weights from F at the macro normal
+    (transmission at least :data:`TRANSMIT_FLOOR`) before m is drawn.
+    """
 
     ndf: str = "phong"
     fresnel: str = "schlick"
+    dielectric_sampling: str = "macro"
 
 
 class SurfaceMaterial(NamedTuple):
@@ -75,6 +93,8 @@ class Sample(NamedTuple):
     # () int32 discrete outcome: lobe + 3 * refracted (not TIR) + 6 * valid + 12 * basis branch
     # (which of the two tangent frames of mathutil.orthonormal_basis mapped u to a direction)
     structure: Array
+    weights: Array  # (3,) (diffuse, reflect, transmit) probabilities of the pdf at the sampled l; passed back
+    # as ``select`` they make the same lobe choice and the same pdf
     # () (eta_l / eta_v)^2 for a refraction, 1 otherwise (stop-gradient): the factor by which
     # radiance-mode transport scales a path's throughput in crossing the surface, which pbrt-v4's
     # etaScale accumulates for Russian roulette
@@ -101,19 +121,59 @@ def _dielectric_f(cos_v: Array, fr_: _Frame, cfg: BsdfConfig) -> Array:
 
 
 def lobe_weights(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial, cfg: BsdfConfig) -> Array:
-    """Selection probabilities (3,) of (diffuse, reflect, transmit); all zero if nothing scatters."""
+    """Selection probabilities (3,) of (diffuse, reflect, transmit) at the macro normal; all zero
+    if nothing scatters. With microfacet-first dielectric sampling the second entry is the whole
+    microfacet lobe (reflection and transmission, split at the sampled m) and the third is 0."""
     return _lobe_weights(v, _frame(v, ng, ns, mat), mat, cfg)
 
 
-def _select_weights(v, ng, ns, fm: _Frame, mat: SurfaceMaterial,
-                    select: SurfaceMaterial | Array | None, cfg: BsdfConfig) -> Array:
-    """The lobe weights to use: ``select`` itself if it is an array of weights (3,), else those
-    of the material ``select`` (held fixed while ``mat`` varies), else those of ``mat``."""
-    if select is None:
-        return _lobe_weights(v, fm, mat, cfg)
-    if not isinstance(select, SurfaceMaterial):
+def _reflect_probability(v: Array, m: Array, ng: Array, sel: SurfaceMaterial, cfg: BsdfConfig) -> Array:
+    """Probability () that the microfacet lobe reflects about ``m`` rather than refracts, with the
+    material ``sel`` (stop-gradient): ``ks F / (ks F + 1 - F)``, F the dielectric Fresnel term
+    at v.m and ks = mean(Ks); 1 under total internal reflection and for opaque materials."""
+    sel = jax.lax.stop_gradient(sel)
+    vm = jax.lax.stop_gradient(dot(v, m))
+    eta_v, eta_l = compute_eta(v, ng, sel.ior)
+    f = fr.dielectric(vm, eta_v, eta_l, cfg.fresnel)
+    r = mean3(sel.Ks) * f
+    total = r + (1.0 - f)
+    p = jnp.where(total > 0.0, r / jnp.where(total > 0.0, total, 1.0), 1.0)
+    return jnp.where(max3(sel.Kt) > 0.0, p, 1.0)
+
+
+def _split(w: Array, p_reflect: Array) -> Array:
+    """Lobe weights (3,) with the microfacet lobe's weight ``w[1]`` split into reflection and
+    transmission by ``p_reflect``."""
+    return jnp.stack([w[0], w[1] * p_reflect, w[1] * (1.0 - p_reflect)])
+
+
+def _select_weights(v, ng, ns, fm: _Frame, mat: SurfaceMaterial, select: SurfaceMaterial | Array | None,
+                    cfg: BsdfConfig, m: Array) -> Array:
+    """The (diffuse, reflect, transmit) probabilities (3,) that a sample reflecting or refracting
+    about microfacet ``m`` is chosen with: ``select`` itself if it is an array of such weights,
+    else those of the material ``select`` (held fixed while ``mat`` varies), else those of
+    ``mat`` (stop-gradient). ``m`` matters only to microfacet-first dielectric sampling."""
+    if select is not None and not isinstance(select, SurfaceMaterial):
         return jax.lax.stop_gradient(jnp.asarray(select))
-    return _lobe_weights(v, _frame(v, ng, ns, select), select, cfg)
+    sel = mat if select is None else select
+    sfm = fm if select is None else _frame(v, ng, ns, select)
+    w = _lobe_weights(v, sfm, sel, cfg)
+    if cfg.dielectric_sampling == "macro":
+        return w
+    return jax.lax.stop_gradient(_split(w, _reflect_probability(v, m, ng, sel, cfg)))
+
+
+def _eval_microfacet(g: "_Geometry") -> Array:
+    """The microfacet a direction l reflects or refracts about: the reflection half vector on
+    V's side, the transmission one on the far side (stop-gradient: it only picks weights)."""
+    return jax.lax.stop_gradient(jnp.where(g.same_side, g.h, g.ht))
+
+
+def direction_weights(v: Array, l: Array, ng: Array, ns: Array, mat: SurfaceMaterial, cfg: BsdfConfig,
+                      select: SurfaceMaterial | Array | None = None) -> Array:
+    """The lobe probabilities (3,) that :func:`pdf` uses at direction ``l`` (``select`` as there)."""
+    fm = _frame(v, ng, ns, mat)
+    return _select_weights(v, ng, ns, fm, mat, select, cfg, _eval_microfacet(_geometry(v, l, ng, fm)))
 
 
 TRANSMIT_FLOOR = 0.1
@@ -128,6 +188,8 @@ def _lobe_weights(v: Array, fm: _Frame, mat: SurfaceMaterial, cfg: BsdfConfig) -
     w_d = mean3(mat.Kd)
     w_s = mean3(mat.Ks) * jnp.where(fm.dielectric, f, 1.0)
     w_t = jnp.where(fm.dielectric, jnp.maximum(1.0 - f, TRANSMIT_FLOOR), 0.0)
+    if cfg.dielectric_sampling == "microfacet":
+        w_s, w_t = w_s + w_t, jnp.zeros_like(w_t)
     w = jax.lax.stop_gradient(jnp.stack([w_d, w_s, w_t]))
     total = w[0] + w[1] + w[2]
     return safe_div(w, total)
@@ -136,6 +198,7 @@ def _lobe_weights(v: Array, fm: _Frame, mat: SurfaceMaterial, cfg: BsdfConfig) -
 class _Geometry(NamedTuple):
     cos_v: Array
     cos_l: Array
+    same_side: Array  # l on V's side of the geometric surface
     reflect_ok: Array  # l on V's side of both normals
     h: Array  # reflection half vector
     transmit_ok: Array  # l on the far side, dielectric, valid generalised half vector
@@ -160,7 +223,7 @@ def _geometry(v: Array, l: Array, ng: Array, fm: _Frame) -> _Geometry:
         (~same_side) & fm.dielectric & (cos_v > 0.0) & (cos_l < 0.0) & (vh > 0.0) & (lh < 0.0) & not_tir
     )
     denom = (fm.eta_l * lh + fm.eta_v * vh) ** 2
-    return _Geometry(cos_v, cos_l, reflect_ok, h, transmit_ok, ht, vh, lh, denom)
+    return _Geometry(cos_v, cos_l, same_side, reflect_ok, h, transmit_ok, ht, vh, lh, denom)
 
 
 def _tir_at(vh: Array, fm: _Frame) -> Array:
@@ -215,12 +278,14 @@ def pdf(v: Array, l: Array, ng: Array, ns: Array, mat: SurfaceMaterial, cfg: Bsd
         select: SurfaceMaterial | Array | None = None) -> Array:
     """Solid-angle density of :func:`sample` producing ``l`` (the lobe mixture), scalar.
 
-    ``select`` is the material whose lobe weights pick the lobe (default ``mat``), or the weights
-    (3,) themselves, as from :func:`lobe_weights`; it must be what the sampler was given.
+    ``select`` is the material whose lobe weights pick the lobe (default ``mat``), or the
+    probabilities (3,) themselves, as from :func:`direction_weights` or ``Sample.weights``; it
+    must be what the sampler was given.
     """
     fm = _frame(v, ng, ns, mat)
-    w = _select_weights(v, ng, ns, fm, mat, select, cfg)
-    return _pdf(v, l, fm, mat, cfg, _geometry(v, l, ng, fm), w)
+    g = _geometry(v, l, ng, fm)
+    w = _select_weights(v, ng, ns, fm, mat, select, cfg, _eval_microfacet(g))
+    return _pdf(v, l, fm, mat, cfg, g, w)
 
 
 def eval_and_pdf(v, l, ng, ns, mat: SurfaceMaterial, cfg: BsdfConfig,
@@ -228,7 +293,7 @@ def eval_and_pdf(v, l, ng, ns, mat: SurfaceMaterial, cfg: BsdfConfig,
     """Both f(v, l) and pdf(v, l), sharing the geometry (what next-event estimation needs)."""
     fm = _frame(v, ng, ns, mat)
     g = _geometry(v, l, ng, fm)
-    w = _select_weights(v, ng, ns, fm, mat, select, cfg)
+    w = _select_weights(v, ng, ns, fm, mat, select, cfg, _eval_microfacet(g))
     return _evaluate(v, l, ng, fm, mat, cfg, g), _pdf(v, l, fm, mat, cfg, g, w)
 
 
@@ -243,8 +308,6 @@ def sample(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial, u: Array, cfg: 
     surface, a back-facing microfacet, or a material that scatters nothing).
     """
     fm = _frame(v, ng, ns, mat)
-    w = _select_weights(v, ng, ns, fm, mat, select, cfg)
-    lobe = jnp.where(u[0] < w[0], DIFFUSE, jnp.where(u[0] < w[0] + w[1], REFLECT, TRANSMIT))
     phi = 2.0 * math.pi * u[2]
 
     r = jnp.sqrt(u[1])
@@ -252,6 +315,9 @@ def sample(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial, u: Array, cfg: 
 
     cos_m, sin_m = ndf.sample_cos_theta(u[1], mat.alpha, cfg.ndf)
     m = to_world(jnp.stack([sin_m * jnp.cos(phi), sin_m * jnp.sin(phi), cos_m]), fm.n)
+    # The microfacet is drawn before the lobe: microfacet-first sampling chooses at m.
+    w = _select_weights(v, ng, ns, fm, mat, select, cfg, jax.lax.stop_gradient(m))
+    lobe = jnp.where(u[0] < w[0], DIFFUSE, jnp.where(u[0] < w[0] + w[1], REFLECT, TRANSMIT))
     vm = dot(v, m)
     l_reflect = reflect(v, m)
     eta = fm.eta_v / fm.eta_l
@@ -263,6 +329,10 @@ def sample(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial, u: Array, cfg: 
     l = normalize(l)
     g = _geometry(v, l, ng, fm)
     f = _evaluate(v, l, ng, fm, mat, cfg, g)
+    # The mixture pdf weighs each lobe at l's own microfacet. For a microfacet lobe that is m;
+    # a diffuse direction has its own half vector (and the same diffuse weight, so replaying
+    # these weights makes the same choice).
+    w = jnp.where(lobe == DIFFUSE, _select_weights(v, ng, ns, fm, mat, select, cfg, _eval_microfacet(g)), w)
     p = _pdf(v, l, fm, mat, cfg, g, w)
     # A refraction must land on the far side and a reflection on V's side; a direction that
     # crossed over (possible through steep microfacets) is discarded, never re-labelled.
@@ -274,4 +344,4 @@ def sample(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial, u: Array, cfg: 
                  + 12 * branch.astype(jnp.int32))
     eta_scale = jnp.where(refracted & valid, jax.lax.stop_gradient((fm.eta_l / fm.eta_v) ** 2), 1.0)
     return Sample(l, jnp.where(valid, f, 0.0), jnp.where(valid, p, 0.0), lobe.astype(jnp.int32),
-                  structure.astype(jnp.int32), eta_scale)
+                  structure.astype(jnp.int32), w, eta_scale)

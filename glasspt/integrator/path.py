@@ -53,13 +53,14 @@ class TraceConfig(NamedTuple):
     ndf: str = "phong"
     fresnel: str = "schlick"
     light_select: str = "power"  # power | uniform (see glasspt.lights.table)
+    dielectric_sampling: str = "macro"  # macro | microfacet (see glasspt.bsdf.BsdfConfig)
     # Russian roulette's survival probability: "eta" max3(beta * eta_scale) (the throughput with
     # the eta^2 factors of its refractions divided out, as pbrt-v4), "throughput" max3(beta)
     roulette: str = "eta"
 
     @property
     def bsdf(self) -> bsdf.BsdfConfig:
-        return bsdf.BsdfConfig(self.ndf, self.fresnel)
+        return bsdf.BsdfConfig(self.ndf, self.fresnel, self.dielectric_sampling)
 
 
 def mis_weight(p_this: Array, p_other: Array, mode: str) -> Array:
@@ -107,7 +108,9 @@ class PathState(NamedTuple):
     prev_p: Array
     prev_pdf: Array
     signature: Array  # () uint32 hash of the path's discrete structure so far
-    lobe_w: Array  # (3,) lobe weights used at the last vertex (zero before the first)
+    # (2, 3) lobe probabilities used at the last vertex (zero before the first): those the BSDF
+    # sample was chosen with, and those of the light sample's MIS pdf
+    lobe_w: Array
     touched: Array  # () uint32 bit m set once the path has hit material m (m < 32)
     eta_scale: Array  # () product of (eta_l / eta_v)^2 over the path's refractions (stop-gradient)
 
@@ -116,7 +119,7 @@ def start_state(o: Array, d: Array) -> PathState:
     """The state of a new camera path with ray ``o + t d``."""
     zero3 = jnp.zeros(3, jnp.float32)
     return PathState(o, d, jnp.ones(3, jnp.float32), zero3, jnp.asarray(True), o, jnp.float32(0.0),
-                     jnp.uint32(0), zero3, jnp.uint32(0), jnp.float32(1.0))
+                     jnp.uint32(0), jnp.zeros((2, 3), jnp.float32), jnp.uint32(0), jnp.float32(1.0))
 
 
 def _structure_code(hit_kind: Array, hit_index: Array, nee: Array, light_branch: Array,
@@ -151,9 +154,10 @@ def bounce(
     on entry stays as it is (its rays are the inactive o = d = 0). ``sel_mats``, if given, is
     the material table whose lobe weights make the lobe choices (finite differences hold it at
     the base point so that no choice flips); by default ``mats`` itself (stop-gradient).
-    ``frozen_w`` (3,), if given, replaces the lobe weights at this vertex altogether (finite
-    differences pass the weights the base point's path used, which is what the derivative holds
-    fixed). The weights used are returned in ``lobe_w``.
+    ``frozen_w`` (2, 3), if given, replaces the lobe probabilities at this vertex altogether
+    (finite differences pass the ones the base point's path used, which is what the derivative
+    holds fixed): row 0 chooses the BSDF sample's lobe, row 1 weighs the light sample's MIS pdf.
+    The probabilities used are returned in ``lobe_w``.
     """
     use_nee = cfg.mis != "bsdf" and lights.count > 0
     bcfg = cfg.bsdf
@@ -164,8 +168,12 @@ def bounce(
     if frozen_w is None:
         select_mat = mat if sel_mats is None else _material(sel_mats, hit.material)
         lobe_w = bsdf.lobe_weights(-s.d, hit.ng, hit.ns, select_mat, bcfg)
+        # Macro lobe choice: one set of weights for the vertex. Microfacet first: the weights
+        # depend on the microfacet, so the BSDF computes them from the selecting material.
+        select_smp = select_nee = lobe_w if bcfg.dielectric_sampling == "macro" else select_mat
     else:
-        lobe_w = jax.lax.stop_gradient(frozen_w)
+        select_smp, select_nee = jax.lax.stop_gradient(frozen_w[0]), jax.lax.stop_gradient(frozen_w[1])
+        lobe_w = select_smp
     # Where the material scatters nothing (a light, a black surface) its alpha and ior reach
     # nothing either; holding them makes their derivative exactly 0 there, not 0 * NaN from the
     # unused lobes' geometry (found on scene1: the light's alpha and ior, reverse mode).
@@ -206,14 +214,17 @@ def bounce(
         o_shadow = jnp.where(scatter, offset_origin(hit.p, hit.ng, wl), 0.0)
         shadow = closest_hit(geo, backend, o_shadow, jnp.where(scatter, wl, 0.0))
         visible = light_visible(ls, shadow)
-        f, p_bsdf = bsdf.eval_and_pdf(v, wl, hit.ng, hit.ns, mat, bcfg, lobe_w)
+        w_nee = (bsdf.direction_weights(v, wl, hit.ng, hit.ns, mat, bcfg, select_nee)
+                 if isinstance(select_nee, bsdf.SurfaceMaterial) else select_nee)
+        f, p_bsdf = bsdf.eval_and_pdf(v, wl, hit.ng, hit.ns, mat, bcfg, w_nee)
         w = mis_weight(ls.pdf, p_bsdf, cfg.mis)
         contrib = beta * f * jnp.abs(dot(wl, hit.ns)) * ls.radiance * safe_div(w, ls.pdf, eps=1e-30)
         nee_on = scatter & visible & (ls.pdf > 0.0)
         nee_counts = nee_on & (max3(f) > 0.0)
         radiance = radiance + jnp.where(nee_on, contrib, 0.0)
 
-    smp = bsdf.sample(v, hit.ng, hit.ns, mat, u[3:6], bcfg, lobe_w)
+    smp = bsdf.sample(v, hit.ng, hit.ns, mat, u[3:6], bcfg, select_smp)
+    used_w = jnp.stack([smp.weights, w_nee if use_nee else smp.weights])
     weight = smp.f * safe_div(jnp.abs(dot(smp.direction, hit.ns)), smp.pdf, eps=1e-30)
     beta = beta * weight
     alive = scatter & (smp.pdf > 0.0)
@@ -237,7 +248,7 @@ def bounce(
     signature = jnp.where(s.alive, hash32(s.signature ^ hash32(code)), s.signature)
     bit = jnp.left_shift(jnp.uint32(1), jnp.minimum(hit.material, 31).astype(jnp.uint32))
     touched = jnp.where(s.alive & hit.found, s.touched | bit, s.touched)
-    return PathState(o, d, beta, radiance, alive, hit.p, smp.pdf, signature, lobe_w, touched, eta_scale)
+    return PathState(o, d, beta, radiance, alive, hit.p, smp.pdf, signature, used_w, touched, eta_scale)
 
 
 def trace(
@@ -257,7 +268,7 @@ def trace(
 
     The state's ``radiance`` (3,) is the radiance arriving at ``o`` from direction ``-d``, its
     ``signature`` names the path's discrete structure. With ``record_w`` the second value is the
-    (max_depth + 1, 3) lobe weights used at each vertex (else None); ``frozen_w`` of that shape
+    (max_depth + 1, 2, 3) lobe probabilities used at each vertex (else None); ``frozen_w`` of that shape
     makes the path use those weights instead (see :func:`bounce`).
 
     A fixed ``max_depth + 1`` bounces in a rolled ``fori_loop``: this form has reverse-mode
@@ -275,5 +286,5 @@ def trace(
             w_rec = w_rec.at[i].set(s.lobe_w)
         return s, w_rec
 
-    w0 = jnp.zeros((cfg.max_depth + 1, 3), jnp.float32) if record_w else None
+    w0 = jnp.zeros((cfg.max_depth + 1, 2, 3), jnp.float32) if record_w else None
     return jax.lax.fori_loop(0, cfg.max_depth + 1, body, (start_state(o, d), w0))

@@ -94,7 +94,7 @@ def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backe
     - ``"radiance"``: the (H*W, 3) sum of the ``passes`` samples of each pixel;
     - ``"signature"``: the (H*W,) uint32 sum over the pixel's samples of a hash of each path's
       discrete structure (see :meth:`Renderer.signatures`);
-    - ``"weights"``: (passes * H*W, max_depth + 1, 3) lobe weights of every path's vertices,
+    - ``"weights"``: (passes * H*W, max_depth + 1, 2, 3) lobe probabilities of every path's vertices,
       which ``frozen_w`` (same shape) takes back to replay the paths with those weights;
     - ``"touch"``: the (H*W,) int32 number of the pixel's samples whose path hit a material
       whose bit is set in ``bits`` (uint32, bit m for material m).
@@ -464,7 +464,7 @@ class Renderer:
         """Differentiable render: (H, W, 3) mean of ``spp`` samples as a JAX array.
 
         ``select`` fixes the material table that makes the discrete sampling choices (lobe and
-        light selection). ``frozen_w`` (spp * H * W, max_depth + 1, 3), from
+        light selection). ``frozen_w`` (spp * H * W, max_depth + 1, 2, 3), from
         :meth:`lobe_weights`, replays every path with the lobe weights of another render: the
         weights the derivative holds fixed. Finite differences pass both, so that at fixed
         random numbers the estimator is the function whose derivative autodiff computes.
@@ -478,7 +478,8 @@ class Renderer:
 
     def lobe_weights(self, materials: DeviceMaterials, spp: int, seed: int = 0,
                      select: DeviceMaterials | None = None) -> Array:
-        """(spp * H * W, max_depth + 1, 3) lobe weights at every vertex of every sample path.
+        """(spp * H * W, max_depth + 1, 2, 3) lobe probabilities at every vertex of every sample path
+        (the BSDF sample's, the light sample's MIS pdf's; see :func:`glasspt.integrator.path.bounce`).
 
         Path ``sample * H * W + pixel``; the order :meth:`render_jax` takes them back in.
         """
