@@ -157,8 +157,8 @@ class Scan:
             if (block == 1 and spacing <= FINEST_SPACING + 1e-12) or len(levels) >= MAX_LEVELS:
                 return theta, levels
             block = max(1, block // 2)
-            # The next window covers every candidate the noise leaves plausible (and two steps
-            # either side of the best), at half the spacing.
+            # The next window: two steps either side of the best, and every candidate of another
+            # basin that the noise leaves plausible, at half the spacing.
             a = min(grid[i] - 2.0 * spacing, grid[plausible].min() - spacing)
             b = max(grid[i] + 2.0 * spacing, grid[plausible].max() + spacing)
             a, b = max(lo, a), min(hi, b)
@@ -211,7 +211,8 @@ class Scan:
             u = self.coords.to_internal(theta)
             u[others] += steps[best]
             theta[others] = np.asarray(self.coords.to_theta(jnp.asarray(u, jnp.float32)), np.float64)[others]
-        plausible = basin | (loss <= loss[best] + cfg.scan_z * noise)
+        plausible = (~basin & (loss <= loss[best] + cfg.scan_z * noise))
+        plausible[best] = True
         return Level(block, grid.tolist(), loss.tolist(), total, float(grid[best]), float(z)), theta, plausible
 
     def _profile(self, theta, others, mean_a, mean_b, mean_j):
