@@ -178,10 +178,15 @@ def test_seed_streams_are_distinct_and_reproducible():
 
 
 def test_seed_streams_give_independent_renders(scene_file):
-    """Two streams' renders of the same pixels: their noise (render minus the mean of many)
-    is uncorrelated. For independent renders the sample correlation over N pixel-channels has
-    standard deviation 1 / sqrt(N); |rho| < 4 / sqrt(N) fails with probability 6e-5. The same
-    seed twice gives the same render (correlation 1)."""
+    """Two streams' renders of the same pixels have uncorrelated noise: with two further
+    independent renders c, d, the differences a - c and b - d have zero expected correlation
+    when the four seeds give independent renders (a shared seed would correlate them). Glass
+    renders have heavy-tailed pixel noise (a few bright paths), under which Pearson's
+    correlation scatters far more than 1 / sqrt(N); Spearman's rank correlation of independent
+    samples has standard deviation 1 / sqrt(N - 1) whatever the tails, so |rho| < 4 / sqrt(N)
+    fails with probability about 6e-5. The same seed twice gives the same render."""
+    from scipy.stats import spearmanr
+
     import glasspt
     from glasspt.integrator.render import Renderer
 
@@ -190,10 +195,10 @@ def test_seed_streams_give_independent_renders(scene_file):
     ids = np.arange(r.npix)
     render = lambda seed: np.asarray(r.render_pixels_jax(r.materials, ids, 8, seed), np.float64)  # noqa: E731
     a, b = render(seed_of(0, Stream.RESIDUAL, 0)), render(seed_of(0, Stream.JACOBIAN, 0))
-    mean = np.mean([render(seed_of(5, Stream.CHECK, i)) for i in range(6)], axis=0)
-    na, nb = (a - mean).reshape(-1), (b - mean).reshape(-1)
+    c, d = render(seed_of(0, Stream.CHECK, 0)), render(seed_of(0, Stream.WEIGHTS, 0))
+    na, nb = (a - c).reshape(-1), (b - d).reshape(-1)
     live = (np.abs(na) + np.abs(nb)) > 0
-    rho = np.corrcoef(na[live], nb[live])[0, 1]
+    rho = spearmanr(na[live], nb[live])[0]
     assert abs(rho) < 4.0 / np.sqrt(live.sum()), rho
     np.testing.assert_array_equal(render(seed_of(0, Stream.RESIDUAL, 0)), a)
 
@@ -428,17 +433,18 @@ def test_ior_column_is_the_mean_of_two_independent_differences(scene_file):
     target = np.full((ids.size, 3), 0.3, np.float32)
     w = np.ones((ids.size, 3), np.float32)
     seeds = (3, 11, 12)
-    res, jac, cross, _ = model.residual_jacobian(theta, sel, ids, target, w, seeds, 24, 8)
+    lo, hi = model.chunk, 2 * model.chunk  # two spp that are whole numbers of chunks
+    res, jac, cross, _ = model.residual_jacobian(theta, sel, ids, target, w, seeds, hi, lo)
     plain = lambda th, s, spp: (model.image(th, sel, ids, s, spp) - target).reshape(-1)  # noqa: E731
     th_h = theta + np.array([0.01, 0, 0, 0])
-    c = [(plain(th_h, s, 8) - plain(theta, s, 8)) / 0.01 for s in seeds[1:]]
+    c = [(plain(th_h, s, lo) - plain(theta, s, lo)) / 0.01 for s in seeds[1:]]
     mean = 0.5 * (c[0] + c[1])
     assert np.linalg.norm(mean) > 0
     np.testing.assert_allclose(jac[:, 0], mean, rtol=1e-3, atol=1e-3 * np.abs(mean).max())
     assert cross[0] == pytest.approx(float(c[0] @ c[1]), rel=1e-3)
-    np.testing.assert_allclose(res, plain(theta, 3, 24), rtol=1e-5, atol=1e-6)
-    assert not np.allclose(res, plain(theta, 3, 8), rtol=1e-3)
-    kt_fd = (plain(theta + np.array([0, 1e-3, 0, 0]), 11, 8) - plain(theta - np.array([0, 1e-3, 0, 0]), 11, 8)) / 2e-3
+    np.testing.assert_allclose(res, plain(theta, 3, hi), rtol=1e-5, atol=1e-6)
+    assert not np.allclose(res, plain(theta, 3, lo), rtol=1e-3)
+    kt_fd = (plain(theta + np.array([0, 1e-3, 0, 0]), 11, lo) - plain(theta - np.array([0, 1e-3, 0, 0]), 11, lo)) / 2e-3
     np.testing.assert_allclose(jac[:, 1], kt_fd, rtol=2e-2, atol=2e-2 * np.abs(kt_fd).max())
 
 
