@@ -1,6 +1,6 @@
 """Efficiency on the glass pixels of integrator variants, measured side by side.
 
-    flock /tmp/glasspt-cpu.lock python experiments/glass_efficiency.py scenes/scene1.toml \\
+    python experiments/glass_efficiency.py scenes/scene1.toml \\
         --variants roulette=throughput roulette=eta --size 128 --spp 64 --rounds 6
 
 Each variant is the scene's renderer with some :class:`~glasspt.integrator.path.TraceConfig`

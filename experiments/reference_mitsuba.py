@@ -1,6 +1,6 @@
 """glasspt against Mitsuba 3: every reference scene compared tile by tile, and the speed of both.
 
-    flock /work/heavy.lock python experiments/reference_mitsuba.py            # everything
+    python experiments/reference_mitsuba.py            # everything
     python experiments/reference_mitsuba.py --cases room,bunny --no-speed      # a subset
 
 Writes ``docs/img/reference/CASE.png`` (both mean images, pixel z, tile z) and
