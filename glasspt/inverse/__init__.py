@@ -65,9 +65,9 @@ def fit(scene: Scene | str | Path, target: str | Path, fit: list[str], *,
     t_scan = time.perf_counter()
     start, scan, scan_paths = stages.global_step(setup, config, progress)
     t_loop = time.perf_counter()
-    loop = stages.weighted_loop(setup, start, config, progress, history)
+    data, loop = stages.weighted_loop(setup, start, config, progress, history)
     t_end = time.perf_counter()
-    result = stages.summarise(setup, start, loop, scan, scan_paths, config, t_start)
+    result = stages.summarise(setup, data, start, loop, scan, scan_paths, config, t_start)
     result.extra["stage_s"] = {"inputs": t_scan - t_start, "global_step": t_loop - t_scan, "loop": t_end - t_loop,
                                "summary": time.perf_counter() - t_end}
     if out is not None:

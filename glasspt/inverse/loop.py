@@ -57,7 +57,7 @@ class LoopResult:
     spp: int = 0
     jacobian_spp: int = 0
     pixels: int = 0
-    paths: int = 0  # paths traced (forward mode's counted as one each)
+    paths: int = 0  # paths traced: per step the residuals', forward mode's (once) and ior's 3 differences' renders
 
 
 def step_spp(model: PixelModel, config: FitConfig, step: int) -> tuple[int, int]:
@@ -137,7 +137,7 @@ def run_loop(model: PixelModel, data: PixelData, coords: Coordinates, theta0: np
     cov_y = np.asarray(sol.stats["late_cov"], np.float64)
     spp, jac_spp = step_spp(model, config, config.ramp)
     n_steps = len(iterations)
-    paths = sum(m * (step_spp(model, config, i)[0] + 5 * step_spp(model, config, i)[1]) for i in range(n_steps))
+    paths = sum(m * (step_spp(model, config, i)[0] + 4 * step_spp(model, config, i)[1]) for i in range(n_steps))
     return LoopResult(value=value, steps={k: np.asarray(v, np.float64)[:int(sol.stats["late_steps"])]
                                               for k, v in sol.stats["late_aux"].items()},
                       late_steps=int(sol.stats["late_steps"]), iterate_cov=cov_y * np.outer(d, d),

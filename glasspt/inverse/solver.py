@@ -64,7 +64,6 @@ class _State(eqx.Module):
     yy_sum: Array
     n_late: Array
     full_run: Array
-    loss: Array
 
 
 class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
@@ -95,14 +94,14 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
                       search_state=self.search.init(y, f_info_struct),
                       late_aux=jax.tree_util.tree_map(zeros, aux_struct),
                       y_sum=jnp.zeros_like(y), yy_sum=jnp.zeros((y.size, y.size), y.dtype),
-                      n_late=jnp.int32(0), full_run=jnp.int32(0), loss=jnp.zeros((), y.dtype))
+                      n_late=jnp.int32(0), full_run=jnp.int32(0))
 
     def step(self, fn, y, args, options, state, tags):
         f_info, aux = self._linearise(fn, state.y_eval, args, state.step)
         size, _, _, search_state = self.search.step(state.step == 0, state.y_eval, state.y_eval, f_info, f_info,
                                                     state.search_state)
         descent_state = self.descent.query(state.y_eval, f_info, state.descent_state)
-        move, result = self.descent.step(size, descent_state)
+        move, _ = self.descent.step(size, descent_state)
         y_new = state.y_eval + move
         full_run = jnp.where(size >= 1.0, state.full_run + 1, 0)
         late = (state.n_late > 0) | ((state.step + 1 >= self.burn_in) & (full_run >= self.settle))
@@ -116,7 +115,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
                            search_state=search_state,
                            late_aux=jax.tree_util.tree_map(stack, state.late_aux, aux),
                            y_sum=keep(state.y_sum, y_new), yy_sum=keep(state.yy_sum, jnp.outer(y_new, y_new)),
-                           n_late=state.n_late + late.astype(jnp.int32), full_run=full_run, loss=loss)
+                           n_late=state.n_late + late.astype(jnp.int32), full_run=full_run)
         return y_new, new_state, aux
 
     def terminate(self, fn, y, args, options, state, tags):
@@ -125,7 +124,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     def postprocess(self, fn, y, aux, args, options, state, tags, result):
         n = jnp.maximum(state.n_late, 1)
         mean = state.y_sum / n
-        stats = {"late_steps": state.n_late, "late_mean": mean,
-                 "late_cov": state.yy_sum / n - jnp.outer(mean, mean), "late_aux": state.late_aux,
+        spread = (state.yy_sum / n - jnp.outer(mean, mean)) * n / jnp.maximum(n - 1, 1)  # sample covariance
+        stats = {"late_steps": state.n_late, "late_mean": mean, "late_cov": spread, "late_aux": state.late_aux,
                  "last": y}
         return mean, aux, stats

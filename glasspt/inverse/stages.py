@@ -157,22 +157,24 @@ def global_step(setup: Setup, config: FitConfig, progress) -> tuple[np.ndarray, 
     return theta, levels, scan.paths
 
 
-def weighted_loop(setup: Setup, theta: np.ndarray, config: FitConfig, progress, on_iteration) -> LoopResult:
-    """Inverse-variance weights at ``theta`` (:mod:`glasspt.inverse.weighting`), then the loop."""
+def weighted_loop(setup: Setup, theta: np.ndarray, config: FitConfig, progress, on_iteration
+                  ) -> tuple[PixelData, LoopResult]:
+    """Inverse-variance weights at ``theta`` (:mod:`glasspt.inverse.weighting`), then the loop;
+    returns the weighted pixels and the loop's result."""
     data = setup.data
     if config.weighted:
         data = data.with_weights(noise_weights(setup.model, data, theta, config.seed, config.weight_renders,
                                                config.weight_spp))
         if progress is not None:
             progress(f"weights: inverse variance from {config.weight_renders} renders of {config.weight_spp} spp")
-    setup.weighted_data = data
-    return run_loop(setup.model, data, setup.coords, theta, config, progress, on_iteration)
+    return data, run_loop(setup.model, data, setup.coords, theta, config, progress, on_iteration)
 
 
-def summarise(setup: Setup, start: np.ndarray, loop: LoopResult, scan: dict, scan_paths: int,
+def summarise(setup: Setup, data: PixelData, start: np.ndarray, loop: LoopResult, scan: dict, scan_paths: int,
               config: FitConfig, t_start: float) -> FitResult:
-    """Errors, the check render and the fitted film at the loop's estimate."""
-    data, model = setup.weighted_data, setup.model
+    """Errors, the check render and the fitted film at the loop's estimate (``data``: the
+    weighted pixels the loop ran on)."""
+    model, r = setup.model, setup.renderer
     value = loop.value
     cov = sandwich_covariance(loop.steps, model.pixels, value)
     stderr = np.sqrt(np.maximum(np.diag(cov), 0.0))
@@ -184,11 +186,11 @@ def summarise(setup: Setup, start: np.ndarray, loop: LoopResult, scan: dict, sca
     c = data.target.shape[-1]
     model_rows = np.asarray(luminance(jnp.asarray(check)))[..., None] if c == 1 else check
     check_loss = 0.5 * float(np.mean(((model_rows - data.target) * data.w) ** 2))
-    r = setup.renderer
     film = render_all(model, np.arange(r.npix), value, check_seed, 16).reshape(r.height, r.width, 3)
     fitted = np.asarray(luminance(jnp.asarray(film)))[..., None] if c == 1 else film
     averaged = [it for it in loop.iterations if it.averaged]
-    paths = scan_paths + loop.paths + data.count * (config.weight_renders * config.weight_spp + loop.jacobian_spp)
+    paths = (scan_paths + loop.paths + data.count * (config.weight_renders * config.weight_spp * config.weighted
+                                                     + loop.jacobian_spp) + 16 * r.npix)
     if loop.late_steps >= config.average:
         stop = f"mean of {loop.late_steps} averaged iterates after {len(loop.iterations)} steps"
     else:
