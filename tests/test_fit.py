@@ -313,9 +313,6 @@ def test_global_step_without_noise_spends_the_least_spp():
     assert all(lv.spp == 32 for lv in levels)
 
 
-_LINEAR = {}
-
-
 def _linear_fit(replicate: int, n_steps: int = 40):
     """The loop and its errors on a linear model with known noise: K = 300 pixels of one
     channel, r = X theta - y, y = X truth + target noise (s.d. 0.05, fixed per replicate) +

@@ -126,8 +126,9 @@ class Scan:
     """The scans of one fit's free iors (see the module docstring)."""
 
     def __init__(self, model: PixelModel, data: PixelData, coords: Coordinates, width: int, config: FitConfig,
-                 progress: Callable[[str], None] | None = None) -> None:
+                 progress: Callable[[str], None] | None = None, names: list[str] | None = None) -> None:
         self.model, self.data, self.coords, self.config, self.progress = model, data, coords, config, progress
+        self.names = names or [f"entry {k}" for k in range(len(coords.fields))]
         self.xy = np.stack([data.ids % width, data.ids // width], axis=1)
         self.width = width
         self.paths = 0
@@ -200,7 +201,7 @@ class Scan:
             best = int(np.argmin(loss))
             z, noise, basin = margin(loss, d_a, d_b, best)
             if self.progress is not None:
-                self.progress(f"scan {self._name(k)}: level {index + 1} (blocks of {block} px), {grid.size} values "
+                self.progress(f"scan {self.names[k]}: level {index + 1} (blocks of {block} px), {grid.size} values "
                               f"{grid[0]:.4f}..{grid[-1]:.4f} at {total} spp: best {grid[best]:.4f}, margin z {z:.1f}")
             if z >= cfg.scan_z or total * 2 > cfg.scan_max_spp:
                 break
@@ -235,6 +236,3 @@ class Scan:
             d_a[j] = 0.5 * np.sum(ra.reshape(units, -1) ** 2, axis=1)
             d_b[j] = 0.5 * np.sum(rb.reshape(units, -1) ** 2, axis=1)
         return loss, d_a, d_b, steps
-
-    def _name(self, k: int) -> str:
-        return getattr(self, "names", [f"entry {k}"] * (k + 1))[k]

@@ -147,8 +147,7 @@ def global_step(setup: Setup, config: FitConfig, progress) -> tuple[np.ndarray, 
     theta = setup.theta0.copy()
     if not config.global_step or not setup.scan_positions:
         return theta, {}, 0
-    scan = Scan(setup.model, setup.data, setup.coords, setup.renderer.width, config, progress)
-    scan.names = setup.names
+    scan = Scan(setup.model, setup.data, setup.coords, setup.renderer.width, config, progress, setup.names)
     levels = {}
     for k, positions in setup.scan_positions.items():
         others = [i for i, f in enumerate(setup.coords.fields) if f != "ior"]
