@@ -50,7 +50,7 @@ def make_target(scene, mats: list[str], size: int, spp: int, roi_spp: int, seed:
     n = max(1, roi_spp // ROI_SPP_PER_RENDER)
     acc = np.zeros((roi.size, 3), np.float64)
     for i in range(n):
-        acc += np.asarray(r.render_pixels_jax(r.materials, roi, ROI_SPP_PER_RENDER, seed + 2 + i), np.float64)
+        acc += np.asarray(r.render_pixels_refill_jax(r.materials, roi, ROI_SPP_PER_RENDER, seed + 2 + i), np.float64)
         print(f"target: {(i + 1) * ROI_SPP_PER_RENDER} of {n * ROI_SPP_PER_RENDER} spp on {roi.size} pixels "
               f"({time.perf_counter() - t0:.0f} s)", flush=True)
     flat = target.reshape(-1, 3).copy()

@@ -230,6 +230,34 @@ def test_lane_refill_matches_the_fixed_loop():
     np.testing.assert_allclose(refill, fixed, rtol=1e-4, atol=1e-6)
 
 
+def test_pixel_refill_matches_the_fixed_loop_with_its_forward_derivative():
+    """Lane refill over a list of pixels (the fit's renders) traces the same paths as the fixed
+    loop's pixel render: values and forward-mode tangents (d/d Kd of the back wall) agree up to
+    float rounding, with the path count traced (one compile for two spp) and fewer lanes than
+    paths; a lobe-choice table passes through."""
+    import jax
+    import jax.numpy as jnp
+
+    scene = _mis_scene("power")
+    r = Renderer(scene, lanes=64)
+    ids = jnp.asarray([3, 40, 41, 77, 100, 143], jnp.int32)
+    sel = jax.lax.stop_gradient(r.materials)
+
+    def with_kd(x, fn):
+        return fn(r.materials._replace(Kd=r.materials.Kd.at[0].set(x)))
+
+    x0, t0 = r.materials.Kd[0], jnp.ones(3)
+    for spp in (4, 8):
+        fixed = jax.jvp(lambda x: with_kd(x, lambda m: r.render_pixels_jax(m, ids, spp, seed=5, select=sel)),
+                        (x0,), (t0,))
+        traced = jax.jit(lambda x, n: jax.jvp(
+            lambda y: with_kd(y, lambda m: r.render_pixels_refill_jax(m, ids, n, seed=5, select=sel)), (x,), (t0,)))
+        refill = traced(x0, jnp.int32(spp))
+        for a, b in zip(refill, fixed):
+            assert float(jnp.max(jnp.abs(b))) > 0
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+
+
 def test_batch_size_does_not_change_the_image():
     scene = _mis_scene("power")
     a, _ = Renderer(scene, batch_paths=576).render(6, seed=3)  # one pass per batch
@@ -286,8 +314,9 @@ def test_mis_weights_of_huge_and_zero_pdfs():
 
 
 def test_russian_roulette_keeps_the_expected_value():
-    """Roulette from the first vertex, with the survival probability that sees eta^2 (default)
-    and the plain throughput one, against no roulette: same expected image. Rough absorbing
+    """Roulette from the first vertex, with the survival probability that sees eta^2 (default),
+    the plain throughput one and the material albedo one (the fit's), against no roulette: same
+    expected image. Rough absorbing
     glass (ior 1.5) in a furnace, so that most paths spend several vertices inside glass, where
     the two survival rules differ most. R = 8 independent replicates per rule; 6x6-pixel tile
     means compared by a z whose variance comes from the replicates' spread (Student's t with
@@ -301,7 +330,8 @@ def test_russian_roulette_keeps_the_expected_value():
     scene = furnace_scene(glass, size=size, max_depth=10)
     scene = replace(scene, settings=replace(scene.settings, fresnel="exact"))
     tiles = {}
-    for name, rr_depth, roulette in (("none", 11, "eta"), ("eta", 0, "eta"), ("throughput", 0, "throughput")):
+    rules = (("none", 11, "eta"), ("eta", 0, "eta"), ("throughput", 0, "throughput"), ("albedo", 0, "albedo"))
+    for name, rr_depth, roulette in rules:
         r = Renderer(scene, rr_depth=rr_depth)
         r.cfg = r.cfg._replace(roulette=roulette)
         imgs = np.stack([r.render(spp, seed=200 + k)[0] for k in range(reps)])
@@ -309,8 +339,8 @@ def test_russian_roulette_keeps_the_expected_value():
         t = imgs.reshape(reps, 4, 6, 4, 6, 3).mean(axis=(2, 4))
         tiles[name] = (t.mean(0), t.std(0, ddof=1) / math.sqrt(reps))
     m0, s0 = tiles["none"]
-    bound = stats.t.ppf(1.0 - 1e-4 / (2 * 2 * 4 * 4 * 3), df=2 * (reps - 1))
-    for name in ("eta", "throughput"):
+    bound = stats.t.ppf(1.0 - 1e-4 / (2 * 3 * 4 * 4 * 3), df=2 * (reps - 1))
+    for name in ("eta", "throughput", "albedo"):
         m, s = tiles[name]
         z = np.abs(m - m0) / np.sqrt(s * s + s0 * s0 + 1e-12)
         assert z.max() < bound, (name, float(z.max()), bound)

@@ -56,7 +56,10 @@ class TraceConfig(NamedTuple):
     light_select: str = "power"  # power | uniform (see glasspt.lights.table)
     dielectric_sampling: str = "macro"  # macro | microfacet (see glasspt.bsdf.BsdfConfig)
     # Russian roulette's survival probability: "eta" max3(beta * eta_scale) (the throughput with
-    # the eta^2 factors of its refractions divided out, as pbrt-v4), "throughput" max3(beta)
+    # the eta^2 factors of its refractions divided out, as pbrt-v4), "throughput" max3(beta),
+    # "albedo" the vertex material's max3(Kd + Ks) (1 for a dielectric), read from the
+    # lobe-choice table: the same at every parameter value of a fit step, so a finite
+    # difference at one seed sees no survival decision change
     roulette: str = "eta"
 
     @property
@@ -116,6 +119,14 @@ def _bsdf_hit_weight(is_light: Array, prev_pdf: Array, p_light: Array, mode: str
 
 def _material(mats: DeviceMaterials, i: Array) -> bsdf.SurfaceMaterial:
     return bsdf.SurfaceMaterial(mats.Kd[i], mats.Ks[i], mats.alpha[i], mats.Kt[i], mats.ior[i])
+
+
+def _albedo_survival(mats: DeviceMaterials, i: Array) -> Array:
+    """() stop-gradient survival probability of a path at a vertex of material ``i``:
+    ``max3(Kd + Ks)`` clipped to [0.05, 1], and 1 on a dielectric (glass passes on what it
+    does not absorb)."""
+    kd, ks, kt = (jax.lax.stop_gradient(x[i]) for x in (mats.Kd, mats.Ks, mats.Kt))
+    return jnp.where(max3(kt) > 0.0, 1.0, jnp.clip(max3(kd + ks), 0.05, 1.0))
 
 
 def offset_origin(p: Array, ng: Array, direction: Array) -> Array:
@@ -261,8 +272,11 @@ def bounce(
     # scaled by about (1 - F) / n^2 and leaving it by n^2; eta_scale undoes that factor so that
     # paths inside glass are not killed for it (they carry the light that leaves it).
     eta_scale = s.eta_scale * smp.eta_scale
-    rr_beta = jax.lax.stop_gradient(beta) * (eta_scale if cfg.roulette == "eta" else 1.0)
-    q = jnp.clip(max3(rr_beta), 0.05, 1.0)
+    if cfg.roulette == "albedo":
+        q = _albedo_survival(mats if sel_mats is None else sel_mats, hit.material)
+    else:
+        rr_beta = jax.lax.stop_gradient(beta) * (eta_scale if cfg.roulette == "eta" else 1.0)
+        q = jnp.clip(max3(rr_beta), 0.05, 1.0)
     roulette = i >= cfg.rr_depth
     alive = alive & jnp.where(roulette, u[6] < q, True)
     beta = jnp.where(roulette, beta / q, beta)

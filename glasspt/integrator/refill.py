@@ -46,33 +46,44 @@ def render_paths(
     first_sample: Array,
     width: int,
     height: int,
-    paths: int,
+    paths: int | Array,
     lanes: int,
+    pixel_ids: Array | None = None,
+    sel_mats: DeviceMaterials | None = None,
 ) -> Array:
     """Sum of radiance per pixel, (width * height, 3), over ``paths`` camera paths.
 
-    Path ``p`` is sample ``first_sample + p // npix`` of pixel ``p % npix``.
+    Path ``p`` is sample ``first_sample + p // npix`` of pixel ``p % npix``. With ``pixel_ids``
+    (K,) (flat indices y * W + x) only those pixels are traced: path ``p`` is sample
+    ``first_sample + p // K`` of pixel ``pixel_ids[p % K]``, and the result is (K, 3), in that
+    order. ``paths`` may be a traced integer (one compile serves every count). ``sel_mats`` is
+    the lobe-choice table (see :func:`glasspt.integrator.path.bounce`). Forward-mode
+    derivatives (``jax.jvp``) pass through; reverse mode does not.
     """
     npix = width * height
-    lanes = min(lanes, paths)
+    rows = npix if pixel_ids is None else int(pixel_ids.shape[0])
+    lanes = min(lanes, paths) if isinstance(paths, int) else lanes
+
+    def pixel_of(path_id):
+        return path_id % rows if pixel_ids is None else pixel_ids[path_id % rows]
 
     def camera(path_id):
-        pixel = path_id % npix
-        key = path_key(seed, pixel, first_sample + path_id // npix)
+        pixel = pixel_of(path_id)
+        key = path_key(seed, pixel, first_sample + path_id // rows)
         o, d = primary_ray(frame, pixel % width, pixel // width, uniforms(key, 0, 2), width, height)
         return key, start_state(o, d)
 
     def keys_of(path_ids):
-        pixel = path_ids % npix
-        return jax.vmap(path_key, in_axes=(None, 0, 0))(seed, pixel, first_sample + path_ids // npix)
+        return jax.vmap(path_key, in_axes=(None, 0, 0))(seed, pixel_of(path_ids), first_sample + path_ids // rows)
 
     def step(ln: _Lanes) -> _Lanes:
         active = ln.path >= 0
         pid = jnp.maximum(ln.path, 0)
         keys = keys_of(pid)
-        st = jax.vmap(lambda k, i, s: bounce(mats, geo, lights, backend, cfg, k, i, s))(keys, ln.depth, ln.state)
+        st = jax.vmap(lambda k, i, s: bounce(mats, geo, lights, backend, cfg, k, i, s, sel_mats))(
+            keys, ln.depth, ln.state)
         done = active & ~st.alive
-        acc = ln.acc.at[pid % npix].add(jnp.where(done[:, None], st.radiance, 0.0))
+        acc = ln.acc.at[pid % rows].add(jnp.where(done[:, None], st.radiance, 0.0))
         # Lanes whose path ended take the next unstarted paths, in lane order.
         new_id = ln.next_path + jnp.cumsum(done.astype(jnp.int32)) - 1
         refill = done & (new_id < paths)
@@ -87,7 +98,11 @@ def render_paths(
 
     first = jnp.arange(lanes, dtype=jnp.int32)
     _, state0 = jax.vmap(camera)(first)
-    ln0 = _Lanes(state0, jnp.zeros(lanes, jnp.int32), first, jnp.zeros((npix, 3), jnp.float32),
-                 jnp.int32(lanes))
+    first = jnp.where(first < paths, first, -1)
+    idle = first < 0  # lanes beyond a traced path count carry the inactive ray
+    state0 = state0._replace(o=jnp.where(idle[:, None], 0.0, state0.o), d=jnp.where(idle[:, None], 0.0, state0.d),
+                             alive=state0.alive & ~idle)
+    ln0 = _Lanes(state0, jnp.zeros(lanes, jnp.int32), first, jnp.zeros((rows, 3), jnp.float32),
+                 jnp.minimum(jnp.int32(lanes), jnp.asarray(paths, jnp.int32)))
     out = jax.lax.while_loop(lambda ln: jnp.any(ln.path >= 0), step, ln0)
     return out.acc

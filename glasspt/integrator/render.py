@@ -186,6 +186,28 @@ class PassFunction:
         return self.jitted(self.mesh_leaves, *args)
 
 
+_REFILL_PIXEL_FUNCTIONS: dict = {}
+
+
+def _refill_pixels_function(cfg: TraceConfig, width: int, height: int, backend, lanes: int, rows: int
+                            ) -> PassFunction:
+    """fn(frame, mats, geo, light_spheres, seed, sel, pixel_ids, paths) -> (rows, 3) per-pixel
+    sums of ``paths`` (traced) lane-refill paths over the pixels ``pixel_ids`` (rows,): path p
+    is sample p // rows of pixel ``pixel_ids[p % rows]``. Shared like :func:`_pass_function`."""
+    key = (cfg, width, height, id(backend) if backend is not None else None, lanes, rows)
+    if key not in _REFILL_PIXEL_FUNCTIONS:
+        mesh_tree = jax.tree_util.tree_structure(backend)
+
+        def fn(mesh_leaves, frame, mats, geo, light_spheres, seed, sel, pixel_ids, paths):
+            mesh = jax.tree_util.tree_unflatten(mesh_tree, mesh_leaves)
+            lights = light_table(mats if sel is None else sel, geo, light_spheres, cfg.light_select)
+            return render_paths(frame, mats, geo, lights, mesh, cfg, seed, jnp.int32(0), width, height, paths,
+                                lanes, pixel_ids, sel)
+
+        _REFILL_PIXEL_FUNCTIONS[key] = PassFunction(jax.jit(fn), backend)
+    return _REFILL_PIXEL_FUNCTIONS[key]
+
+
 _VJP_FUNCTIONS: dict = {}
 
 
@@ -560,6 +582,23 @@ class Renderer:
 
         total = jax.lax.fori_loop(0, count, body, jnp.zeros((k, 3), jnp.float32))
         return total / (count * chunk).astype(jnp.float32)
+
+    def render_pixels_refill_jax(self, materials: DeviceMaterials, pixel_ids: Array, spp: int | Array,
+                                 seed: int | Array = 0, select: DeviceMaterials | None = None,
+                                 cfg: TraceConfig | None = None, lanes: int | None = None) -> Array:
+        """(K, 3) mean of ``spp`` samples (may be traced) of the pixels ``pixel_ids`` (K,), by
+        lane refill (:mod:`.refill`) under ``cfg`` (default this renderer's): with the same
+        ``cfg``, the same paths and so the same estimator as :meth:`render_pixels_jax`. Paths
+        that end early (escape, absorption, roulette) free their lane for the next, so a
+        config with Russian roulette costs what its paths' lengths cost. Forward-mode
+        derivatives only; on the default device."""
+        ids = jnp.asarray(pixel_ids, jnp.int32)
+        k = int(ids.shape[0])
+        fn = _refill_pixels_function(cfg or self.cfg, self.width, self.height, self.mesh_backend,
+                                     int(lanes or self.lanes), k)
+        n = jnp.asarray(spp, jnp.int32)
+        total = fn(self.frame, materials, self.geometry, self.light_spheres, jnp.uint32(seed), select, ids, n * k)
+        return total / n.astype(jnp.float32)
 
     def _pixel_passes_sum(self, materials: DeviceMaterials, ids: Array, seed, first: int | Array, n: int,
                           select: DeviceMaterials | None) -> Array:

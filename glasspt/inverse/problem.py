@@ -7,10 +7,13 @@ render of a fit draws the same number M of pixels (all the fitted ones, or a fre
 step when the object covers more; see :mod:`glasspt.inverse.loop`), so one compiled function
 serves the global step, the weights, every loop step and the final film.
 
-Renders use a fixed-length path loop without Russian roulette, and lobe choices made with a
-material table given as an argument (stop-gradient; the loop passes its current point): at a
-fixed seed the residuals are then a smooth function of theta, except where a path changes its
-discrete structure (:mod:`glasspt.gradcheck`).
+Renders use lobe choices made with a material table given as an argument (stop-gradient; the
+loop passes its current point), and either lane refill with Russian roulette whose survival
+probabilities come from that table too (``roulette="albedo"`` of
+:class:`glasspt.integrator.path.TraceConfig`: the default, paths end where they stop carrying
+light and free their lane) or the fixed-length loop without roulette. Either way, at a fixed
+seed the residuals are a smooth function of theta, except where a path changes its discrete
+structure (:mod:`glasspt.gradcheck`): no survival decision depends on theta.
 
 Jacobian columns come from forward mode, except for ior: forward mode leaves out the edges of
 the scene seen through the glass that move as ior bends the rays, a bias of several standard
@@ -36,6 +39,9 @@ SEPARABLE_FIELDS = ("Kt",)  # fields whose channel c reaches only channel c of t
 CHUNK_PATHS = 1 << 16  # paths per traced chunk, at most (about the fastest size on CPU)
 MAX_CHUNK_SPP = 64
 GAIN_MIN = 0.05  # least attenuation correction of a difference column
+# Vertex from which the fit's lane-refill renders play albedo roulette: later costs less time
+# per path and adds less variance (docs/fit.md, experiments/fit_step_efficiency.py).
+FIT_RR_DEPTH = 5
 
 
 def attenuation_gain(cross: np.ndarray, jac: np.ndarray) -> np.ndarray:
@@ -60,8 +66,10 @@ class PixelModel:
     compile; pixel ids, targets, weights, seeds and the lobe-choice table are arguments too."""
 
     def __init__(self, renderer, params: list[Param], fd_steps: dict[int, float], luminance_only: bool,
-                 pixels: int) -> None:
+                 pixels: int, refill: bool = True, rr_depth: int = FIT_RR_DEPTH) -> None:
         self.renderer = renderer
+        self.refill = bool(refill)
+        self.refill_cfg = renderer.cfg._replace(rr_depth=int(rr_depth), roulette="albedo")
         self.params = list(params)
         self.fd_steps = dict(fd_steps)
         self.luminance_only = luminance_only
@@ -80,6 +88,9 @@ class PixelModel:
         return self.chunks_of(spp) * self.chunk
 
     def _render(self, mats, select, ids, seed, n_chunks):
+        if self.refill:
+            return self.renderer.render_pixels_refill_jax(mats, ids, n_chunks * self.chunk, seed, select,
+                                                          cfg=self.refill_cfg)
         return self.renderer.render_pixels_chunks_jax(mats, ids, self.chunk, n_chunks, seed, select=select)
 
     def _image_fn(self, theta, select, ids, seed, n_chunks):
