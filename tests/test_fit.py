@@ -302,14 +302,15 @@ def test_global_step_finds_the_narrow_true_basin(seed):
     basin, and one capped loop step), and it raised the spp of some level to get there."""
     value, levels, model = _shift_scan(noise=3.0, seed=seed)
     assert abs(value - 1.5) <= 0.05, [(lv.best, lv.spp, lv.margin_z) for lv in levels]
-    assert levels[-1].block == 1 and max(lv.spp for lv in levels) > 32
+    assert levels[-1].block <= 2 and max(lv.spp for lv in levels) > 32
 
 
 def test_global_step_without_noise_spends_the_least_spp():
     """Without noise every level stops at its first round, and the last lands within its
-    spacing (0.0125) of the truth."""
+    spacing of the truth, that spacing within a capped loop step (max_step x 0.05) of it."""
     value, levels, _ = _shift_scan(noise=1e-4, seed=0)
-    assert abs(value - 1.5) <= 0.0125
+    spacing = levels[-1].values[1] - levels[-1].values[0]
+    assert abs(value - 1.5) <= spacing and 2.0 * spacing <= 0.05
     assert all(lv.spp == 32 for lv in levels)
 
 

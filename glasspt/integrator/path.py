@@ -3,9 +3,10 @@
 Per vertex: Beer's law on the segment that reached it (when that segment ran inside a
 dielectric), emission seen by the BSDF-sampled ray (MIS-weighted against light sampling), a
 light sample (next-event estimation, MIS-weighted against BSDF sampling), then a BSDF sample for
-the next segment and Russian roulette (from vertex ``rr_depth`` on; survival probability
-``max3(beta * eta_scale)`` clipped to [0.05, 1], ``eta_scale`` the product of
-``(eta_l / eta_v)^2`` over the path's refractions, as pbrt-v4's ``etaScale``).
+the next segment and Russian roulette (from vertex ``rr_depth`` on; by default the survival
+probability is ``max3(beta * eta_scale)`` clipped to [0.05, 1], ``eta_scale`` the product of
+``(eta_l / eta_v)^2`` over the path's refractions, as pbrt-v4's ``etaScale``; see
+``TraceConfig.roulette`` for the others).
 
 - ``max_depth`` counts scattering events: a path has at most ``max_depth + 1`` segments, and
   light sampling is done at every vertex that may still scatter (as in pbrt), so every light

@@ -21,7 +21,11 @@ margin's noise (or ``scan_max_spp`` is reached); the best basin is the run of ca
 around the best along which the loss climbs, so a window whose loss is seen to climb both
 ways from its best costs one round. The next level's window covers the
 best basin and every candidate whose loss is within ``scan_z`` noise of the best: two basins
-the noise cannot yet tell apart are both searched at the finer scale. That noise is measured from the two
+the noise cannot yet tell apart are both searched at the finer scale. The scan ends when that
+window lies within the loop's first capped step of the best (``max_step`` step scales of
+:mod:`glasspt.inverse.coords`): the loop finds the minimum from anywhere in it, and a finer
+level would only spend samples on a noise-split basin (measured on scene1 and the bunny:
+docs/fit.md). That noise is measured from the two
 renders: each gives a same-seed margin per block, D_A and D_B, whose difference is pure noise,
 E[(D_A - D_B)^2] = 2 Var(D); the cross product's margin carries about half of Var(D) (its
 first-order noise is the mean of two independent ones), so Var(margin) ~ sum (D_A - D_B)^2 / 4
@@ -37,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import FitConfig
-from .coords import Coordinates
+from .coords import STEP_SCALE, Coordinates
 from .pixels import PixelData, draw
 from .problem import PixelModel
 from .seeds import Stream, rng_of, seed_of
@@ -135,7 +139,8 @@ class Scan:
 
     def find(self, theta: np.ndarray, k: int, others: list[int], positions: np.ndarray
              ) -> tuple[np.ndarray, list[Level]]:
-        """``theta`` with entry ``k`` (an ior) in its best basin, to about 0.01, and the others
+        """``theta`` with entry ``k`` (an ior) in its best basin, within one capped loop step of
+        its minimum (``max_step`` step scales), and the others
         at their profiled step there; ``positions`` are the data rows of the pixels that see
         ior ``k``'s material."""
         cfg, m = self.config, self.model.pixels
@@ -145,6 +150,7 @@ class Scan:
         lo, hi = self.coords.lo[k] + 1e-3, self.coords.hi[k] - 1e-3
         grid = np.linspace(lo, hi, cfg.scan_points)
         block, levels, shifts = cfg.scan_block, [], 0
+        reach = cfg.max_step * STEP_SCALE["ior"]
         while True:
             spacing = grid[1] - grid[0]
             level, theta, plausible = self._level(theta, k, others, grid, block, pos, valid, len(levels))
@@ -157,12 +163,14 @@ class Scan:
                 continue
             if (block == 1 and spacing <= FINEST_SPACING + 1e-12) or len(levels) >= MAX_LEVELS:
                 return theta, levels
-            block = max(1, block // 2)
             # The next window: two steps either side of the best, and every candidate of another
             # basin that the noise leaves plausible, at half the spacing.
             a = min(grid[i] - 2.0 * spacing, grid[plausible].min() - spacing)
             b = max(grid[i] + 2.0 * spacing, grid[plausible].max() + spacing)
             a, b = max(lo, a), min(hi, b)
+            if max(grid[i] - a, b - grid[i]) <= reach:
+                return theta, levels  # the loop's first step reaches all of it
+            block = max(1, block // 2)
             points = int(np.clip(np.ceil((b - a) / (0.5 * spacing)) + 1, FINE_POINTS, MAX_POINTS))
             grid = np.linspace(a, b, points)
 

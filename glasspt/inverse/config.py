@@ -25,7 +25,7 @@ class FitConfig:
     - ``jacobian_fraction`` (``--jacobian-fraction``, 1/4): Jacobian spp as a share of the
       residuals'. A step is A^-1 J^T r: r's noise enters first order, a column's own noise e
       only through e^T r (relative variance |e|^2 / |J|^2), so samples go to the residuals.
-    - ``burn_in`` (3), ``settle`` (2), ``average`` (``--average``, 6): averaging starts after
+    - ``burn_in`` (3), ``settle`` (2), ``average`` (``--average``, 10): averaging starts after
       at least ``burn_in`` steps once ``settle`` steps in a row were full Gauss-Newton steps;
       the estimate is the mean of the next ``average`` iterates (its render noise falls as
       1 / average). ``max_steps`` (``--max-steps``, 20) bounds the loop.
@@ -64,7 +64,7 @@ class FitConfig:
     jacobian_fraction: float = 0.25
     burn_in: int = 3
     settle: int = 2
-    average: int = 6
+    average: int = 10
     max_steps: int = 20
     ramp: int = 3
     max_step: float = 1.0
