@@ -477,3 +477,55 @@ def test_small_fit_recovers_ior_and_kt(scene_file, tmp_path):
     for name in ("summary.json", "history.json", "scan.json", "convergence.png", "scan.png",
                  "fitted.exr", "fitted.png", "residual.exr", "residual.png"):
         assert (out / name).is_file(), name
+
+
+
+def _curved_fits(replicates: int, n_steps: int = 10) -> np.ndarray:
+    """The loop's errors on a 1-D model whose residuals bend: r_i = a_i (t + 5 t^2) + noise
+    (s.d. 0.5 per pixel, fresh per step), t = theta - 0.3, K = 100 pixels with a_i ~ N(0, 1),
+    and the Jacobian a_i of the solution (as a difference over a fixed step sees it, not the
+    tangent at the point), from theta = 0.32: one step's noise in theta has s.d. s of about
+    0.05. One compiled solve, vmapped over the replicates' keys."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+    import optimistix as optx
+
+    from glasspt.inverse.solver import StepCap, StochasticGaussNewton
+
+    k = 100
+    a = jnp.asarray(np.random.default_rng(7).normal(size=k), jnp.float32)
+
+    class Args(eqx.Module):
+        step: jax.Array
+        key: jax.Array
+
+    def fn(theta, args):
+        noise = jax.random.normal(jax.random.fold_in(args.key, args.step), (k,))
+        t = jax.lax.stop_gradient(theta[0]) - 0.3
+        r = a * (t + 5.0 * t * t) + 0.5 * noise
+        jac = a
+        return r + jac * (theta[0] - jax.lax.stop_gradient(theta[0])), {"t": t}
+
+    solver = StochasticGaussNewton(average=n_steps, burn_in=2, settle=1, search=StepCap(0.2))
+
+    def solve(key):
+        sol = optx.least_squares(fn, solver, jnp.full(1, 0.32), Args(jnp.int32(0), key), has_aux=True,
+                                 max_steps=n_steps + 10, throw=False)
+        return sol.value[0] - 0.3
+
+    keys = jax.vmap(jax.random.key)(jnp.arange(500, 500 + replicates))
+    return np.asarray(jax.jit(jax.vmap(solve))(keys), np.float64)
+
+
+def test_averaging_keeps_curvature_from_biasing_the_estimate():
+    """Where the residuals bend, a point that scatters by one step's noise (s.d. s) has a mean
+    residual that is not the residual at its mean: t' = -5 t^2 - noise, so the mean of the
+    full-step iterates is off by about -5 s^2 = -0.0125 (measured over these 200 replicates:
+    -0.0195 +- 0.0036, spread 0.051). The running mean of the step targets renders ever
+    closer to the estimate (measured: -0.0063 +- 0.0014, spread 0.019). Bounds: the mean error
+    within 0.012 of 0 (4 of its standard errors from what this averaging leaves) and the spread
+    under 0.03 (the s / sqrt(10) = 0.016 of ten independent steps, with room for the residual
+    steps' coupling)."""
+    errs = _curved_fits(200)
+    assert abs(errs.mean()) < 0.012 and errs.std() < 0.03, (errs.mean(), errs.std())

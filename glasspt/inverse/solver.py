@@ -12,10 +12,14 @@ anything, and the answer is the mean of the late iterates, not the last one. So 
   set to the step's index), so that ``fn`` can draw its seeds and pixels from it;
 - accepts every step, of the length that :class:`StepCap` allows;
 - averages: once at least ``burn_in`` steps are done and the last ``settle`` steps were all
-  full (uncapped) Gauss-Newton steps, that iterate and every later one is one of the ``average`` whose mean
-  is the estimate (a full step from near the solution lands on it up to that step's noise, so
-  these iterates are independent estimates when the draws are); ``fn``'s aux of each
-  averaged step (what an error estimate needs), stacked, is ``sol.stats["late_aux"]``;
+  full (uncapped) Gauss-Newton steps, each step's target (where its Gauss-Newton step lands) is
+  one of the ``average`` whose mean is the estimate, and the point moves to the running mean of
+  the targets so far (step ``j`` of the averaging moves by ``1 / j`` of its step). The targets
+  are independent estimates when the draws are, as with plain iterate averaging, but later
+  steps render ever closer to the estimate: where the residuals bend (ior moves refracted
+  edges across pixels), a point that scatters by one step's noise gives a mean residual that
+  is not the residual at the mean, and that offset would bias the estimate. ``fn``'s aux of
+  each averaged step (what an error estimate needs), stacked, is ``sol.stats["late_aux"]``;
 - stops when ``average`` iterates are in (or at ``max_steps``, with ``sol.stats["late_steps"]``
   telling how many were).
 
@@ -102,9 +106,10 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
                                                     state.search_state)
         descent_state = self.descent.query(state.y_eval, f_info, state.descent_state)
         move, _ = self.descent.step(size, descent_state)
-        y_new = state.y_eval + move
+        target = state.y_eval + move
         full_run = jnp.where(size >= 1.0, state.full_run + 1, 0)
         late = (state.n_late > 0) | ((state.step + 1 >= self.burn_in) & (full_run >= self.settle))
+        y_new = state.y_eval + jnp.where(late, 1.0 / (state.n_late + 1).astype(move.dtype), 1.0) * move
         keep = lambda s, a: s + jnp.where(late, a, jnp.zeros_like(a))  # noqa: E731
         slot = jnp.minimum(state.n_late, self.average - 1)
         stack = lambda s, a: jnp.where(late, s.at[slot].set(a), s)  # noqa: E731
@@ -114,7 +119,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         new_state = _State(step=state.step + 1, y_eval=y_new, descent_state=descent_state,
                            search_state=search_state,
                            late_aux=jax.tree_util.tree_map(stack, state.late_aux, aux),
-                           y_sum=keep(state.y_sum, y_new), yy_sum=keep(state.yy_sum, jnp.outer(y_new, y_new)),
+                           y_sum=keep(state.y_sum, target), yy_sum=keep(state.yy_sum, jnp.outer(target, target)),
                            n_late=state.n_late + late.astype(jnp.int32), full_run=full_run)
         return y_new, new_state, aux
 
@@ -125,6 +130,8 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         n = jnp.maximum(state.n_late, 1)
         mean = state.y_sum / n
         spread = (state.yy_sum / n - jnp.outer(mean, mean)) * n / jnp.maximum(n - 1, 1)  # sample covariance
+        # mean: the running mean the point moved to (the last y), from the sums; spread: the
+        # targets' sample covariance (render noise; its mean's is spread / n).
         stats = {"late_steps": state.n_late, "late_mean": mean, "late_cov": spread, "late_aux": state.late_aux,
                  "last": y}
         return mean, aux, stats
