@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from .errors import GlassptError, UsageError
+from .io.atomic import check_output
 
 
 def _positive_int(text: str) -> int:
@@ -51,17 +52,6 @@ def _progress_bar(total: int, desc: str):
         bar.update(done - bar.n)
 
     return bar, update
-
-
-def check_output(flag: str, path: Path, folder: bool = False) -> None:
-    """Raise a one-line :class:`UsageError` now, before any sample, if the file ``path`` (with
-    ``folder``: the folder ``path``) cannot be written; missing folders are created."""
-    from .io.atomic import check_writable_file, check_writable_folder
-
-    try:
-        (check_writable_folder if folder else check_writable_file)(path)
-    except OSError as e:
-        raise UsageError(f"{flag}: cannot write {path}: {e.strerror or e}") from None
 
 
 def _positive_float(text: str) -> float:

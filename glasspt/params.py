@@ -13,8 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from .core.arrays import DeviceMaterials
 from .errors import UsageError
-from .integrator.device_scene import DeviceMaterials
 from .scene.types import COLOUR_FIELDS, MATERIAL_FIELDS, Materials
 
 

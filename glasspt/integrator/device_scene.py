@@ -1,49 +1,16 @@
-"""A scene as device arrays: the material table (what gets differentiated) and the geometry.
-
-The two are separate pytrees so that a render can be differentiated in the materials while the
-geometry stays a constant argument. The geometry also carries what light sampling needs beyond
-the shapes: the emissive triangles' indices and the environment map's sampling tables (None
-without one, so scenes without a sky compile no sky code).
+"""A scene as device arrays: builds the :mod:`glasspt.core.arrays` types (the material table,
+what gets differentiated, and the geometry) from a :class:`glasspt.scene.Scene`.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import jax.numpy as jnp
 import numpy as np
-from jax import Array
 
-from ..lights.environment import DeviceEnvironment, build_environment
+from ..core.arrays import DeviceEnvironment, DeviceGeometry, DeviceMaterials
+from ..lights.environment import build_environment
 from ..scene.meshes import rotation_matrix
 from ..scene.types import Materials, Scene
-
-
-class DeviceMaterials(NamedTuple):
-    """Material table on the device; row i is material i. Units as in :mod:`glasspt.scene.types`."""
-
-    Kd: Array  # (M, 3)
-    Ks: Array  # (M, 3)
-    alpha: Array  # (M,)
-    Kt: Array  # (M, 3)
-    ior: Array  # (M,)
-    emission: Array  # (M, 3)
-
-
-class DeviceGeometry(NamedTuple):
-    sphere_center: Array  # (S, 3)
-    sphere_radius: Array  # (S,)
-    sphere_material: Array  # (S,) int32
-    quad_corner: Array  # (Q, 3)
-    quad_edge1: Array  # (Q, 3)
-    quad_edge2: Array  # (Q, 3)
-    quad_material: Array  # (Q,) int32
-    tri_vertices: Array  # (T, 3, 3)
-    tri_normals: Array  # (T, 3, 3)
-    tri_material: Array  # (T,) int32
-    tri_smooth: Array  # (T,) bool
-    light_tris: Array  # (NT,) int32 triangles whose material emits (positive area)
-    env: DeviceEnvironment | None  # the environment light, or None
 
 
 def device_materials(materials: Materials) -> DeviceMaterials:

@@ -8,32 +8,17 @@ that derivatives flow through the hit point, distance and normals.
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import jax
 import jax.numpy as jnp
 from jax import Array
 
+from ..core.arrays import DeviceGeometry
+from ..core.hit import NONE, QUAD, SPHERE, TRIANGLE, Hit
 from ..geometry.quad import intersect_quads, quad_normal
 from ..geometry.sphere import intersect_spheres, sphere_normal
 from ..geometry.triangle import triangle_hit_details
-from .device_scene import DeviceGeometry
 
-NONE, SPHERE, QUAD, TRIANGLE = 0, 1, 2, 3
-
-
-class Hit(NamedTuple):
-    t: Array  # () distance along the unit ray direction, inf on a miss
-    p: Array  # (3,) hit point
-    ng: Array  # (3,) outward geometric normal (not flipped toward the ray)
-    ns: Array  # (3,) outward shading normal
-    material: Array  # () int32 material index (0 on a miss)
-    kind: Array  # () int32: NONE, SPHERE, QUAD or TRIANGLE
-    index: Array  # () int32 primitive index within its kind (-1 on a miss)
-
-    @property
-    def found(self) -> Array:
-        return self.kind != NONE
+__all__ = ["closest_hit"]
 
 
 def _finite(t: Array) -> Array:

@@ -21,8 +21,8 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from ..core.arrays import DeviceGeometry, DeviceMaterials
 from .camera import CameraFrame, primary_ray
-from .device_scene import DeviceGeometry, DeviceMaterials
 from .path import LightTable, PathState, TraceConfig, bounce, start_state
 from .rng import path_key, uniforms
 

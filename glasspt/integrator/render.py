@@ -20,11 +20,12 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from ..core.arrays import DeviceGeometry, DeviceMaterials
 from ..geometry.backend import make_backend
 from ..scene.types import Scene
 from .accumulator import Accumulator, to_fixed
 from .camera import CameraFrame, camera_frame, primary_ray
-from .device_scene import DeviceGeometry, DeviceMaterials, device_geometry, device_materials
+from .device_scene import device_geometry, device_materials
 from .devices import DevicePlan, select_devices
 from .path import TraceConfig, light_table, trace
 from .refill import render_paths

@@ -61,8 +61,8 @@ def add_fit_parser(sub) -> None:
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
-    from ..cli import check_output
     from ..errors import UsageError
+    from ..io.atomic import check_output
     from ..params import parse_params
     from ..scene import load_scene
     from . import fit

@@ -6,7 +6,8 @@ ordinary ``open(path, "w")`` would have (0666 less the process's umask) and rena
 reader sees either the old file or the complete new one, never a half-written one. The file's
 data is flushed to disk (``fsync``) before the rename and the folder after it, so a power cut
 cannot leave an empty file in place of the last good one.
-:func:`atomic_path` wraps the whole pattern for a writer.
+:func:`atomic_path` wraps the whole pattern for a writer; :func:`check_output` checks, before a
+long render, that a command's output can be written at all.
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+
+from ..errors import UsageError
 
 
 def default_file_mode() -> int:
@@ -98,3 +101,13 @@ def check_writable_file(path: str | Path) -> None:
     if p.is_dir():
         raise IsADirectoryError(errno.EISDIR, os.strerror(errno.EISDIR), str(p))
     check_writable_folder(p.parent)
+
+
+def check_output(flag: str, path: str | Path, folder: bool = False) -> None:
+    """Raise a one-line :class:`glasspt.errors.UsageError` now, before any sample, if the file
+    ``path`` (with ``folder``: the folder ``path``) cannot be written; missing folders are
+    created. ``flag`` names the command-line option in the message."""
+    try:
+        (check_writable_folder if folder else check_writable_file)(path)
+    except OSError as e:
+        raise UsageError(f"{flag}: cannot write {path}: {e.strerror or e}") from None

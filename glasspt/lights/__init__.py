@@ -1,8 +1,8 @@
 """Light sources: emissive spheres sampled by solid angle (:mod:`.sphere_light`), emissive
 triangles sampled by area (:mod:`.triangle_light`), an equirectangular environment map sampled
 by luminance x solid angle (:mod:`.environment`), and the one distribution over all of them that
-next-event estimation draws from (:mod:`.table`, imported from there: it depends on the
-integrator's scene arrays)."""
+next-event estimation draws from (:mod:`.table`, imported from there). Lights read the scene's
+device arrays from :mod:`glasspt.core`; they import nothing of the integrator."""
 
 from .environment import DeviceEnvironment, build_environment, env_lookup, sample_environment
 from .sphere_light import cone_pdf, sample_cone

@@ -22,31 +22,17 @@ steradian is piecewise constant, ``P(texel) / solid_angle(texel)``, and integrat
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
 from jaxtyping import Float, Int
 
+from ..core.arrays import DeviceEnvironment
 from ..mathutil import luminance
 
 __all__ = ["DeviceEnvironment", "build_environment", "env_lookup", "environment_power",
            "sample_environment", "texel_solid_angles"]
-
-
-class DeviceEnvironment(NamedTuple):
-    """The environment light on the device (float32; H rows, W = 2H columns)."""
-
-    texture: Float[Array, "H W 3"]  # radiance per texel, before the scale
-    row_cdf: Float[Array, "H"]  # marginal CDF over rows (last entry 1)
-    col_cdf: Float[Array, "H W"]  # CDF within each row (last entry 1 where the row has mass)
-    texel_pdf: Float[Array, "H W"]  # pdf per steradian of any direction in the texel
-    rotation: Float[Array, "3 3"]  # d_world = rotation @ d_map
-    material: Int[Array, ""]  # row of the material table whose emission scales the map
-    integral: Float[Array, "3"]  # integral of the texture over the sphere (W sr^-1 m^-2 sr)
-    scene_radius: Float[Array, ""]  # bounding-sphere radius of the scene, for the light's power
 
 
 def texel_solid_angles(height: int, width: int) -> np.ndarray:

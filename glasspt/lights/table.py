@@ -26,8 +26,8 @@ import jax.numpy as jnp
 from jax import Array
 from jaxtyping import Float
 
-from ..integrator.device_scene import DeviceGeometry, DeviceMaterials
-from ..integrator.intersect import NONE, SPHERE, TRIANGLE, Hit
+from ..core.arrays import DeviceGeometry, DeviceMaterials
+from ..core.hit import NONE, SPHERE, TRIANGLE, Hit
 from ..mathutil import luminance, normalize, safe_div
 from ..scene.types import LIGHT_SELECTIONS
 from .environment import env_lookup, environment_power, sample_environment

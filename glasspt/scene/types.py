@@ -7,7 +7,8 @@ Units and conventions:
 - every normal stored here points out of its object; a triangle's geometric normal follows its
   winding, ``(v1 - v0) x (v2 - v0)``.
 
-These arrays are turned into device arrays by :mod:`glasspt.integrator.device_scene`.
+These arrays are turned into device arrays (:mod:`glasspt.core.arrays`) by
+:mod:`glasspt.integrator.device_scene`.
 """
 
 from __future__ import annotations
