@@ -39,7 +39,7 @@ def main() -> None:
     scene = glasspt.load_scene(ROOT / "scenes" / "scene1.toml")
     r = Renderer(scene, width=args.size, height=args.size, rr_depth=scene.settings.max_depth + 1)
     params = parse_params(["glass_red.ior", "glass_red.Kt"], scene.materials)
-    frac = r.touch_fraction(1 << params[0].index, 32, seed=7919).reshape(-1)
+    frac = r.touch_fraction([params[0].index], 32, seed=7919).reshape(-1)
     ids = np.flatnonzero(frac >= 0.1)
     theta = jnp.asarray(get_vector(r.materials, params), jnp.float32)
     sel = jax.lax.stop_gradient(set_vector(r.materials, params, theta))

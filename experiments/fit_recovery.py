@@ -45,8 +45,8 @@ def make_target(scene, mats: list[str], size: int, spp: int, roi_spp: int, seed:
     r = Renderer(scene, width=size, height=size)
     t0 = time.perf_counter()
     target, _ = r.render(spp, seed=seed)
-    bits = sum(1 << scene.materials.index(m) for m in mats)
-    roi = np.flatnonzero(r.touch_fraction(bits, 64, seed=seed + 1).reshape(-1) >= 0.2)
+    fitted = [scene.materials.index(m) for m in mats]
+    roi = np.flatnonzero(r.touch_fraction(fitted, 64, seed=seed + 1).reshape(-1) >= 0.2)
     n = max(1, roi_spp // ROI_SPP_PER_RENDER)
     acc = np.zeros((roi.size, 3), np.float64)
     for i in range(n):

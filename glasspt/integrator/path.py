@@ -150,7 +150,7 @@ class PathState(NamedTuple):
     # (2, 3) lobe probabilities used at the last vertex (zero before the first): those the BSDF
     # sample was chosen with, and those of the light sample's MIS pdf
     lobe_w: Array
-    touched: Array  # () uint32 bit m set once the path has hit material m (m < 32)
+    touched: Array  # () bool: the path has hit a material of bounce's touch_mask (False without one)
     eta_scale: Array  # () product of (eta_l / eta_v)^2 over the path's refractions (stop-gradient)
 
 
@@ -158,7 +158,7 @@ def start_state(o: Array, d: Array) -> PathState:
     """The state of a new camera path with ray ``o + t d``."""
     zero3 = jnp.zeros(3, jnp.float32)
     return PathState(o, d, jnp.ones(3, jnp.float32), zero3, jnp.asarray(True), o, jnp.float32(0.0),
-                     jnp.uint32(0), jnp.zeros((2, 3), jnp.float32), jnp.uint32(0), jnp.float32(1.0))
+                     jnp.uint32(0), jnp.zeros((2, 3), jnp.float32), jnp.asarray(False), jnp.float32(1.0))
 
 
 def _structure_code(hit_kind: Array, hit_index: Array, nee: Array, light_branch: Array,
@@ -185,6 +185,7 @@ def bounce(
     s: PathState,
     sel_mats: DeviceMaterials | None = None,
     frozen_w: Array | None = None,
+    touch_mask: Array | None = None,
 ) -> PathState:
     """Advance one path by one vertex: its ``i``-th ray (i = 0 is the camera ray).
 
@@ -196,7 +197,9 @@ def bounce(
     ``frozen_w`` (2, 3), if given, replaces the lobe probabilities at this vertex altogether
     (finite differences pass the ones the base point's path used, which is what the derivative
     holds fixed): row 0 chooses the BSDF sample's lobe, row 1 weighs the light sample's MIS pdf.
-    The probabilities used are returned in ``lobe_w``.
+    The probabilities used are returned in ``lobe_w``. ``touch_mask`` (M,) bool, if given, names
+    the materials that set ``touched`` once the path hits one of them (any number of materials;
+    without it ``touched`` stays False and costs nothing).
     """
     use_nee = cfg.mis != "bsdf" and lights.count > 0
     bcfg = cfg.bsdf
@@ -288,8 +291,9 @@ def bounce(
     code = _structure_code(hit.kind, hit_index, nee_counts, light_branch,
                            jnp.where(scatter, smp.structure, 0), alive, light_kind)
     signature = jnp.where(s.alive, hash32(s.signature ^ hash32(code)), s.signature)
-    bit = jnp.left_shift(jnp.uint32(1), jnp.minimum(hit.material, 31).astype(jnp.uint32))
-    touched = jnp.where(s.alive & hit.found, s.touched | bit, s.touched)
+    touched = s.touched
+    if touch_mask is not None:
+        touched = touched | (s.alive & hit.found & touch_mask[hit.material])
     return PathState(o, d, beta, radiance, alive, hit.p, smp.pdf, signature, used_w, touched, eta_scale)
 
 
@@ -305,13 +309,14 @@ def trace(
     sel_mats: DeviceMaterials | None = None,
     frozen_w: Array | None = None,
     record_w: bool = False,
+    touch_mask: Array | None = None,
 ) -> tuple[PathState, Array | None]:
     """One random path named ``key`` from ray ``o + t d``: its final state and lobe weights.
 
     The state's ``radiance`` (3,) is the radiance arriving at ``o`` from direction ``-d``, its
     ``signature`` names the path's discrete structure. With ``record_w`` the second value is the
     (max_depth + 1, 2, 3) lobe probabilities used at each vertex (else None); ``frozen_w`` of that shape
-    makes the path use those weights instead (see :func:`bounce`).
+    makes the path use those weights instead (see :func:`bounce`, also for ``touch_mask``).
 
     A fixed ``max_depth + 1`` bounces in a rolled ``fori_loop``: this form has reverse-mode
     derivatives. :mod:`glasspt.integrator.refill` renders the same paths faster, without them.
@@ -323,7 +328,7 @@ def trace(
     def body(i, carry):
         s, w_rec = carry
         w_i = None if frozen_w is None else frozen_w[i]
-        s = bounce(mats, geo, lights, backend, cfg, key, i, s, sel_mats, w_i)
+        s = bounce(mats, geo, lights, backend, cfg, key, i, s, sel_mats, w_i, touch_mask)
         if record_w:
             w_rec = w_rec.at[i].set(s.lobe_w)
         return s, w_rec

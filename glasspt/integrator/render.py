@@ -13,7 +13,7 @@ import hashlib
 import os
 import time
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Iterable
 
 import jax
 import jax.numpy as jnp
@@ -87,7 +87,7 @@ _COMPILED: dict = {}  # executables by (pass function, argument shapes): compile
 
 def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backend, lanes: int = 0,
                    output: str = "radiance", roi: int = 0) -> "PassFunction":
-    """fn(frame, mats, geo, light_spheres, seed, first_sample[, sel, frozen_w, pixel_ids, bits])
+    """fn(frame, mats, geo, light_spheres, seed, first_sample[, sel, frozen_w, pixel_ids, touch_mask])
     -> per pixel sums.
 
     ``output`` (fixed loop only) chooses what is returned:
@@ -98,7 +98,7 @@ def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backe
     - ``"weights"``: (passes * H*W, max_depth + 1, 2, 3) lobe probabilities of every path's vertices,
       which ``frozen_w`` (same shape) takes back to replay the paths with those weights;
     - ``"touch"``: the (H*W,) int32 number of the pixel's samples whose path hit a material
-      whose bit is set in ``bits`` (uint32, bit m for material m).
+      that ``touch_mask`` ((M,) bool, one entry per material) marks.
 
     ``roi > 0`` traces only the ``roi`` pixels ``pixel_ids`` (flat indices y * W + x) instead of
     the whole film; per-pixel results then have ``roi`` rows, in that order.
@@ -126,28 +126,29 @@ def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backe
         _PASS_FUNCTIONS[key] = PassFunction(jax.jit(fn_refill), backend)
         return _PASS_FUNCTIONS[key]
 
-    def one(mesh, frame, mats, geo, lights, seed, first_sample, flat, sel, frozen_w, pixel_ids, bits):
+    def one(mesh, frame, mats, geo, lights, seed, first_sample, flat, sel, frozen_w, pixel_ids, touch_mask):
         pixel = flat % npix if pixel_ids is None else pixel_ids[flat % npix]
         sample = first_sample + flat // npix
         key = path_key(seed, pixel, sample)
         jitter = uniforms(key, 0, 2)
         o, d = primary_ray(frame, pixel % width, pixel // width, jitter, width, height)
-        end, w = trace(mats, geo, lights, mesh, cfg, key, o, d, sel, frozen_w, output == "weights")
+        end, w = trace(mats, geo, lights, mesh, cfg, key, o, d, sel, frozen_w, output == "weights",
+                       touch_mask if output == "touch" else None)
         if output == "weights":
             return w
         if output == "touch":
-            return ((end.touched & bits) != 0).astype(jnp.int32)
+            return end.touched.astype(jnp.int32)
         return hash32(end.signature ^ key) if output == "signature" else end.radiance
 
     def fn(mesh_leaves, frame: CameraFrame, mats: DeviceMaterials, geo: DeviceGeometry, light_spheres: Array,
            seed, first_sample, sel: DeviceMaterials | None = None, frozen_w: Array | None = None,
-           pixel_ids: Array | None = None, bits: Array | None = None):
+           pixel_ids: Array | None = None, touch_mask: Array | None = None):
         mesh = jax.tree_util.tree_unflatten(mesh_tree, mesh_leaves)
         lights = light_table(mats if sel is None else sel, geo, light_spheres, cfg.light_select)
         flat = jnp.arange(passes * npix, dtype=jnp.int32)
         w_axis = None if frozen_w is None else 0
         out = jax.vmap(one, in_axes=(None, None, None, None, None, None, None, 0, None, w_axis, None, None))(
-            mesh, frame, mats, geo, lights, seed, first_sample, flat, sel, frozen_w, pixel_ids, bits
+            mesh, frame, mats, geo, lights, seed, first_sample, flat, sel, frozen_w, pixel_ids, touch_mask
         )
         if output == "weights":
             return out
@@ -532,14 +533,26 @@ class Renderer:
             total = total + np.asarray(out, np.uint32)
         return total.reshape(self.height, self.width)
 
-    def touch_fraction(self, material_bits: int, spp: int, seed: int = 0) -> np.ndarray:
-        """(H, W) fraction of each pixel's ``spp`` sample paths that hit any of the materials whose
-        bits (bit m for material index m) are set in ``material_bits``, at any vertex."""
+    def touch_fraction(self, material_ids: Iterable[int], spp: int, seed: int = 0) -> np.ndarray:
+        """(H, W) fraction of each pixel's ``spp`` sample paths that hit, at any vertex, one of the
+        materials ``material_ids`` (rows of the material table, any number of them; empty: 0).
+
+        The indices become an (M,) bool mask, one entry per material, so one compiled function
+        serves every choice of materials. A single int is refused (a TypeError): it was a
+        bitmask of the materials before, and would silently mean one material now."""
+        if isinstance(material_ids, (int, np.integer)):
+            raise TypeError("touch_fraction takes a collection of material indices, not an int (bitmask)")
+        n_mats = int(self.materials.ior.shape[0])
+        ids = np.asarray(list(material_ids), np.int64).reshape(-1)
+        if ids.size and (ids.min() < 0 or ids.max() >= n_mats):
+            raise ValueError(f"material indices must be in [0, {n_mats}) (got {ids.tolist()})")
+        mask = np.zeros(n_mats, bool)
+        mask[ids] = True
         total = np.zeros(self.npix, np.int64)
         for first, n in self._fixed_loop_batches(spp):
             fn = self.pass_fn(n, output="touch")
             out = fn(self.frame, self.materials, self.geometry, self.light_spheres, jnp.uint32(seed),
-                     jnp.int32(first), None, None, None, jnp.uint32(material_bits))
+                     jnp.int32(first), None, None, None, jnp.asarray(mask))
             total += np.asarray(out, np.int64)
         return (total / spp).reshape(self.height, self.width)
 

@@ -11,11 +11,8 @@ import numpy as np
 def fitted_pixels(renderer, params: list, roi_threshold: float = 0.5, pilot_spp: int = 32,
                   seed: int = 0) -> np.ndarray:
     """(K,) flat ids y * W + x of the pixels where at least ``roi_threshold`` of ``pilot_spp``
-    pilot paths (seed ``seed``) touch a material of ``params``."""
-    bits = 0
-    for p in params:
-        bits |= 1 << p.index if p.index < 32 else 0
-    frac = renderer.touch_fraction(bits, pilot_spp, seed=seed)
+    pilot paths (seed ``seed``) touch a material of ``params`` (any material index)."""
+    frac = renderer.touch_fraction(sorted({p.index for p in params}), pilot_spp, seed=seed)
     return np.flatnonzero(frac.reshape(-1) >= roi_threshold)
 
 

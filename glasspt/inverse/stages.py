@@ -136,7 +136,7 @@ def prepare(scene: Scene, target, fit: list[str], init: dict | None, ranges: dic
     model = PixelModel(r, params, fd, tgt.luminance_only, min(ids.size, config.max_pixels))
     scan_positions = {}
     for k, p in iors.items():
-        frac = r.touch_fraction(1 << p.index if p.index < 32 else 0, config.pilot_spp, seed=pilot).reshape(-1)
+        frac = r.touch_fraction([p.index], config.pilot_spp, seed=pilot).reshape(-1)
         rows = np.flatnonzero(frac[ids] >= config.roi_threshold)
         scan_positions[k] = rows if rows.size else np.arange(ids.size)
     return Setup(r, params, names, Coordinates(tuple(fields), lo, hi), theta0, tgt, data, model, scan_positions)

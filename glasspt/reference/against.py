@@ -199,13 +199,10 @@ def glass_pixels(renderer, pilot_spp: int = PILOT_SPP, threshold: float = GLASS_
     """(H, W) bool: pixels where at least ``threshold`` of ``pilot_spp`` pilot paths hit a
     dielectric material (Kt > 0) at some vertex."""
     kt = np.asarray(renderer.scene.materials.Kt)
-    bits = 0
-    for i in np.flatnonzero(np.max(kt, axis=1) > 0):
-        if i < 32:
-            bits |= 1 << int(i)
-    if bits == 0:
+    glass = np.flatnonzero(np.max(kt, axis=1) > 0)
+    if glass.size == 0:
         return np.zeros((renderer.height, renderer.width), bool)
-    return renderer.touch_fraction(bits, pilot_spp, seed=104729) >= threshold
+    return renderer.touch_fraction(glass, pilot_spp, seed=104729) >= threshold
 
 
 def bench_against_mitsuba(
