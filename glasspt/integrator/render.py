@@ -24,6 +24,7 @@ from ..core.arrays import DeviceGeometry, DeviceMaterials
 from ..geometry.backend import make_backend
 from ..scene.types import Scene
 from .accumulator import Accumulator, to_fixed
+from .caches import LRUCache, by_identity
 from .camera import CameraFrame, camera_frame, primary_ray
 from .device_scene import device_geometry, device_materials
 from .devices import DevicePlan, select_devices
@@ -80,9 +81,16 @@ class ProgressiveResult:
     stopped: str | None
 
 
-_PASS_FUNCTIONS: dict = {}
-_MESH_ON_DEVICE: dict = {}  # (id(backend), device id) -> the backend's arrays there
-_COMPILED: dict = {}  # executables by (pass function, argument shapes): compile time is measured
+# Bounded caches (see :mod:`.caches`), keyed by identity with a reference to the object. The
+# sizes: a renderer uses a few pass functions per (spp batch, output, pixel subset), a fit about
+# ten, so 32 keep several scenes' worth; each entry keeps its mesh backend (its arrays) alive.
+PASS_FUNCTION_CACHE_SIZE = 32  # pass functions (jit wrappers) by static settings and backend
+COMPILED_CACHE_SIZE = 32  # executables by (pass function, device, argument shapes)
+MESH_ON_DEVICE_CACHE_SIZE = 8  # (backend, device) -> the backend's arrays on that device
+VJP_CACHE_SIZE = 16  # reverse-mode functions by pass function
+_PASS_FUNCTIONS: LRUCache[PassFunction] = LRUCache(PASS_FUNCTION_CACHE_SIZE)
+_MESH_ON_DEVICE: LRUCache[list] = LRUCache(MESH_ON_DEVICE_CACHE_SIZE)
+_COMPILED: LRUCache[Callable] = LRUCache(COMPILED_CACHE_SIZE)  # compile time is measured, not hidden
 
 
 def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backend, lanes: int = 0,
@@ -107,9 +115,10 @@ def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backe
     ``lanes > 0`` uses :func:`glasspt.integrator.refill.render_paths` with that many lanes
     (faster, forward only). Jitted functions are shared by every :class:`Renderer` with the
     same static settings (and the same mesh backend object), so scenes that differ only in
-    their arrays (other materials, positions, camera) reuse one compilation.
+    their arrays (other materials, positions, camera) reuse one compilation; the
+    ``PASS_FUNCTION_CACHE_SIZE`` most recently used are kept.
     """
-    key = (cfg, width, height, passes, id(backend) if backend is not None else None, lanes, output, roi)
+    key = (cfg, width, height, passes, by_identity(backend), lanes, output, roi)
     if key in _PASS_FUNCTIONS:
         return _PASS_FUNCTIONS[key]
     npix = roi if roi > 0 else width * height
@@ -158,7 +167,7 @@ def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backe
             return out.reshape(passes, npix).sum(axis=0, dtype=jnp.uint32)
         return out.reshape(passes, npix, 3).sum(axis=0)
 
-    _PASS_FUNCTIONS[key] = PassFunction(jax.jit(fn), backend)  # keeps the backend alive: its id stays unique
+    _PASS_FUNCTIONS[key] = PassFunction(jax.jit(fn), backend)
     return _PASS_FUNCTIONS[key]
 
 
@@ -179,7 +188,7 @@ class PassFunction:
     def leaves_on(self, device) -> list:
         """The backend's arrays on ``device``: one copy per backend and device, shared by every
         pass function of that backend (an array already there is not copied)."""
-        key = (id(self.backend), device.id)
+        key = (by_identity(self.backend), device.id)
         if key not in _MESH_ON_DEVICE:
             _MESH_ON_DEVICE[key] = jax.device_put(self.mesh_leaves, device)
         return _MESH_ON_DEVICE[key]
@@ -188,7 +197,7 @@ class PassFunction:
         return self.jitted(self.mesh_leaves, *args)
 
 
-_REFILL_PIXEL_FUNCTIONS: dict = {}
+_REFILL_PIXEL_FUNCTIONS: LRUCache[PassFunction] = LRUCache(PASS_FUNCTION_CACHE_SIZE)
 
 
 def _refill_pixels_function(cfg: TraceConfig, width: int, height: int, backend, lanes: int, rows: int
@@ -196,7 +205,7 @@ def _refill_pixels_function(cfg: TraceConfig, width: int, height: int, backend, 
     """fn(frame, mats, geo, light_spheres, seed, sel, pixel_ids, paths) -> (rows, 3) per-pixel
     sums of ``paths`` (traced) lane-refill paths over the pixels ``pixel_ids`` (rows,): path p
     is sample p // rows of pixel ``pixel_ids[p % rows]``. Shared like :func:`_pass_function`."""
-    key = (cfg, width, height, id(backend) if backend is not None else None, lanes, rows)
+    key = (cfg, width, height, by_identity(backend), lanes, rows)
     if key not in _REFILL_PIXEL_FUNCTIONS:
         mesh_tree = jax.tree_util.tree_structure(backend)
 
@@ -210,12 +219,13 @@ def _refill_pixels_function(cfg: TraceConfig, width: int, height: int, backend, 
     return _REFILL_PIXEL_FUNCTIONS[key]
 
 
-_VJP_FUNCTIONS: dict = {}
+_VJP_FUNCTIONS: LRUCache[Callable] = LRUCache(VJP_CACHE_SIZE)
 
 
 def _vjp_function(pass_fn: PassFunction) -> Callable:
     """jit(materials, cotangent -> cotangent of the materials) for one pass function."""
-    if id(pass_fn) not in _VJP_FUNCTIONS:
+    key = by_identity(pass_fn)
+    if key not in _VJP_FUNCTIONS:
 
         def vjp(mesh_leaves, frame, mats, geo, light_spheres, seed, first, sel, cot):
             _, pull = jax.vjp(lambda m: pass_fn.jitted(mesh_leaves, frame, m, geo, light_spheres, seed, first, sel),
@@ -223,8 +233,8 @@ def _vjp_function(pass_fn: PassFunction) -> Callable:
             return pull(cot)[0]
 
         jitted = jax.jit(vjp)
-        _VJP_FUNCTIONS[id(pass_fn)] = (lambda *args: jitted(pass_fn.mesh_leaves, *args), pass_fn)
-    return _VJP_FUNCTIONS[id(pass_fn)][0]
+        _VJP_FUNCTIONS[key] = lambda *args: jitted(pass_fn.mesh_leaves, *args)
+    return _VJP_FUNCTIONS[key]
 
 
 def _digest(tree) -> str:
@@ -366,7 +376,7 @@ class Renderer:
         """The compiled ``fn`` for these argument shapes on ``device``, and its compile time (0
         when it was compiled before)."""
         leaves, tree = jax.tree_util.tree_flatten(args)
-        sig = (id(fn), device.id, tree, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves))
+        sig = (by_identity(fn), device.id, tree, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves))
         compile_s = 0.0
         if sig not in _COMPILED:
             t0 = time.perf_counter()
