@@ -13,7 +13,8 @@ import pytest
 
 import glasspt.io.exr as exr_module
 from glasspt.errors import ImageError
-from glasspt.io import linear_to_srgb8, read_exr, read_exr_channels, read_exr_rgb, write_exr, write_png
+from glasspt.io import (linear_to_srgb8, read_exr, read_exr_channels, read_exr_rgb, write_exr, write_figure_png,
+                        write_png)
 
 
 def image(h: int = 5, w: int = 7, seed: int = 0) -> np.ndarray:
@@ -233,6 +234,23 @@ def test_png_errors_and_atomicity(tmp_path):
     assert "does not exist" in one_line_error(write_png, tmp_path / "x" / "a.png", np.zeros((2, 2, 3))).message
     assert p.read_bytes() == before
     assert sorted(x.name for x in tmp_path.iterdir()) == ["a.png"]
+
+
+def test_figure_png_is_written_atomically(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(2, 1))
+    ax.plot([0, 1], [1, 0])
+    p = tmp_path / "fig.png"
+    write_figure_png(p, fig, dpi=50)
+    assert mpimg.imread(str(p)).shape[:2] == (50, 100)
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["fig.png"]  # no temporary file left
+    err = one_line_error(write_figure_png, tmp_path / "no" / "fig.png", fig)
+    assert err.file == str(tmp_path / "no" / "fig.png") and "cannot write PNG" in err.message
+    plt.close(fig)
 
 
 def test_written_files_get_the_ordinary_mode_not_the_temporary_files(tmp_path):

@@ -118,6 +118,24 @@ def test_no_import_cycle_between_parts():
         raise AssertionError("import cycle between glasspt's parts:\n  " + "\n  ".join(why))
 
 
+def test_no_part_imports_another_parts_private_names():
+    # a leading underscore means "this part's own": another part that needs it needs a public name
+    found = []
+    for path in sorted(ROOT.rglob("*.py")):
+        module = _module_path(path)
+        package = module if path.name == "__init__.py" else module[:-1]
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            if not isinstance(node, ast.ImportFrom):
+                continue
+            base = package[: len(package) - node.level + 1] if node.level else []
+            target = base + (node.module.split(".") if node.module else [])
+            same_part = len(module) > 1 and len(target) > 1 and target[1] == module[1]
+            private = [a.name for a in node.names if a.name.startswith("_") and not a.name.startswith("__")]
+            if target[:1] == ["glasspt"] and private and not same_part:
+                found.append(f"{path.relative_to(ROOT.parent)}: {'.'.join(target)}.{', '.join(private)}")
+    assert found == []
+
+
 def test_core_imports_no_other_layer():
     assert dict(import_graph().get("core", {})) == {}
 

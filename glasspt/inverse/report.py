@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ImageError
-from ..io import write_exr, write_png
+from ..io import write_exr, write_figure_png, write_png
 from ..io.atomic import atomic_path
 from .loop import Iteration
 from .result import FitResult
@@ -53,11 +53,6 @@ class HistoryWriter:
     def __call__(self, it: Iteration) -> None:
         self.rows.append(asdict(it))
         write_json(self.path, {"names": self.names, "iterations": self.rows})
-
-
-def _png_to(path: Path, fig) -> None:
-    with atomic_path(path, ".png") as tmp:
-        fig.savefig(tmp, dpi=110)
 
 
 def residual_false_colour(res: np.ndarray) -> np.ndarray:
@@ -110,7 +105,7 @@ def write_report(out: Path, result: FitResult, settings: dict) -> list[Path]:
         ax.set_ylabel("profiled loss, scaled per level (offset by level)")
         ax.legend(fontsize=6)
         fig.tight_layout()
-        _png_to(out / "scan.png", fig)
+        write_figure_png(out / "scan.png", fig)
         plt.close(fig)
         written.append(out / "scan.png")
 
@@ -126,7 +121,7 @@ def write_report(out: Path, result: FitResult, settings: dict) -> list[Path]:
     axes[1].set_ylabel("value")
     axes[1].legend(fontsize=7)
     fig.tight_layout()
-    _png_to(out / "convergence.png", fig)
+    write_figure_png(out / "convergence.png", fig)
     plt.close(fig)
     written.append(out / "convergence.png")
 

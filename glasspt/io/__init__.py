@@ -1,7 +1,8 @@
-"""Image files: linear float EXR (:mod:`.exr`) and tonemapped sRGB PNG previews (:mod:`.png`)."""
+"""Image files: linear float EXR (:mod:`.exr`), tonemapped sRGB PNG previews and matplotlib figures
+as PNG (:mod:`.png`); atomic writes (:mod:`.atomic`)."""
 
 from .exr import read_exr, read_exr_channels, read_exr_rgb, write_exr
-from .png import encode_png, linear_to_srgb8, write_png
+from .png import encode_png, linear_to_srgb8, write_figure_png, write_png
 
 __all__ = [
     "encode_png",
@@ -10,5 +11,6 @@ __all__ = [
     "read_exr_channels",
     "read_exr_rgb",
     "write_exr",
+    "write_figure_png",
     "write_png",
 ]

@@ -1,4 +1,5 @@
-"""8-bit sRGB PNG previews of linear renders, with a tiny numpy + zlib encoder (no Pillow).
+"""8-bit sRGB PNG previews of linear renders, with a tiny numpy + zlib encoder (no Pillow), and
+matplotlib figures saved as PNG (:func:`write_figure_png`).
 
 Tonemapping: ``x * 2**exposure``, clipped to [0, 1], sRGB OETF (IEC 61966-2-1), rounded to
 8 bits. NaN pixels become black, +Inf white. Writes are atomic (temporary file in the target
@@ -17,7 +18,7 @@ import numpy as np
 from glasspt.errors import ImageError
 from glasspt.io.atomic import atomic_path
 
-__all__ = ["encode_png", "linear_to_srgb8", "write_png"]
+__all__ = ["encode_png", "linear_to_srgb8", "write_figure_png", "write_png"]
 
 _SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -72,5 +73,18 @@ def write_png(path: str | Path, rgb_linear: np.ndarray, exposure: float = 0.0) -
     try:
         with atomic_path(p, ".tmp.png") as tmp, open(tmp, "wb") as f:
             f.write(data)
+    except OSError as e:
+        raise ImageError(str(p), f"cannot write PNG: {e.strerror or e}") from None
+
+
+def write_figure_png(path: str | Path, fig, dpi: int = 110) -> None:
+    """Save the matplotlib figure ``fig`` as the PNG ``path`` at ``dpi``, atomically (a reader
+    sees the old file or the complete new one). The figure is left open. Raises
+    :class:`ImageError` for an unwritable file. (This module does not import matplotlib: the
+    figure brings it.)"""
+    p = Path(path)
+    try:
+        with atomic_path(p, ".png") as tmp:
+            fig.savefig(tmp, dpi=dpi, format="png")
     except OSError as e:
         raise ImageError(str(p), f"cannot write PNG: {e.strerror or e}") from None

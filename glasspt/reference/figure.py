@@ -6,8 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..inverse.report import _png_to
-from ..io.png import linear_to_srgb8
+from ..io.png import linear_to_srgb8, write_figure_png
 from .compare import Comparison, pixel_z
 
 
@@ -47,5 +46,5 @@ def write_comparison_png(path: str | Path, a: np.ndarray, b: np.ndarray, cmp: Co
     verdict = "agree" if cmp.agrees else f"{len(cmp.failing)} tile-channels disagree"
     fig.suptitle(f"{title}: {verdict}; max |z| {cmp.max_abs_z:.2f}, relMSE {cmp.rel_mse:.4g} "
                  f"(noise alone {cmp.rel_mse_noise:.4g})")
-    _png_to(Path(path), fig)
+    write_figure_png(path, fig)
     plt.close(fig)
