@@ -21,11 +21,10 @@ import time
 from pathlib import Path
 
 import numpy as np
+from fit_recovery import MATERIALS, make_target, truth_of
 
 import glasspt
 from glasspt.integrator.render import enable_compilation_cache
-
-from fit_recovery import MATERIALS, make_target, truth_of
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -59,7 +58,8 @@ def main() -> None:
     se_it = np.array([r["stderr_iterates"] for r in rows])
     z = err / se
     summary = {"names": res.names, "mean_z2": np.mean(z**2, axis=0).tolist(),
-               "within_1": np.mean(np.abs(z) <= 1, axis=0).tolist(), "within_2": np.mean(np.abs(z) <= 2, axis=0).tolist(),
+               "within_1": np.mean(np.abs(z) <= 1, axis=0).tolist(),
+               "within_2": np.mean(np.abs(z) <= 2, axis=0).tolist(),
                "mean_error": err.mean(axis=0).tolist(),
                "mean_error_se": (err.std(axis=0, ddof=1) / np.sqrt(len(rows))).tolist(),
                "mean_z2_iterates": np.mean((err / se_it) ** 2, axis=0).tolist()}

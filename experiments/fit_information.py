@@ -50,7 +50,7 @@ def main() -> None:
 
     imgs, jacs = [], []
     for s in range(args.seeds):
-        img, cols = jax.vmap(lambda t: jax.jvp(lambda th: render(th, 1000 + s), (theta,), (t,)),
+        img, cols = jax.vmap(lambda t, s=s: jax.jvp(lambda th: render(th, 1000 + s), (theta,), (t,)),
                              out_axes=(None, 0))(jnp.eye(4, dtype=jnp.float32)[1:])
         imgs.append(np.asarray(img))
         jacs.append(np.asarray(cols))

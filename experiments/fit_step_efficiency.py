@@ -76,7 +76,7 @@ def main() -> None:
     print(f"{ids.size} pixels, {spp} spp residuals, {jac_spp} spp Jacobian")
     steps = {k: [] for k in models}
     times = {k: [] for k in models}
-    for name, m in models.items():
+    for m in models.values():
         gn_step(m, theta, ids, target, w, (1, 2, 3), spp, jac_spp)  # compile
     for s in range(args.seeds):
         for name, m in models.items():
@@ -92,11 +92,11 @@ def main() -> None:
         out["variants"][name] = {"s_median": t, "s_range": [min(times[name]), max(times[name])],
                                  "step_sd": sd.tolist()}
         print(f"{name}: {t:.2f} s per step ({min(times[name]):.2f}-{max(times[name]):.2f}), step sd "
-              + "  ".join(f"{n} {v:.2e}" for n, v in zip(setup.names, sd)))
+              + "  ".join(f"{n} {v:.2e}" for n, v in zip(setup.names, sd, strict=True)))
     f, r = out["variants"]["fixed"], out["variants"]["refill"]
     ratio = (np.square(f["step_sd"]) * f["s_median"]) / (np.square(r["step_sd"]) * r["s_median"])
     out["efficiency_refill_over_fixed"] = ratio.tolist()
-    print("efficiency refill / fixed: " + "  ".join(f"{n} {v:.2f}" for n, v in zip(setup.names, ratio)))
+    print("efficiency refill / fixed: " + "  ".join(f"{n} {v:.2f}" for n, v in zip(setup.names, ratio, strict=True)))
     dest = ROOT / "results" / f"fit_step_efficiency_{args.scene}.json"
     dest.write_text(json.dumps(out, indent=1))
 

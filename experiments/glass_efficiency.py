@@ -78,7 +78,7 @@ def main() -> int:
     rng = np.random.default_rng(0)
     boot = rng.integers(0, len(var_px[0]), size=(400, len(var_px[0])))
     rows = []
-    for v, t, im in zip(args.variants, times, images):
+    for v, t, im in zip(args.variants, times, images, strict=True):
         e = efficiency(np.stack(im), t, mask)
         sps = [npix * args.spp / x for x in t]
         rows.append({"variant": v, "samples_per_s": sps, "seconds": t, "variance": e.variance,

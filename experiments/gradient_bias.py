@@ -109,7 +109,7 @@ def plot(out: dict, path: Path) -> None:
 
     rows = out["rows"]
     fig, axes = plt.subplots(1, len(rows), figsize=(3.2 * len(rows), 3.2))
-    for ax, row, k in zip(axes, rows, range(len(rows))):
+    for ax, row, k in zip(axes, rows, range(len(rows)), strict=True):
         ad = np.asarray(out["autodiff"])[:, k]
         fd = np.asarray(out["finite_diff"])[:, k]
         ax.scatter(np.zeros_like(ad) - 0.15 + 0.05 * np.random.default_rng(k).standard_normal(len(ad)), ad,

@@ -78,7 +78,7 @@ def main() -> int:
         return 0
     out.mkdir(parents=True, exist_ok=True)
     names = list(ALL_CASES) if args.cases == "all" else args.cases.split(",")
-    results = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    results = {"date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
                "versions": versions(), "settings": vars(args), "cases": [], "speed": []}
     previous = out / "results.json"
     if args.cases != "all" and previous.exists():  # a subset rerun replaces only its own rows

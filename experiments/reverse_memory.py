@@ -13,12 +13,12 @@ import os
 
 os.environ.setdefault("GLASSPT_JAX_CACHE", "off")
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import multiprocessing as mp  # noqa: E402
-import resource  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+import json
+import multiprocessing as mp
+import resource
+import time
+from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -43,7 +43,8 @@ def _run(mode: str, scene_name: str, size: int, spp: int, q) -> None:
     nonfinite = 0 if mode == "forward" else sum(int(jnp.sum(~jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(g))
     q.put({"nonfinite_gradient_entries": nonfinite, "mode": mode, "scene": scene_name, "size": size, "spp": spp,
            "seconds_incl_compile": round(time.perf_counter() - t0, 1),
-           "rss_before_mib": round(base_rss), "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)})
+           "rss_before_mib": round(base_rss),
+           "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)})
 
 
 def main() -> None:

@@ -75,8 +75,9 @@ def make_scene(mesh: Path, out: Path, level: int) -> Path:
 
 def measure(scene_path: str, backend: str, n_rays: int) -> dict:
     """One cold run (call in a fresh process)."""
-    import glasspt
     import jax
+
+    import glasspt
     from glasspt.geometry.rays import rays_toward_box
     from glasspt.integrator.render import Renderer
 

@@ -22,7 +22,7 @@ def _cpu_client_started() -> bool:
         from jax._src import xla_bridge
 
         return bool(getattr(xla_bridge, "_backends", {}))
-    except Exception:  # noqa: BLE001 - private API moved: assume not started
+    except Exception:  # private API moved: assume not started
         return False
 
 

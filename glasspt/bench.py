@@ -40,7 +40,7 @@ def _worker(scene_path: str, opts: dict, backend: str, queue) -> None:
             "samples_per_s": best.samples_per_s, "peak_rss_mib": peak_mib,
             "triangles": int(len(scene.triangles.material)),
         })
-    except Exception as e:  # noqa: BLE001 - reported to the parent as one line
+    except Exception as e:  # reported to the parent as one line
         queue.put({"backend": backend, "error": f"{type(e).__name__}: {e}"})
 
 

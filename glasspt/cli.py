@@ -84,7 +84,10 @@ def cmd_render(args: argparse.Namespace) -> int:
     if out.suffix.lower() != ".exr":
         raise UsageError(f"-o/--output: expected a path ending in .exr, got {str(out)!r}")
     keep_checkpoint = args.checkpoint or args.resume or args.time_limit or args.preview_every
-    checkpoint = Path(args.checkpoint) if args.checkpoint else (default_checkpoint_path(out) if keep_checkpoint else None)
+    if args.checkpoint:
+        checkpoint = Path(args.checkpoint)
+    else:
+        checkpoint = default_checkpoint_path(out) if keep_checkpoint else None
     if jax.process_index() == 0:  # the process that writes
         check_output("-o/--output", out)
         check_output("-o/--output", out.with_suffix(".png"))

@@ -17,13 +17,14 @@ In a multi-process render every process renders, and process 0 alone writes file
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 from .integrator.accumulator import Accumulator
 from .integrator.render import ProgressiveResult, Renderer
 from .io import write_exr, write_png
+
 
 @dataclass
 class RenderJob:

@@ -46,7 +46,7 @@ def chi2_test(observed: np.ndarray, expected: np.ndarray, min_expected: float = 
     order = np.argsort(expected)
     obs, exp = observed[order], expected[order]
     pooled_o, pooled_e, acc_o, acc_e = [], [], 0.0, 0.0
-    for o, e in zip(obs, exp):
+    for o, e in zip(obs, exp, strict=True):
         acc_o += o
         acc_e += e
         if acc_e >= min_expected:

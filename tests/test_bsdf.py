@@ -9,12 +9,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from chi2util import run_chi2
 
 from glasspt import bsdf
 from glasspt.bsdf import fresnel, ndf
 from glasspt.bsdf.bsdf import BsdfConfig, SurfaceMaterial
-
-from chi2util import run_chi2
 
 # The normal lies on the grid's equator (x axis), where the chi-square grid (uniform in z, phi)
 # resolves lobes evenly; lobes around the grid's poles would need far finer bins.
@@ -377,8 +376,8 @@ def test_rough_glass_refracts_beyond_the_critical_angle(kind):
     """Inside rough glass (GGX a = 0.2, ior 1.5) at 57 degrees, beyond the 41.8 degree critical
     angle: the sampled albedo (f |cos| / pdf, eta^2 not divided out) equals the integral of
     f |cos| by quadrature of :func:`bsdf.evaluate`, and some of it is transmitted (GGX: about a
-    fifth, as Mitsuba 3's roughdielectric gives, 0.205 of 0.992; Phong's lighter tails 2.6%). The sampler used to pick the
-    transmission lobe with weight 1 - F(macro normal) = 0 there and lost that light (found by
+    fifth, as Mitsuba 3's roughdielectric gives, 0.205 of 0.992; Phong's lighter tails 2.6%). The
+    sampler used to pick the transmission lobe with weight 1 - F(macro normal) = 0 there and lost that light (found by
     the Mitsuba reference suite). Tolerance: 4 Monte Carlo standard errors plus the
     quadrature's error, bounded by comparing 2048 x 1024 against 1024 x 512 nodes."""
     v = direction(57.3, inside=True)

@@ -25,7 +25,8 @@ def test_render_writes_exr_and_png(tmp_path, capsys):
 def test_bad_scene_is_one_line_exit_2(tmp_path, capsys):
     bad = tmp_path / "bad.toml"
     bad.write_text('[film]\nwidth = 8\nheight = 8\n[camera]\neye = [0, 0, 1]\ntarget = [0, 0, 0]\nfov = 40\n'
-                   '[materials.g]\nior = -1\n[[shapes]]\ntype = "sphere"\ncenter = [0, 0, 0]\nradius = 1\nmaterial = "g"\n')
+                   '[materials.g]\nior = -1\n[[shapes]]\ntype = "sphere"\ncenter = [0, 0, 0]\nradius = 1\n'
+                   'material = "g"\n')
     assert main(["render", str(bad)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"glasspt: error: {bad}: materials.g.ior: must be > 0 (got -1)"]

@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scale_scene import write_scale_scene
 
 from glasspt.cli import main
 from glasspt.io import read_exr_rgb
-from scale_scene import write_scale_scene
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -110,7 +110,7 @@ def test_two_processes_equal_one(tmp_path):
         for i in range(2)
     ]
     logs = [p.communicate(timeout=600) for p in procs]
-    for p, (_, err) in zip(procs, logs):
+    for p, (_, err) in zip(procs, logs, strict=True):
         assert p.returncode == 0, err[-2000:]
     assert "x 2 processes" in logs[0][0]
     assert not (tmp_path / "p1.exr").exists()  # only process 0 writes

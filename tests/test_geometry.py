@@ -271,7 +271,7 @@ def _np_closest(o: np.ndarray, d: np.ndarray, tris: np.ndarray) -> tuple[np.ndar
     e1 = tris[:, 1] - v0
     e2 = tris[:, 2] - v0
     ts, ids = [], []
-    for oi, di in zip(o.astype(np.float64), d.astype(np.float64)):
+    for oi, di in zip(o.astype(np.float64), d.astype(np.float64), strict=True):
         p = np.cross(di, e2)
         det = np.einsum("ij,ij->i", e1, p)
         ok = np.abs(det) > 1e-12 * np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)
@@ -381,7 +381,7 @@ def test_bvh_build_structure(bunny, backends):
     lo, hi = tris.min(1), tris.max(1)
     start, cnt = b.prim_start[leaf], b.prim_count[leaf]
     owner = np.repeat(np.nonzero(leaf)[0], cnt)
-    slots = np.concatenate([np.arange(s, s + c) for s, c in zip(start, cnt)])
+    slots = np.concatenate([np.arange(s, s + c) for s, c in zip(start, cnt, strict=True)])
     prims = b.prim_ids[slots]
     assert np.all(lo[prims] >= b.bbox_min[owner]) and np.all(hi[prims] <= b.bbox_max[owner])
     inner = np.nonzero(~leaf)[0]

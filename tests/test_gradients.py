@@ -100,7 +100,7 @@ def test_no_nan_in_derivatives_at_hard_cases(alpha, ior):
         v = jnp.asarray(v, jnp.float32)
         n = jnp.asarray(N, jnp.float32)
 
-        def weight(m):
+        def weight(m, v=v, n=n, u=u):
             s = bsdf.sample(v, n, n, SurfaceMaterial(*m), jnp.asarray(u, jnp.float32), BsdfConfig())
             return jnp.sum(s.f) * jnp.abs(s.direction[0]) / jnp.maximum(s.pdf, 1e-30)
 
@@ -126,8 +126,9 @@ def _glass_room(kt=(0.8, 0.5, 0.3)):
 def test_render_derivative_in_kt_ks_kd_emission_matches_central_differences():
     """One glass sphere in the room, 32x32: the image loss's derivative in each channel of Kt,
     Ks, a wall's Kd and the light's emission agrees with central differences within the
-    float32-and-step tolerance documented in glasspt.gradcheck, and every pixel value agrees (with lobe and light choices held at the base
-    point, the estimator is smooth in these parameters at fixed random numbers)."""
+    float32-and-step tolerance documented in glasspt.gradcheck, and every pixel value agrees (with
+    lobe and light choices held at the base point, the estimator is smooth in these parameters at
+    fixed random numbers)."""
     rep = run_gradcheck(_glass_room(), ["glass.Kt", "glass.Ks", "white.Kd", "light.emission"], spp=4, seed=0,
                         min_pixel_fraction=1.0)
     for e in rep.entries:

@@ -13,8 +13,15 @@ import pytest
 
 import glasspt.io.exr as exr_module
 from glasspt.errors import ImageError
-from glasspt.io import (linear_to_srgb8, read_exr, read_exr_channels, read_exr_rgb, write_exr, write_figure_png,
-                        write_png)
+from glasspt.io import (
+    linear_to_srgb8,
+    read_exr,
+    read_exr_channels,
+    read_exr_rgb,
+    write_exr,
+    write_figure_png,
+    write_png,
+)
 
 
 def image(h: int = 5, w: int = 7, seed: int = 0) -> np.ndarray:
@@ -64,7 +71,8 @@ def test_exr_accepts_float64_and_writes_float32_channels(tmp_path):
 
 def test_exr_extra_header(tmp_path):
     p = tmp_path / "a.exr"
-    write_exr(p, image(), {"glasspt_spp": 64, "glasspt_scene": "scenes/room.toml", "glasspt_ior": 1.5, "flag": np.int64(3)})
+    write_exr(p, image(), {"glasspt_spp": 64, "glasspt_scene": "scenes/room.toml", "glasspt_ior": 1.5,
+                           "flag": np.int64(3)})
     h = OpenEXR.File(str(p), header_only=True).header()
     assert h["glasspt_spp"] == 64 and h["glasspt_scene"] == "scenes/room.toml"
     assert h["glasspt_ior"] == pytest.approx(1.5) and h["flag"] == 3

@@ -8,6 +8,7 @@ Imports are read from the source with ``ast``, nothing is imported: imports insi
 from __future__ import annotations
 
 import ast
+import itertools
 from collections import defaultdict
 from pathlib import Path
 
@@ -114,7 +115,7 @@ def test_no_import_cycle_between_parts():
     graph = import_graph()
     cycle = find_cycle(graph)
     if cycle:
-        why = [f"{a} -> {b} ({', '.join(sorted(set(graph[a][b])))})" for a, b in zip(cycle, cycle[1:])]
+        why = [f"{a} -> {b} ({', '.join(sorted(set(graph[a][b])))})" for a, b in itertools.pairwise(cycle)]
         raise AssertionError("import cycle between glasspt's parts:\n  " + "\n  ".join(why))
 
 

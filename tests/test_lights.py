@@ -18,19 +18,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from chi2util import bin_directions, chi2_test, expected_counts, sphere_grid
 from scipy import stats
 
 from glasspt.errors import SceneError
 from glasspt.integrator.device_scene import emissive_triangles
 from glasspt.integrator.render import Renderer
 from glasspt.io import write_exr
-from glasspt.lights.environment import (build_environment, env_lookup, sample_environment,
-                                        texel_solid_angles)
+from glasspt.lights.environment import build_environment, env_lookup, sample_environment, texel_solid_angles
 from glasspt.lights.table import light_table
 from glasspt.params import parse_params, set_vector
 from glasspt.scene import load_scene, parse_scene, rotation_matrix
-
-from chi2util import bin_directions, chi2_test, expected_counts, sphere_grid
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
 SIGNIFICANCE = 1e-3
@@ -97,7 +95,8 @@ def test_environment_sample_lies_in_its_texel(env):
     row_cdf, col_cdf = np.asarray(env.row_cdf), np.asarray(env.col_cdf)
     h, w = col_cdf.shape
     row = np.minimum(np.searchsorted(row_cdf, u[:, 0], side="right"), h - 1)
-    col = np.array([min(np.searchsorted(col_cdf[r], x, side="right"), w - 1) for r, x in zip(row, u[:, 1])])
+    col = np.array([min(np.searchsorted(col_cdf[r], x, side="right"), w - 1)
+                    for r, x in zip(row, u[:, 1], strict=True)])
     same = texel == row * w + col
     assert same.mean() > 0.9995, same.mean()  # a mismatch needs a sample within float eps of an edge
     assert np.all(pdf > 0)
@@ -325,7 +324,8 @@ def test_radiance_scales_are_differentiable(tmp_path):
     sky = tmp_path / "sky.exr"
     write_exr(sky, _test_texture(8))
     scene_file = _panel_scene(tmp_path)
-    text = scene_file.read_text().replace("[materials.warm]", f'[environment]\nfile = "{sky.name}"\nscale = 0.5\n[materials.warm]')
+    sky_table = f'[environment]\nfile = "{sky.name}"\nscale = 0.5\n[materials.warm]'
+    text = scene_file.read_text().replace("[materials.warm]", sky_table)
     scene_file.write_text(text)
     scene = load_scene(scene_file)
     r = Renderer(scene, width=8, height=8, max_depth=3)
@@ -333,7 +333,7 @@ def test_radiance_scales_are_differentiable(tmp_path):
     for name in ("environment.emission", "cold.emission"):
         params = parse_params([name], scene.materials)
         x = np.asarray(base.emission[params[0].index])
-        f = lambda th: r.render_jax(set_vector(base, params, th), spp=4, seed=3, select=base)  # noqa: E731
+        f = lambda th, params=params: r.render_jax(set_vector(base, params, th), spp=4, seed=3, select=base)  # noqa: E731
         th = jnp.asarray(x, jnp.float32)
         _, tangent = jax.jvp(f, (th,), (jnp.ones(3, jnp.float32),))
         expect = sum((f(th.at[c].add(x[c])) - f(th)) / x[c] for c in range(3))

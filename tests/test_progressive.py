@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scale_scene import write_scale_scene
 
 import glasspt.integrator.render as render_mod
 from glasspt.cli import main
@@ -22,7 +23,6 @@ from glasspt.integrator.accumulator import Accumulator, to_fixed
 from glasspt.integrator.render import Renderer
 from glasspt.io import read_exr_channels, read_exr_rgb
 from glasspt.scene import load_scene
-from scale_scene import write_scale_scene
 
 ROOT = Path(__file__).resolve().parent.parent
 PX = 16 * 16

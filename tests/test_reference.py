@@ -20,14 +20,14 @@ from glasspt.reference.compare import compare_replicates
 from glasspt.reference.suite import ALL_CASES, CASES, MODEL_CASES, phong_exponent, render_glasspt
 
 pytest.importorskip("mitsuba", reason="the reference suite needs Mitsuba 3: pip install -e '.[reference]'")
-from glasspt.reference.mitsuba_render import render_mitsuba  # noqa: E402
+from glasspt.reference.mitsuba_render import render_mitsuba
 
 pytestmark = pytest.mark.reference
 
 SIZE, SPP, REPLICATES, TILE, FAMILY_ALPHA = 64, 16, 16, 8, 0.01
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _mitsuba(name: str) -> np.ndarray:
     case = ALL_CASES[name]
     return render_mitsuba(case.scene(), SPP, REPLICATES, width=SIZE, height=SIZE, aligned=case.aligned,

@@ -26,7 +26,9 @@ Z = 4.5
 def furnace_scene(inner: dict, camera_eye=(0.0, 0.0, 2.5), fov=40.0, size=16, max_depth=8, mis="power"):
     return parse_scene({
         "film": {"width": size, "height": size},
-        "camera": {"eye": list(camera_eye), "target": [0.0, 0.0, 0.0] if camera_eye != (0.0, 0.0, 0.0) else [0.0, 0.0, -1.0], "up": [0, 1, 0], "fov": fov},
+        "camera": {"eye": list(camera_eye),
+                   "target": [0.0, 0.0, 0.0] if camera_eye != (0.0, 0.0, 0.0) else [0.0, 0.0, -1.0],
+                   "up": [0, 1, 0], "fov": fov},
         "render": {"spp": 16, "max_depth": max_depth, "seed": 0, "mis": mis},
         "materials": {"inner": inner, "furnace": {"emission": 1.0}},
         "shapes": [
@@ -159,7 +161,7 @@ def test_beer_transmittance_of_zero_and_tiny_channels():
         g_kt, g_t = jax.vmap(jax.grad(beer_transmittance, argnums=(0, 1)), (None, 0))(
             jnp.float32(t), jnp.asarray(kt[1:]))
         assert np.all(np.isfinite(np.asarray(g_kt))) and np.all(np.isfinite(np.asarray(g_t))), (t, g_kt, g_t)
-        _, tangent = jax.jvp(lambda k: beer_transmittance(jnp.float32(t), k), (jnp.asarray(kt),),
+        _, tangent = jax.jvp(lambda k, t=t: beer_transmittance(jnp.float32(t), k), (jnp.asarray(kt),),
                              (jnp.ones(len(kt), jnp.float32),))
         assert np.all(np.isfinite(np.asarray(tangent))), (t, tangent)
 
@@ -248,12 +250,12 @@ def test_pixel_refill_matches_the_fixed_loop_with_its_forward_derivative():
 
     x0, t0 = r.materials.Kd[0], jnp.ones(3)
     for spp in (4, 8):
-        fixed = jax.jvp(lambda x: with_kd(x, lambda m: r.render_pixels_jax(m, ids, spp, seed=5, select=sel)),
+        fixed = jax.jvp(lambda x, spp=spp: with_kd(x, lambda m: r.render_pixels_jax(m, ids, spp, seed=5, select=sel)),
                         (x0,), (t0,))
         traced = jax.jit(lambda x, n: jax.jvp(
             lambda y: with_kd(y, lambda m: r.render_pixels_refill_jax(m, ids, n, seed=5, select=sel)), (x,), (t0,)))
         refill = traced(x0, jnp.int32(spp))
-        for a, b in zip(refill, fixed):
+        for a, b in zip(refill, fixed, strict=True):
             assert float(jnp.max(jnp.abs(b))) > 0
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
 
@@ -305,7 +307,7 @@ def test_mis_weights_of_huge_and_zero_pdfs():
 
     finite = np.isfinite(np.asarray(p_this)) & np.isfinite(np.asarray(p_other))
     for mode in ("power", "balance"):
-        grad = jax.vmap(jax.grad(lambda a, b: mis_weight(a, b, mode), argnums=(0, 1)))
+        grad = jax.vmap(jax.grad(lambda a, b, mode=mode: mis_weight(a, b, mode), argnums=(0, 1)))
         ga, gb = (np.asarray(g) for g in grad(p_this[finite], p_other[finite]))
         assert np.all(np.isfinite(ga)) and np.all(np.isfinite(gb)), (mode, ga, gb)
     # d w / d p_this at (3, 4): w = a^2 / (a^2 + b^2) -> 2 a b^2 / (a^2 + b^2)^2 = 96 / 625.

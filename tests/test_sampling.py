@@ -7,12 +7,11 @@ import math
 import jax
 import jax.numpy as jnp
 import pytest
+from chi2util import run_chi2
 
 from glasspt.bsdf import ndf
 from glasspt.lights import cone_pdf, sample_cone
 from glasspt.mathutil import dot, to_world
-
-from chi2util import run_chi2
 
 AXIS = jnp.array([1.0, 0.0, 0.0], jnp.float32)  # on the chi-square grid's equator
 ORIGIN = jnp.zeros(3, jnp.float32)

@@ -105,7 +105,8 @@ def test_minimal_scene_parses_with_expected_arrays():
 
 
 def test_empty_groups_have_zero_rows():
-    d = with_("shapes", [{"type": "quad", "corner": [0, 0, 0], "edge1": [1, 0, 0], "edge2": [0, 1, 0], "material": "white"}])
+    d = with_("shapes", [{"type": "quad", "corner": [0, 0, 0], "edge1": [1, 0, 0], "edge2": [0, 1, 0],
+                          "material": "white"}])
     s = parse_scene(d, FILE)
     assert s.spheres.center.shape == (0, 3) and s.spheres.radius.shape == (0,)
     assert s.spheres.center.dtype == np.float32 and s.spheres.material.dtype == np.int32
@@ -116,7 +117,8 @@ def test_empty_groups_have_zero_rows():
 
 def test_render_settings_and_optional_fields():
     d = base()
-    d["render"] = {"spp": 4, "max_depth": 16, "seed": 7, "mis": "balance", "rr_depth": 0, "ndf": "ggx", "fresnel": "exact", "mesh_backend": "brute"}
+    d["render"] = {"spp": 4, "max_depth": 16, "seed": 7, "mis": "balance", "rr_depth": 0, "ndf": "ggx",
+                   "fresnel": "exact", "mesh_backend": "brute"}
     d["camera"].pop("up")
     d["materials"]["lamp"] = {"emission": [15, 20.5, 0]}
     d["shapes"][0]["name"] = "ball"
@@ -349,7 +351,8 @@ def test_expected_bundled_scenes_exist():
 def test_room_walls_face_inward():
     s = load_scene(SCENES / "room.toml")
     centre = np.array([0.0, 1.0, 0.0])
-    walls = np.flatnonzero(np.isin(s.quads.material, [s.materials.index(n) for n in ("white", "red", "green", "floor")]))
+    wall_materials = [s.materials.index(n) for n in ("white", "red", "green", "floor")]
+    walls = np.flatnonzero(np.isin(s.quads.material, wall_materials))
     assert len(walls) == 5
     for q in walls:
         n = np.cross(s.quads.edge1[q], s.quads.edge2[q])
@@ -726,7 +729,8 @@ def test_overlap_check_of_the_bunny_is_fast(bunny_scene):
     tri = t.vertices[t.material == bunny_scene.materials.index("bunny")].astype(np.float64)
     lo, hi = tri.reshape(-1, 3).min(0), tri.reshape(-1, 3).max(0)
     bunny = Solid(0, "mesh", triangles=tri)
-    cases = [(Solid(1, "sphere", center=0.5 * (lo + hi) + [0, 0, hi[2] - lo[2]], radius=0.6 * (hi[2] - lo[2])), "overlaps"),
+    depth = hi[2] - lo[2]
+    cases = [(Solid(1, "sphere", center=0.5 * (lo + hi) + [0, 0, depth], radius=0.6 * depth), "overlaps"),
              (Solid(1, "mesh", triangles=tri + 0.05 * (hi - lo)), "overlaps"),
              (Solid(1, "sphere", center=np.array([0.10, 0.6, -0.35]), radius=0.05), "is inside")]  # 0.2 deep
     for other, how in cases:

@@ -163,7 +163,7 @@ def _select_weights(v, ng, ns, fm: _Frame, mat: SurfaceMaterial, select: Surface
     return jax.lax.stop_gradient(_split(w, _reflect_probability(v, m, ng, sel, cfg)))
 
 
-def _eval_microfacet(g: "_Geometry") -> Array:
+def _eval_microfacet(g: _Geometry) -> Array:
     """The microfacet a direction l reflects or refracts about: the reflection half vector on
     V's side, the transmission one on the far side (stop-gradient: it only picks weights)."""
     return jax.lax.stop_gradient(jnp.where(g.same_side, g.h, g.ht))

@@ -35,12 +35,12 @@ class DeviceEnvironment(NamedTuple):
     """The environment light on the device (float32; H rows, W = 2H columns)."""
 
     texture: Float[Array, "H W 3"]  # radiance per texel, before the scale
-    row_cdf: Float[Array, "H"]  # marginal CDF over rows (last entry 1)
+    row_cdf: Float[Array, " H"]  # marginal CDF over rows (last entry 1)
     col_cdf: Float[Array, "H W"]  # CDF within each row (last entry 1 where the row has mass)
     texel_pdf: Float[Array, "H W"]  # pdf per steradian of any direction in the texel
     rotation: Float[Array, "3 3"]  # d_world = rotation @ d_map
     material: Int[Array, ""]  # row of the material table whose emission scales the map
-    integral: Float[Array, "3"]  # integral of the texture over the sphere (W sr^-1 m^-2 sr)
+    integral: Float[Array, " 3"]  # integral of the texture over the sphere (W sr^-1 m^-2 sr)
     scene_radius: Float[Array, ""]  # bounding-sphere radius of the scene, for the light's power
 
 

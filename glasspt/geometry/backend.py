@@ -40,7 +40,7 @@ class MeshBackend(Protocol):
     name: str
     num_triangles: int
 
-    def closest_prim(self, o: Float[Array, "3"], d: Float[Array, "3"]) -> Int[Array, ""]:
+    def closest_prim(self, o: Float[Array, " 3"], d: Float[Array, " 3"]) -> Int[Array, ""]:
         """Index of the closest triangle hit with ``t > 0`` by the ray ``o + t d``, or -1.
 
         Per ray: ``o``, ``d`` are (3,) float32 (``d`` need not be unit), the result is a ()
@@ -54,7 +54,7 @@ class MeshBackend(Protocol):
 def embree_available() -> bool:
     """True if ``embreex`` can be imported."""
     try:
-        import embreex.mesh_construction  # noqa: F401
+        import embreex.mesh_construction
         import embreex.rtcore_scene  # noqa: F401
     except Exception:  # pragma: no cover - depends on the platform
         return False

@@ -32,7 +32,7 @@ class BruteBackend:
         self.num_triangles = int(v0.shape[0])
 
     @classmethod
-    def from_vertices(cls, vertices: Float[np.ndarray, "T 3 3"], device: Any = None) -> "BruteBackend":
+    def from_vertices(cls, vertices: Float[np.ndarray, "T 3 3"], device: Any = None) -> BruteBackend:
         """From a (T, 3, 3) float32 triangle soup; arrays are put on ``device`` (a jax.Device)."""
         v = np.asarray(vertices, dtype=np.float32)
         arrs = (v[:, 0], v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
@@ -45,7 +45,7 @@ class BruteBackend:
     def tree_unflatten(cls, aux, children):
         return cls(*children)
 
-    def closest_t(self, o: Float[Array, "3"], d: Float[Array, "3"]) -> tuple[Float[Array, ""], Int[Array, ""]]:
+    def closest_t(self, o: Float[Array, " 3"], d: Float[Array, " 3"]) -> tuple[Float[Array, ""], Int[Array, ""]]:
         """``(t, index)`` of the closest hit (``+inf, -1`` on a miss); per ray, vmappable."""
         o = lax.stop_gradient(jnp.asarray(o, jnp.float32))
         d = lax.stop_gradient(jnp.asarray(d, jnp.float32))
@@ -56,6 +56,6 @@ class BruteBackend:
         t = ts[i]
         return t, jnp.where(jnp.isfinite(t), i.astype(jnp.int32), -1)
 
-    def closest_prim(self, o: Float[Array, "3"], d: Float[Array, "3"]) -> Int[Array, ""]:
+    def closest_prim(self, o: Float[Array, " 3"], d: Float[Array, " 3"]) -> Int[Array, ""]:
         """Index of the closest triangle hit (``t > 0``) or -1; per ray, vmappable."""
         return self.closest_t(o, d)[1]

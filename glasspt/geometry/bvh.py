@@ -425,7 +425,7 @@ class BVHBackend:
         max_leaf: int = 4,
         n_bins: int = 12,
         lanes: int | None = None,
-    ) -> "BVHBackend":
+    ) -> BVHBackend:
         """Build the BVH (numpy) from a (T, 3, 3) soup and put its arrays on ``device``.
 
         ``device`` is a ``jax.Device`` (None: the default device). ``lanes`` is the width of the
@@ -456,10 +456,10 @@ class BVHBackend:
     @classmethod
     def tree_unflatten(cls, aux, children):
         keys, nt, ml, dp, lanes = aux
-        return cls(dict(zip(keys, children)), nt, ml, dp, lanes)
+        return cls(dict(zip(keys, children, strict=True)), nt, ml, dp, lanes)
 
     def traverse(
-        self, o: Float[Array, "3"], d: Float[Array, "3"]
+        self, o: Float[Array, " 3"], d: Float[Array, " 3"]
     ) -> tuple[Float[Array, ""], Int[Array, ""], Int[Array, ""]]:
         """``(t, index, steps)``: the closest hit (``+inf, -1`` on a miss) and the number of
         nodes popped for this ray (diagnostics). Per ray; vmappable, jittable."""
@@ -471,11 +471,11 @@ class BVHBackend:
             return _traverse_one(self.arrays, o, d, self.max_leaf, self.num_triangles)
         return _make_traverse(self.max_leaf, self.num_triangles, self.lanes)(self.arrays, o, d)
 
-    def closest_t(self, o: Float[Array, "3"], d: Float[Array, "3"]) -> tuple[Float[Array, ""], Int[Array, ""]]:
+    def closest_t(self, o: Float[Array, " 3"], d: Float[Array, " 3"]) -> tuple[Float[Array, ""], Int[Array, ""]]:
         """``(t, index)`` of the closest hit (``+inf, -1`` on a miss); per ray, vmappable."""
         t, prim, _ = self.traverse(o, d)
         return t, prim
 
-    def closest_prim(self, o: Float[Array, "3"], d: Float[Array, "3"]) -> Int[Array, ""]:
+    def closest_prim(self, o: Float[Array, " 3"], d: Float[Array, " 3"]) -> Int[Array, ""]:
         """Index of the closest triangle hit (``t > 0``) or -1; per ray, vmappable, jittable."""
         return self.traverse(o, d)[1]

@@ -80,7 +80,7 @@ class EmbreeBackend:
         self.num_triangles = host.num_triangles
 
     @classmethod
-    def from_vertices(cls, vertices: Float[np.ndarray, "T 3 3"]) -> "EmbreeBackend":
+    def from_vertices(cls, vertices: Float[np.ndarray, "T 3 3"]) -> EmbreeBackend:
         """Build the Embree scene from a (T, 3, 3) triangle soup (converted to float32)."""
         return cls(_EmbreeScene(vertices))
 
@@ -95,7 +95,7 @@ class EmbreeBackend:
         """Host (numpy) query: o, d (..., 3) -> (...) int32 prim ids, -1 on miss."""
         return self._host.trace(o, d)
 
-    def closest_prim(self, o: Float[Array, "3"], d: Float[Array, "3"]) -> Int[Array, ""]:
+    def closest_prim(self, o: Float[Array, " 3"], d: Float[Array, " 3"]) -> Int[Array, ""]:
         """Index of the closest triangle hit (``t > 0``) or -1; per ray, vmappable, jittable."""
         o = lax.stop_gradient(jnp.asarray(o, jnp.float32))
         d = lax.stop_gradient(jnp.asarray(d, jnp.float32))

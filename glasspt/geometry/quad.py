@@ -23,11 +23,11 @@ __all__ = ["intersect_quad", "intersect_quads", "quad_normal"]
 
 
 def intersect_quad(
-    o: Float[ArrayLike, "3"],
-    d: Float[ArrayLike, "3"],
-    corner: Float[ArrayLike, "3"],
-    e1: Float[ArrayLike, "3"],
-    e2: Float[ArrayLike, "3"],
+    o: Float[ArrayLike, " 3"],
+    d: Float[ArrayLike, " 3"],
+    corner: Float[ArrayLike, " 3"],
+    e1: Float[ArrayLike, " 3"],
+    e2: Float[ArrayLike, " 3"],
 ) -> tuple[Float[Array, ""], Float[Array, ""], Float[Array, ""]]:
     """Ray vs parallelogram ``corner + a e1 + b e2``.
 
@@ -45,14 +45,14 @@ def intersect_quad(
     return jnp.where(hit, t, jnp.inf), jnp.where(hit, a, 0.0), jnp.where(hit, b, 0.0)
 
 
-def quad_normal(e1: Float[ArrayLike, "3"], e2: Float[ArrayLike, "3"]) -> Float[Array, "3"]:
+def quad_normal(e1: Float[ArrayLike, " 3"], e2: Float[ArrayLike, " 3"]) -> Float[Array, " 3"]:
     """Unit normal ``normalize(e1 x e2)`` (3,) of a quad (zero vector if degenerate)."""
     return normalize(cross(jnp.asarray(e1), jnp.asarray(e2)))
 
 
 def intersect_quads(
-    o: Float[ArrayLike, "3"],
-    d: Float[ArrayLike, "3"],
+    o: Float[ArrayLike, " 3"],
+    d: Float[ArrayLike, " 3"],
     corners: Float[ArrayLike, "Q 3"],
     e1: Float[ArrayLike, "Q 3"],
     e2: Float[ArrayLike, "Q 3"],

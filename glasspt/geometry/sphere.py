@@ -23,16 +23,17 @@ import jax.numpy as jnp
 from jax import Array
 from jaxtyping import ArrayLike, Float, Int
 
-from ..mathutil import dot_components as dot, normalize, safe_div, safe_sqrt
+from ..mathutil import dot_components as dot
+from ..mathutil import normalize, safe_div, safe_sqrt
 from .closest import closest_of
 
 __all__ = ["intersect_sphere", "intersect_spheres", "sphere_normal"]
 
 
 def intersect_sphere(
-    o: Float[ArrayLike, "3"],
-    d: Float[ArrayLike, "3"],
-    center: Float[ArrayLike, "3"],
+    o: Float[ArrayLike, " 3"],
+    d: Float[ArrayLike, " 3"],
+    center: Float[ArrayLike, " 3"],
     radius: Float[ArrayLike, ""],
 ) -> Float[Array, ""]:
     """Smallest ``t > 0`` with ``|o + t d - center| = radius``, or ``+inf`` on a miss.
@@ -71,10 +72,10 @@ def intersect_sphere(
 
 
 def sphere_normal(
-    p: Float[ArrayLike, "3"],
-    center: Float[ArrayLike, "3"],
+    p: Float[ArrayLike, " 3"],
+    center: Float[ArrayLike, " 3"],
     radius: Float[ArrayLike, ""],
-) -> Float[Array, "3"]:
+) -> Float[Array, " 3"]:
     """Outward unit normal ``(p - center)/|p - center|`` at a point ``p`` (3,) on the sphere.
 
     ``radius`` is accepted for symmetry with :func:`intersect_sphere`; the normal is renormalised
@@ -86,10 +87,10 @@ def sphere_normal(
 
 
 def intersect_spheres(
-    o: Float[ArrayLike, "3"],
-    d: Float[ArrayLike, "3"],
+    o: Float[ArrayLike, " 3"],
+    d: Float[ArrayLike, " 3"],
     centers: Float[ArrayLike, "S 3"],
-    radii: Float[ArrayLike, "S"],
+    radii: Float[ArrayLike, " S"],
 ) -> tuple[Float[Array, ""], Int[Array, ""]]:
     """Closest hit of one ray against ``S`` spheres.
 

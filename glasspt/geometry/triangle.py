@@ -20,7 +20,8 @@ import jax.numpy as jnp
 from jax import Array
 from jaxtyping import ArrayLike, Bool, Float
 
-from ..mathutil import cross, dot_components as dot, safe_div, normalize
+from ..mathutil import cross, normalize, safe_div
+from ..mathutil import dot_components as dot
 
 __all__ = ["PARALLEL_EPS", "intersect_triangle", "triangle_hit_details"]
 
@@ -59,11 +60,11 @@ def _triangle_t(o: Array, d: Array, v0: Array, e1: Array, e2: Array) -> Array:
 
 
 def intersect_triangle(
-    o: Float[ArrayLike, "3"],
-    d: Float[ArrayLike, "3"],
-    v0: Float[ArrayLike, "3"],
-    v1: Float[ArrayLike, "3"],
-    v2: Float[ArrayLike, "3"],
+    o: Float[ArrayLike, " 3"],
+    d: Float[ArrayLike, " 3"],
+    v0: Float[ArrayLike, " 3"],
+    v1: Float[ArrayLike, " 3"],
+    v2: Float[ArrayLike, " 3"],
 ) -> tuple[Float[Array, ""], Float[Array, ""], Float[Array, ""]]:
     """Two-sided Möller–Trumbore ray-triangle test.
 
@@ -84,12 +85,12 @@ def intersect_triangle(
 
 
 def triangle_hit_details(
-    o: Float[ArrayLike, "3"],
-    d: Float[ArrayLike, "3"],
+    o: Float[ArrayLike, " 3"],
+    d: Float[ArrayLike, " 3"],
     tri_vertices: Float[ArrayLike, "3 3"],
     tri_normals: Float[ArrayLike, "3 3"],
     smooth: bool | Bool[ArrayLike, ""],
-) -> tuple[Float[Array, ""], Float[Array, "3"], Float[Array, "3"], Float[Array, "3"]]:
+) -> tuple[Float[Array, ""], Float[Array, " 3"], Float[Array, " 3"], Float[Array, " 3"]]:
     """Differentiable hit of a ray with a triangle already chosen by a mesh backend.
 
     The backend (Embree/BVH/brute force) only says *which* triangle is hit; this recomputes the hit

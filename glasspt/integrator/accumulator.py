@@ -57,7 +57,7 @@ class Accumulator:
     config: str
 
     @classmethod
-    def empty(cls, npix: int, passes: int, seed: int, config: str) -> "Accumulator":
+    def empty(cls, npix: int, passes: int, seed: int, config: str) -> Accumulator:
         return cls(np.zeros((npix, 3), np.int64), 0, int(passes), int(seed), config)
 
     def add(self, fixed_sum: np.ndarray, samples: int) -> None:
@@ -83,7 +83,7 @@ class Accumulator:
                      passes=self.passes, seed=self.seed, config=np.array(self.config))
 
     @classmethod
-    def load(cls, path: str | Path) -> "Accumulator":
+    def load(cls, path: str | Path) -> Accumulator:
         """Read a checkpoint; a missing, unreadable or foreign file is a one-line UsageError."""
         p = Path(path)
         if not p.is_file():
@@ -97,7 +97,7 @@ class Accumulator:
                 acc = cls(total, int(z["samples_done"]), int(z["passes"]), int(z["seed"]), str(z["config"]))
         except UsageError:
             raise
-        except Exception as e:  # noqa: BLE001 - any corrupt or foreign file
+        except Exception as e:  # any corrupt or foreign file
             raise UsageError(f"{p}: not a glasspt checkpoint ({type(e).__name__}: {e})") from None
         if total.dtype != np.int64 or total.ndim != 2 or total.shape[1] != 3:
             raise UsageError(f"{p}: total: expected an (npix, 3) int64 sum, got {total.shape} {total.dtype}")

@@ -38,7 +38,7 @@ def initialize_distributed(coordinator: str, num_processes: int, process_id: int
     try:
         jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes,
                                    process_id=process_id)
-    except Exception as e:  # noqa: BLE001 - JAX raises runtime errors of several types here
+    except Exception as e:  # JAX raises runtime errors of several types here
         msg = " ".join(str(e).split())[:300] or type(e).__name__
         raise UsageError(f"--coordinator: cannot join the render at {coordinator}: {msg}") from None
 
@@ -75,7 +75,7 @@ class DevicePlan:
     global_slots: int
 
     @classmethod
-    def for_devices(cls, devices) -> "DevicePlan":
+    def for_devices(cls, devices) -> DevicePlan:
         devices = tuple(devices)
         pcount = jax.process_count()
         if pcount == 1:

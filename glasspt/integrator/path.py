@@ -35,8 +35,7 @@ from jax import Array
 
 from .. import bsdf
 from ..core.arrays import DeviceGeometry, DeviceMaterials
-from ..lights.table import (LightTable, emitter_pdf, environment_radiance, light_table, light_visible,
-                            sample_light)
+from ..lights.table import LightTable, emitter_pdf, environment_radiance, light_table, light_visible, sample_light
 from ..mathutil import dot, max3, safe_div
 from .intersect import closest_hit
 from .rng import hash32, uniforms

@@ -12,8 +12,8 @@ import copy
 import hashlib
 import os
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Callable, Iterable
 
 import jax
 import jax.numpy as jnp
@@ -94,7 +94,7 @@ _COMPILED: LRUCache[Callable] = LRUCache(COMPILED_CACHE_SIZE)  # compile time is
 
 
 def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backend, lanes: int = 0,
-                   output: str = "radiance", roi: int = 0) -> "PassFunction":
+                   output: str = "radiance", roi: int = 0) -> PassFunction:
     """fn(frame, mats, geo, light_spheres, seed, first_sample[, sel, frozen_w, pixel_ids, touch_mask])
     -> per pixel sums.
 
@@ -301,7 +301,7 @@ class Renderer:
         self.device_plan = DevicePlan.for_devices(devs)
         self._replicas: dict = {}
 
-    def with_devices(self, devices) -> "Renderer":
+    def with_devices(self, devices) -> Renderer:
         """This renderer (same mesh backend, same compiled functions) dealing its batches to
         other local ``devices`` (as the ``devices`` field)."""
         other = copy.copy(self)
@@ -317,7 +317,7 @@ class Renderer:
     def passes_per_batch(self, spp: int, batch_paths: int | None = None) -> int:
         return int(max(1, min(spp, (batch_paths or self.batch_paths) // self.npix)))
 
-    def pass_fn(self, passes: int, lanes: int = 0, output: str = "radiance", roi: int = 0) -> "PassFunction":
+    def pass_fn(self, passes: int, lanes: int = 0, output: str = "radiance", roi: int = 0) -> PassFunction:
         """The jitted function tracing ``passes`` samples per pixel (shared, see _pass_function)."""
         return _pass_function(self.cfg, self.width, self.height, passes, self.mesh_backend, lanes,
                               output, roi)
@@ -396,7 +396,7 @@ class Renderer:
         should_stop: Callable[[], bool] | None = None,
         want_snapshot: Callable[[], bool] | None = None,
         on_snapshot: Callable[[Accumulator], None] | None = None,
-    ) -> "ProgressiveResult":
+    ) -> ProgressiveResult:
         """Render batches in rounds over :attr:`devices` (and every process), keeping each
         finished round.
 

@@ -22,11 +22,12 @@ steradian is piecewise constant, ``P(texel) / solid_angle(texel)``, and integrat
 from __future__ import annotations
 
 import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
-from jaxtyping import Float, Int
+from jaxtyping import Float
 
 from ..core.arrays import DeviceEnvironment
 from ..mathutil import luminance
@@ -78,8 +79,8 @@ def _texel_of(env: DeviceEnvironment, d_world: Array) -> tuple[Array, Array]:
     return row, col
 
 
-def env_lookup(env: DeviceEnvironment, scale: Float[Array, "3"],
-               d_world: Float[Array, "3"]) -> tuple[Array, Array, Array]:
+def env_lookup(env: DeviceEnvironment, scale: Float[Array, " 3"],
+               d_world: Float[Array, " 3"]) -> tuple[Array, Array, Array]:
     """Radiance (3,) arriving from direction ``d_world`` (unit, pointing away from the scene),
     the pdf per steradian of :func:`sample_environment` drawing it, and the texel's flat index
     ``row * W + col`` (int32)."""
@@ -87,7 +88,7 @@ def env_lookup(env: DeviceEnvironment, scale: Float[Array, "3"],
     return env.texture[row, col] * scale, env.texel_pdf[row, col], row * env.texture.shape[1] + col
 
 
-def sample_environment(env: DeviceEnvironment, u: Float[Array, "4"]) -> Array:
+def sample_environment(env: DeviceEnvironment, u: Float[Array, " 4"]) -> Array:
     """A unit world direction drawn with the pdf of :func:`env_lookup`; ``u`` four uniforms
     (row, column, position in cos theta, position in phi)."""
     h, w = env.texture.shape[:2]
@@ -102,7 +103,7 @@ def sample_environment(env: DeviceEnvironment, u: Float[Array, "4"]) -> Array:
     return env.rotation @ d_map
 
 
-def environment_power(env: DeviceEnvironment, scale: Float[Array, "3"]) -> Array:
+def environment_power(env: DeviceEnvironment, scale: Float[Array, " 3"]) -> Array:
     """Power (luminance) the map sends into the scene's bounding sphere, pi R^2 integral of L:
     the same unit as the other lights' powers, so selection by power can mix them."""
     return math.pi * env.scene_radius ** 2 * luminance(env.integral * scale)

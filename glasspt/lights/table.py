@@ -95,8 +95,8 @@ class LightSample(NamedTuple):
     frame_branch: Array  # () bool: which tangent frame the cone sampler used (sphere lights)
 
 
-def sample_light(lights: LightTable, mats: DeviceMaterials, geo: DeviceGeometry, p: Float[Array, "3"],
-                 u: Float[Array, "4"]) -> LightSample:
+def sample_light(lights: LightTable, mats: DeviceMaterials, geo: DeviceGeometry, p: Float[Array, " 3"],
+                 u: Float[Array, " 4"]) -> LightSample:
     """Choose a light with ``u[0]`` and a direction toward it from ``p`` with ``u[1:]``.
 
     The uniform left over inside the chosen item's slice of ``u[0]`` serves as the
@@ -146,7 +146,7 @@ def light_visible(sample: LightSample, shadow: Hit) -> Array:
                      hit_light & (shadow.index == sample.target))
 
 
-def emitter_pdf(lights: LightTable, geo: DeviceGeometry, prev_p: Float[Array, "3"], hit: Hit) -> tuple[Array, Array]:
+def emitter_pdf(lights: LightTable, geo: DeviceGeometry, prev_p: Float[Array, " 3"], hit: Hit) -> tuple[Array, Array]:
     """(is a light, pdf) of light sampling from ``prev_p`` producing the emitter ``hit`` found by a
     BSDF-sampled ray: selection probability times solid-angle pdf (0 where it is no light)."""
     is_light = jnp.asarray(False)
@@ -165,7 +165,7 @@ def emitter_pdf(lights: LightTable, geo: DeviceGeometry, prev_p: Float[Array, "3
 
 
 def environment_radiance(lights: LightTable, mats: DeviceMaterials, geo: DeviceGeometry,
-                         d: Float[Array, "3"]) -> tuple[Array, Array, Array]:
+                         d: Float[Array, " 3"]) -> tuple[Array, Array, Array]:
     """For a ray that escaped along ``d``: the sky's radiance (3,), the pdf of light sampling
     drawing ``d`` (selection probability included) and the texel's flat index."""
     le, pdf, texel = env_lookup(geo.env, mats.emission[geo.env.material], d)

@@ -76,10 +76,10 @@ from .meshes import load_mesh, rotation_matrix
 from .overlaps import Solid, find_overlap
 from .types import (
     COLOUR_FIELDS,
-    FRESNELS,
-    MATERIAL_FIELDS,
     ENVIRONMENT_MATERIAL,
+    FRESNELS,
     LIGHT_SELECTIONS,
+    MATERIAL_FIELDS,
     MESH_BACKENDS,
     MIS_MODES,
     NDFS,
@@ -448,7 +448,8 @@ def _box_quads(lo: np.ndarray, hi: np.ndarray, rotate: np.ndarray) -> list[tuple
     return [(r @ p + c, r @ e1, r @ e2) for p, e1, e2 in local]
 
 
-def _parse_shapes(ck: _Checker, data: dict[str, Any], materials: Materials, base: Path) -> tuple[Spheres, Quads, Triangles, list[MeshInfo]]:
+def _parse_shapes(ck: _Checker, data: dict[str, Any], materials: Materials, base: Path
+                  ) -> tuple[Spheres, Quads, Triangles, list[MeshInfo]]:
     if "shapes" not in data:
         raise ck.fail("shapes", "missing: a scene needs at least one [[shapes]] entry")
     shapes = data["shapes"]
@@ -503,7 +504,8 @@ def _parse_shapes(ck: _Checker, data: dict[str, Any], materials: Materials, base
             hi = ck.vec3(t["max"], f"{field}.max")
             for axis in range(3):
                 if not hi[axis] > lo[axis]:
-                    raise ck.fail(f"{field}.max", f"must exceed min on every axis (axis {'xyz'[axis]}: {hi[axis]:g} <= {lo[axis]:g})")
+                    raise ck.fail(f"{field}.max", f"must exceed min on every axis "
+                                  f"(axis {'xyz'[axis]}: {hi[axis]:g} <= {lo[axis]:g})")
             rot = ck.vec3(t["rotate"], f"{field}.rotate") if "rotate" in t else np.zeros(3)
             faces = _box_quads(lo, hi, rot)
             for corner, e1, e2 in faces:
@@ -533,7 +535,8 @@ def _parse_shapes(ck: _Checker, data: dict[str, Any], materials: Materials, base
             path = Path(fname)
             if not path.is_absolute():
                 path = base / path
-            placed = load_mesh(path, ck.file, f"{field}.file", scale=scale, rotate=rot, translate=trans, normals=normals)
+            placed = load_mesh(path, ck.file, f"{field}.file", scale=scale, rotate=rot, translate=trans,
+                               normals=normals)
             if np.max(materials.emission[mat]) > 0:
                 v = placed.vertices
                 area = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1).sum()
@@ -576,7 +579,8 @@ def _parse_shapes(ck: _Checker, data: dict[str, Any], materials: Materials, base
             material=np.zeros((0,), np.int32),
             smooth=np.zeros((0,), bool),
         )
-    for name, arr in (("center", spheres.center), ("radius", spheres.radius), ("corner", quads.corner), ("edge1", quads.edge1), ("edge2", quads.edge2)):
+    for name, arr in (("center", spheres.center), ("radius", spheres.radius), ("corner", quads.corner),
+                      ("edge1", quads.edge1), ("edge2", quads.edge2)):
         if not np.all(np.isfinite(arr)):
             raise ck.fail("shapes", f"a {name} overflows float32")
     _check_overlaps(ck, solids)

@@ -98,7 +98,7 @@ def _cached_vertex_normals(mesh: trimesh.Trimesh) -> np.ndarray | None:
     loaded", hence the private attribute (guarded, so a trimesh change only loses file normals).
     """
     try:
-        n = mesh._cache.cache.get("vertex_normals")  # noqa: SLF001
+        n = mesh._cache.cache.get("vertex_normals")
     except AttributeError:  # pragma: no cover - depends on trimesh internals
         return None
     if n is None:
