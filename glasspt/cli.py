@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from .errors import GlassptError, UsageError
+from .io.atomic import check_output
 
 
 def _positive_int(text: str) -> int:
@@ -53,17 +54,6 @@ def _progress_bar(total: int, desc: str):
     return bar, update
 
 
-def check_output(flag: str, path: Path, folder: bool = False) -> None:
-    """Raise a one-line :class:`UsageError` now, before any sample, if the file ``path`` (with
-    ``folder``: the folder ``path``) cannot be written; missing folders are created."""
-    from .io.atomic import check_writable_file, check_writable_folder
-
-    try:
-        (check_writable_folder if folder else check_writable_file)(path)
-    except OSError as e:
-        raise UsageError(f"{flag}: cannot write {path}: {e.strerror or e}") from None
-
-
 def _positive_float(text: str) -> float:
     try:
         v = float(text)
@@ -94,7 +84,10 @@ def cmd_render(args: argparse.Namespace) -> int:
     if out.suffix.lower() != ".exr":
         raise UsageError(f"-o/--output: expected a path ending in .exr, got {str(out)!r}")
     keep_checkpoint = args.checkpoint or args.resume or args.time_limit or args.preview_every
-    checkpoint = Path(args.checkpoint) if args.checkpoint else (default_checkpoint_path(out) if keep_checkpoint else None)
+    if args.checkpoint:
+        checkpoint = Path(args.checkpoint)
+    else:
+        checkpoint = default_checkpoint_path(out) if keep_checkpoint else None
     if jax.process_index() == 0:  # the process that writes
         check_output("-o/--output", out)
         check_output("-o/--output", out.with_suffix(".png"))

@@ -12,19 +12,21 @@ import copy
 import hashlib
 import os
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from ..core.arrays import DeviceGeometry, DeviceMaterials
 from ..geometry.backend import make_backend
 from ..scene.types import Scene
 from .accumulator import Accumulator, to_fixed
+from .caches import LRUCache, by_identity
 from .camera import CameraFrame, camera_frame, primary_ray
-from .device_scene import DeviceGeometry, DeviceMaterials, device_geometry, device_materials
+from .device_scene import device_geometry, device_materials
 from .devices import DevicePlan, select_devices
 from .path import TraceConfig, light_table, trace
 from .refill import render_paths
@@ -79,14 +81,21 @@ class ProgressiveResult:
     stopped: str | None
 
 
-_PASS_FUNCTIONS: dict = {}
-_MESH_ON_DEVICE: dict = {}  # (id(backend), device id) -> the backend's arrays there
-_COMPILED: dict = {}  # executables by (pass function, argument shapes): compile time is measured
+# Bounded caches (see :mod:`.caches`), keyed by identity with a reference to the object. The
+# sizes: a renderer uses a few pass functions per (spp batch, output, pixel subset), a fit about
+# ten, so 32 keep several scenes' worth; each entry keeps its mesh backend (its arrays) alive.
+PASS_FUNCTION_CACHE_SIZE = 32  # pass functions (jit wrappers) by static settings and backend
+COMPILED_CACHE_SIZE = 32  # executables by (pass function, device, argument shapes)
+MESH_ON_DEVICE_CACHE_SIZE = 8  # (backend, device) -> the backend's arrays on that device
+VJP_CACHE_SIZE = 16  # reverse-mode functions by pass function
+_PASS_FUNCTIONS: LRUCache[PassFunction] = LRUCache(PASS_FUNCTION_CACHE_SIZE)
+_MESH_ON_DEVICE: LRUCache[list] = LRUCache(MESH_ON_DEVICE_CACHE_SIZE)
+_COMPILED: LRUCache[Callable] = LRUCache(COMPILED_CACHE_SIZE)  # compile time is measured, not hidden
 
 
 def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backend, lanes: int = 0,
-                   output: str = "radiance", roi: int = 0) -> "PassFunction":
-    """fn(frame, mats, geo, light_spheres, seed, first_sample[, sel, frozen_w, pixel_ids, bits])
+                   output: str = "radiance", roi: int = 0) -> PassFunction:
+    """fn(frame, mats, geo, light_spheres, seed, first_sample[, sel, frozen_w, pixel_ids, touch_mask])
     -> per pixel sums.
 
     ``output`` (fixed loop only) chooses what is returned:
@@ -97,7 +106,7 @@ def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backe
     - ``"weights"``: (passes * H*W, max_depth + 1, 2, 3) lobe probabilities of every path's vertices,
       which ``frozen_w`` (same shape) takes back to replay the paths with those weights;
     - ``"touch"``: the (H*W,) int32 number of the pixel's samples whose path hit a material
-      whose bit is set in ``bits`` (uint32, bit m for material m).
+      that ``touch_mask`` ((M,) bool, one entry per material) marks.
 
     ``roi > 0`` traces only the ``roi`` pixels ``pixel_ids`` (flat indices y * W + x) instead of
     the whole film; per-pixel results then have ``roi`` rows, in that order.
@@ -106,9 +115,10 @@ def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backe
     ``lanes > 0`` uses :func:`glasspt.integrator.refill.render_paths` with that many lanes
     (faster, forward only). Jitted functions are shared by every :class:`Renderer` with the
     same static settings (and the same mesh backend object), so scenes that differ only in
-    their arrays (other materials, positions, camera) reuse one compilation.
+    their arrays (other materials, positions, camera) reuse one compilation; the
+    ``PASS_FUNCTION_CACHE_SIZE`` most recently used are kept.
     """
-    key = (cfg, width, height, passes, id(backend) if backend is not None else None, lanes, output, roi)
+    key = (cfg, width, height, passes, by_identity(backend), lanes, output, roi)
     if key in _PASS_FUNCTIONS:
         return _PASS_FUNCTIONS[key]
     npix = roi if roi > 0 else width * height
@@ -125,28 +135,29 @@ def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backe
         _PASS_FUNCTIONS[key] = PassFunction(jax.jit(fn_refill), backend)
         return _PASS_FUNCTIONS[key]
 
-    def one(mesh, frame, mats, geo, lights, seed, first_sample, flat, sel, frozen_w, pixel_ids, bits):
+    def one(mesh, frame, mats, geo, lights, seed, first_sample, flat, sel, frozen_w, pixel_ids, touch_mask):
         pixel = flat % npix if pixel_ids is None else pixel_ids[flat % npix]
         sample = first_sample + flat // npix
         key = path_key(seed, pixel, sample)
         jitter = uniforms(key, 0, 2)
         o, d = primary_ray(frame, pixel % width, pixel // width, jitter, width, height)
-        end, w = trace(mats, geo, lights, mesh, cfg, key, o, d, sel, frozen_w, output == "weights")
+        end, w = trace(mats, geo, lights, mesh, cfg, key, o, d, sel, frozen_w, output == "weights",
+                       touch_mask if output == "touch" else None)
         if output == "weights":
             return w
         if output == "touch":
-            return ((end.touched & bits) != 0).astype(jnp.int32)
+            return end.touched.astype(jnp.int32)
         return hash32(end.signature ^ key) if output == "signature" else end.radiance
 
     def fn(mesh_leaves, frame: CameraFrame, mats: DeviceMaterials, geo: DeviceGeometry, light_spheres: Array,
            seed, first_sample, sel: DeviceMaterials | None = None, frozen_w: Array | None = None,
-           pixel_ids: Array | None = None, bits: Array | None = None):
+           pixel_ids: Array | None = None, touch_mask: Array | None = None):
         mesh = jax.tree_util.tree_unflatten(mesh_tree, mesh_leaves)
         lights = light_table(mats if sel is None else sel, geo, light_spheres, cfg.light_select)
         flat = jnp.arange(passes * npix, dtype=jnp.int32)
         w_axis = None if frozen_w is None else 0
         out = jax.vmap(one, in_axes=(None, None, None, None, None, None, None, 0, None, w_axis, None, None))(
-            mesh, frame, mats, geo, lights, seed, first_sample, flat, sel, frozen_w, pixel_ids, bits
+            mesh, frame, mats, geo, lights, seed, first_sample, flat, sel, frozen_w, pixel_ids, touch_mask
         )
         if output == "weights":
             return out
@@ -156,7 +167,7 @@ def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backe
             return out.reshape(passes, npix).sum(axis=0, dtype=jnp.uint32)
         return out.reshape(passes, npix, 3).sum(axis=0)
 
-    _PASS_FUNCTIONS[key] = PassFunction(jax.jit(fn), backend)  # keeps the backend alive: its id stays unique
+    _PASS_FUNCTIONS[key] = PassFunction(jax.jit(fn), backend)
     return _PASS_FUNCTIONS[key]
 
 
@@ -177,7 +188,7 @@ class PassFunction:
     def leaves_on(self, device) -> list:
         """The backend's arrays on ``device``: one copy per backend and device, shared by every
         pass function of that backend (an array already there is not copied)."""
-        key = (id(self.backend), device.id)
+        key = (by_identity(self.backend), device.id)
         if key not in _MESH_ON_DEVICE:
             _MESH_ON_DEVICE[key] = jax.device_put(self.mesh_leaves, device)
         return _MESH_ON_DEVICE[key]
@@ -186,7 +197,7 @@ class PassFunction:
         return self.jitted(self.mesh_leaves, *args)
 
 
-_REFILL_PIXEL_FUNCTIONS: dict = {}
+_REFILL_PIXEL_FUNCTIONS: LRUCache[PassFunction] = LRUCache(PASS_FUNCTION_CACHE_SIZE)
 
 
 def _refill_pixels_function(cfg: TraceConfig, width: int, height: int, backend, lanes: int, rows: int
@@ -194,7 +205,7 @@ def _refill_pixels_function(cfg: TraceConfig, width: int, height: int, backend, 
     """fn(frame, mats, geo, light_spheres, seed, sel, pixel_ids, paths) -> (rows, 3) per-pixel
     sums of ``paths`` (traced) lane-refill paths over the pixels ``pixel_ids`` (rows,): path p
     is sample p // rows of pixel ``pixel_ids[p % rows]``. Shared like :func:`_pass_function`."""
-    key = (cfg, width, height, id(backend) if backend is not None else None, lanes, rows)
+    key = (cfg, width, height, by_identity(backend), lanes, rows)
     if key not in _REFILL_PIXEL_FUNCTIONS:
         mesh_tree = jax.tree_util.tree_structure(backend)
 
@@ -208,12 +219,13 @@ def _refill_pixels_function(cfg: TraceConfig, width: int, height: int, backend, 
     return _REFILL_PIXEL_FUNCTIONS[key]
 
 
-_VJP_FUNCTIONS: dict = {}
+_VJP_FUNCTIONS: LRUCache[Callable] = LRUCache(VJP_CACHE_SIZE)
 
 
 def _vjp_function(pass_fn: PassFunction) -> Callable:
     """jit(materials, cotangent -> cotangent of the materials) for one pass function."""
-    if id(pass_fn) not in _VJP_FUNCTIONS:
+    key = by_identity(pass_fn)
+    if key not in _VJP_FUNCTIONS:
 
         def vjp(mesh_leaves, frame, mats, geo, light_spheres, seed, first, sel, cot):
             _, pull = jax.vjp(lambda m: pass_fn.jitted(mesh_leaves, frame, m, geo, light_spheres, seed, first, sel),
@@ -221,8 +233,8 @@ def _vjp_function(pass_fn: PassFunction) -> Callable:
             return pull(cot)[0]
 
         jitted = jax.jit(vjp)
-        _VJP_FUNCTIONS[id(pass_fn)] = (lambda *args: jitted(pass_fn.mesh_leaves, *args), pass_fn)
-    return _VJP_FUNCTIONS[id(pass_fn)][0]
+        _VJP_FUNCTIONS[key] = lambda *args: jitted(pass_fn.mesh_leaves, *args)
+    return _VJP_FUNCTIONS[key]
 
 
 def _digest(tree) -> str:
@@ -289,7 +301,7 @@ class Renderer:
         self.device_plan = DevicePlan.for_devices(devs)
         self._replicas: dict = {}
 
-    def with_devices(self, devices) -> "Renderer":
+    def with_devices(self, devices) -> Renderer:
         """This renderer (same mesh backend, same compiled functions) dealing its batches to
         other local ``devices`` (as the ``devices`` field)."""
         other = copy.copy(self)
@@ -305,7 +317,7 @@ class Renderer:
     def passes_per_batch(self, spp: int, batch_paths: int | None = None) -> int:
         return int(max(1, min(spp, (batch_paths or self.batch_paths) // self.npix)))
 
-    def pass_fn(self, passes: int, lanes: int = 0, output: str = "radiance", roi: int = 0) -> "PassFunction":
+    def pass_fn(self, passes: int, lanes: int = 0, output: str = "radiance", roi: int = 0) -> PassFunction:
         """The jitted function tracing ``passes`` samples per pixel (shared, see _pass_function)."""
         return _pass_function(self.cfg, self.width, self.height, passes, self.mesh_backend, lanes,
                               output, roi)
@@ -364,7 +376,7 @@ class Renderer:
         """The compiled ``fn`` for these argument shapes on ``device``, and its compile time (0
         when it was compiled before)."""
         leaves, tree = jax.tree_util.tree_flatten(args)
-        sig = (id(fn), device.id, tree, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves))
+        sig = (by_identity(fn), device.id, tree, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves))
         compile_s = 0.0
         if sig not in _COMPILED:
             t0 = time.perf_counter()
@@ -384,7 +396,7 @@ class Renderer:
         should_stop: Callable[[], bool] | None = None,
         want_snapshot: Callable[[], bool] | None = None,
         on_snapshot: Callable[[Accumulator], None] | None = None,
-    ) -> "ProgressiveResult":
+    ) -> ProgressiveResult:
         """Render batches in rounds over :attr:`devices` (and every process), keeping each
         finished round.
 
@@ -531,14 +543,26 @@ class Renderer:
             total = total + np.asarray(out, np.uint32)
         return total.reshape(self.height, self.width)
 
-    def touch_fraction(self, material_bits: int, spp: int, seed: int = 0) -> np.ndarray:
-        """(H, W) fraction of each pixel's ``spp`` sample paths that hit any of the materials whose
-        bits (bit m for material index m) are set in ``material_bits``, at any vertex."""
+    def touch_fraction(self, material_ids: Iterable[int], spp: int, seed: int = 0) -> np.ndarray:
+        """(H, W) fraction of each pixel's ``spp`` sample paths that hit, at any vertex, one of the
+        materials ``material_ids`` (rows of the material table, any number of them; empty: 0).
+
+        The indices become an (M,) bool mask, one entry per material, so one compiled function
+        serves every choice of materials. A single int is refused (a TypeError): it was a
+        bitmask of the materials before, and would silently mean one material now."""
+        if isinstance(material_ids, (int, np.integer)):
+            raise TypeError("touch_fraction takes a collection of material indices, not an int (bitmask)")
+        n_mats = int(self.materials.ior.shape[0])
+        ids = np.asarray(list(material_ids), np.int64).reshape(-1)
+        if ids.size and (ids.min() < 0 or ids.max() >= n_mats):
+            raise ValueError(f"material indices must be in [0, {n_mats}) (got {ids.tolist()})")
+        mask = np.zeros(n_mats, bool)
+        mask[ids] = True
         total = np.zeros(self.npix, np.int64)
         for first, n in self._fixed_loop_batches(spp):
             fn = self.pass_fn(n, output="touch")
             out = fn(self.frame, self.materials, self.geometry, self.light_spheres, jnp.uint32(seed),
-                     jnp.int32(first), None, None, None, jnp.uint32(material_bits))
+                     jnp.int32(first), None, None, None, jnp.asarray(mask))
             total += np.asarray(out, np.int64)
         return (total / spp).reshape(self.height, self.width)
 
