@@ -23,13 +23,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+from fit_recovery import STARTS
 
 import glasspt
 from glasspt.integrator.render import enable_compilation_cache
 from glasspt.reference.mitsuba_render import render_mitsuba
 from glasspt.reference.suite import CLOSE_UP, ReferenceCase, phong_exponent
-
-from fit_recovery import STARTS
 
 ROOT = Path(__file__).resolve().parent.parent
 COLOURS = {"red": (1.5, [0.9, 0.1, 0.1]), "blue": (1.25, [0.5, 0.5, 0.9])}
