@@ -27,7 +27,7 @@ class FitConfig:
       only through e^T r (relative variance |e|^2 / |J|^2), so samples go to the residuals.
     - ``burn_in`` (3), ``settle`` (2), ``average`` (``--average``, 10): averaging starts after
       at least ``burn_in`` steps once ``settle`` steps in a row were full Gauss-Newton steps;
-      the estimate is the mean of the next ``average`` iterates (its render noise falls as
+      the estimate is the mean of the next ``average`` steps' targets (its render noise falls as
       1 / average). ``max_steps`` (``--max-steps``, 20) bounds the loop.
     - ``ramp`` (3): the first steps render at 1/8, 1/4, 1/2 of ``step_paths`` (far from the
       solution a step needs direction, not precision).

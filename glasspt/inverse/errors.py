@@ -1,12 +1,13 @@
 """Standard errors of the loop's estimate, from the averaged steps' own renders.
 
-The estimate is the mean of n late iterates, each a Gauss-Newton step from the one before on
-a draw of M of the K fitted pixels: to first order theta - A^-1 (K / (n M)) sum_p G_p, with A
-the noise-free normal matrix of all K pixels and G_p = Jbar_p^T sum_i r_ip, the sum over the
-steps i that drew pixel p of its residuals (moved from the step's point to the estimate along
-the pixel's Jacobian), times its mean Jacobian over those steps. Pixels carry independent
-noise (the target's and each step's render noise; a pixel's channels share their paths, so
-the pixel is the unit), so the covariance is the sandwich
+The estimate is the mean of n late step targets, each a Gauss-Newton step (on a draw of M of
+the K fitted pixels) from the running mean of the targets before it: to first order
+theta - A^-1 (K / (n M)) sum_p G_p, with A the noise-free normal matrix of all K pixels and
+G_p = Jbar_p^T sum_i r_ip, the sum over the steps i that drew pixel p of its residuals (moved
+from the step's point to the estimate along the pixel's Jacobian), times its mean Jacobian
+over those steps. Pixels carry independent noise (the target's and each step's render noise;
+a pixel's channels share their paths, so the pixel is the unit), so the covariance is the
+sandwich
 
     A^-1 B A^-1,   B = (K / (n M))^2 sum_p G_p G_p^T,
 

@@ -49,10 +49,10 @@ class Iteration:
 
 @dataclass
 class LoopResult:
-    value: np.ndarray  # (P,) physical: the mean of the averaged iterates
+    value: np.ndarray  # (P,) physical: the mean of the averaged steps' targets
     steps: dict  # each averaged step's renders, stacked (see glasspt.inverse.errors)
     late_steps: int
-    iterate_cov: np.ndarray  # (P, P) physical: the averaged iterates' covariance (render noise)
+    iterate_cov: np.ndarray  # (P, P) physical: the averaged steps' targets' covariance (render noise)
     iterations: list[Iteration] = field(default_factory=list)
     spp: int = 0
     jacobian_spp: int = 0
