@@ -104,7 +104,7 @@ def run_cli(args, capsys) -> tuple[int, str]:
     ("scan_max_spp", "--scan-max-spp: 16 is below --scan-spp 32"),
     ("average", "--average: expected a positive number, got 0"),
     ("jacobian_fraction", "--jacobian-fraction: expected a fraction in (0, 1], got 2.0"),
-    ("max_steps", "--max-steps: 4 leaves no room for 3 burn-in and 6 averaged steps"),
+    ("max_steps", "--max-steps: 4 leaves no room for 3 burn-in and 10 averaged steps"),
     ("step_paths", "--step-paths: expected a positive number, got -5"),
     ("roi", "--roi-threshold: expected a fraction in (0, 1], got 0.0"),
 ])
@@ -358,7 +358,7 @@ def _linear_fit(replicate: int, n_steps: int = 40):
 
 
 def test_loop_estimate_and_errors_on_a_linear_model():
-    """Over 40 replicates (fixed seeds), the mean of the averaged iterates is unbiased and its
+    """Over 40 replicates (fixed seeds), the mean of the averaged steps' targets is unbiased and its
     sandwich errors are calibrated: the mean z^2 over 40 x 2 entries (each chi^2_1 for
     calibrated errors) has standard deviation sqrt(2 / 80) = 0.16, so [0.6, 1.5] is a 2.5-sigma
     band; the mean error is within 4 standard errors of 0."""
@@ -473,7 +473,7 @@ def test_small_fit_recovers_ior_and_kt(scene_file, tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["parameters"]["glass.ior"]["stderr"] == pytest.approx(res.stderr[0])
     assert summary["parameters"]["glass.Kt[0]"]["sigma"] == pytest.approx(res.sigma[1])
-    assert summary["stop_reason"].startswith("mean of 6 averaged iterates")
+    assert summary["stop_reason"].startswith("mean of 10 averaged steps' targets")
     for name in ("summary.json", "history.json", "scan.json", "convergence.png", "scan.png",
                  "fitted.exr", "fitted.png", "residual.exr", "residual.png"):
         assert (out / name).is_file(), name

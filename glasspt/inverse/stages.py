@@ -191,9 +191,9 @@ def summarise(setup: Setup, data: PixelData, start: np.ndarray, loop: LoopResult
     paths = (scan_paths + loop.paths + data.count * (config.weight_renders * config.weight_spp * config.weighted
                                                      + loop.jacobian_spp) + 16 * r.npix)
     if loop.late_steps >= config.average:
-        stop = f"mean of {loop.late_steps} averaged iterates after {len(loop.iterations)} steps"
+        stop = f"mean of {loop.late_steps} averaged steps' targets after {len(loop.iterations)} steps"
     else:
-        stop = (f"--max-steps {config.max_steps} reached with {loop.late_steps} of {config.average} iterates "
+        stop = (f"--max-steps {config.max_steps} reached with {loop.late_steps} of {config.average} steps "
                 "averaged: the loop did not settle (errors are from those)")
     return FitResult(
         names=setup.names, initial=setup.theta0, start=start, value=value, stderr=stderr, covariance=cov,
