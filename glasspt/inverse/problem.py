@@ -11,9 +11,10 @@ Renders use lobe choices made with a material table given as an argument (stop-g
 loop passes its current point), and either lane refill with Russian roulette whose survival
 probabilities come from that table too (``roulette="albedo"`` of
 :class:`glasspt.integrator.path.TraceConfig`: the default, paths end where they stop carrying
-light and free their lane) or the fixed-length loop without roulette. Either way, at a fixed
-seed the residuals are a smooth function of theta, except where a path changes its discrete
-structure (:mod:`glasspt.gradcheck`): no survival decision depends on theta.
+light and free their lane; on one device) or the fixed-length loop without roulette (split
+over several local devices). Either way, at a fixed seed the residuals are a smooth function
+of theta, except where a path changes its discrete structure (:mod:`glasspt.gradcheck`): no
+survival decision depends on theta.
 
 Jacobian columns come from forward mode, except for ior: forward mode leaves out the edges of
 the scene seen through the glass that move as ior bends the rays, a bias of several standard
@@ -66,9 +67,10 @@ class PixelModel:
     compile; pixel ids, targets, weights, seeds and the lobe-choice table are arguments too."""
 
     def __init__(self, renderer, params: list[Param], fd_steps: dict[int, float], luminance_only: bool,
-                 pixels: int, refill: bool = True, rr_depth: int = FIT_RR_DEPTH) -> None:
+                 pixels: int, refill: bool | None = None, rr_depth: int = FIT_RR_DEPTH) -> None:
         self.renderer = renderer
-        self.refill = bool(refill)
+        # Lane refill runs on the default device; with several, the fixed loop shards its passes.
+        self.refill = len(renderer.device_plan.devices) == 1 if refill is None else bool(refill)
         self.refill_cfg = renderer.cfg._replace(rr_depth=int(rr_depth), roulette="albedo")
         self.params = list(params)
         self.fd_steps = dict(fd_steps)
