@@ -67,9 +67,8 @@ def main() -> None:
     base = setup.model
     ids = setup.data.ids[:base.pixels]
     theta = setup.theta0
-    models = {"fixed": base,
-              "refill": PixelModel(base.renderer, base.params, base.fd_steps, False, base.pixels, refill=True)}
-    base.refill = False
+    models = {name: PixelModel(base.renderer, base.params, base.fd_steps, False, base.pixels, refill=refill)
+              for name, refill in (("fixed", False), ("refill", True))}
     target = models["refill"].image(theta, base.select_table(theta), ids, 999_999, args.target_spp)
     w = np.ones_like(target)
     spp, jac_spp = step_spp(base, config, config.ramp)
