@@ -43,6 +43,12 @@ GAIN_MIN = 0.05  # least attenuation correction of a difference column
 # Vertex from which the fit's lane-refill renders play albedo roulette: later costs less time
 # per path and adds less variance (docs/fit.md, experiments/fit_step_efficiency.py).
 FIT_RR_DEPTH = 5
+# Paths in flight in the fit's lane-refill renders on a CPU. A render of a few hundred pixels
+# at 64 spp has only ~20k paths: with the full renderer's 32k lanes every lane starts at once
+# and the loop runs the longest path's bounces over lanes that are mostly idle (4x the time);
+# on CPU 4096 lanes trace as fast as 32k at 2048 spp (docs/fit.md). Other platforms keep the
+# renderer's lane count.
+CPU_FIT_LANES = 4096
 
 
 def attenuation_gain(cross: np.ndarray, jac: np.ndarray) -> np.ndarray:
@@ -67,11 +73,14 @@ class PixelModel:
     compile; pixel ids, targets, weights, seeds and the lobe-choice table are arguments too."""
 
     def __init__(self, renderer, params: list[Param], fd_steps: dict[int, float], luminance_only: bool,
-                 pixels: int, refill: bool | None = None, rr_depth: int = FIT_RR_DEPTH) -> None:
+                 pixels: int, refill: bool | None = None, rr_depth: int = FIT_RR_DEPTH,
+                 lanes: int | None = None) -> None:
         self.renderer = renderer
         # Lane refill runs on the default device; with several, the fixed loop shards its passes.
         self.refill = len(renderer.device_plan.devices) == 1 if refill is None else bool(refill)
         self.refill_cfg = renderer.cfg._replace(rr_depth=int(rr_depth), roulette="albedo")
+        on_cpu = all(d.platform == "cpu" for d in renderer.device_plan.devices)
+        self.lanes = int(lanes or (CPU_FIT_LANES if on_cpu else max(renderer.lanes, CPU_FIT_LANES)))
         self.params = list(params)
         self.fd_steps = dict(fd_steps)
         self.luminance_only = luminance_only
@@ -92,7 +101,7 @@ class PixelModel:
     def _render(self, mats, select, ids, seed, n_chunks):
         if self.refill:
             return self.renderer.render_pixels_refill_jax(mats, ids, n_chunks * self.chunk, seed, select,
-                                                          cfg=self.refill_cfg)
+                                                          cfg=self.refill_cfg, lanes=self.lanes)
         return self.renderer.render_pixels_chunks_jax(mats, ids, self.chunk, n_chunks, seed, select=select)
 
     def _image_fn(self, theta, select, ids, seed, n_chunks):

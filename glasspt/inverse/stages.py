@@ -13,7 +13,7 @@ import numpy as np
 
 from ..errors import UsageError
 from ..mathutil import luminance
-from ..params import Param, entry_names, get_vector, parse_params
+from ..params import Param, entry_names, get_vector, parse_params, set_vector
 from ..scene.types import Scene
 from .basin import Scan
 from .bounds import ranges_for
@@ -27,6 +27,8 @@ from .problem import PixelModel
 from .result import FitResult
 from .seeds import Stream, seed_of
 from .weighting import noise_weights, render_all
+
+FILM_SPP = 16  # samples per pixel of the fitted film (a picture of the fit, not used in its numbers)
 
 
 @dataclass
@@ -185,11 +187,12 @@ def summarise(setup: Setup, data: PixelData, start: np.ndarray, loop: LoopResult
     c = data.target.shape[-1]
     model_rows = np.asarray(luminance(jnp.asarray(check)))[..., None] if c == 1 else check
     check_loss = 0.5 * float(np.mean(((model_rows - data.target) * data.w) ** 2))
-    film = render_all(model, np.arange(r.npix), value, check_seed, 16).reshape(r.height, r.width, 3)
+    film, _ = r.render(FILM_SPP, seed=check_seed, materials=set_vector(r.materials, setup.params,
+                                                                      jnp.asarray(value, jnp.float32)))
     fitted = np.asarray(luminance(jnp.asarray(film)))[..., None] if c == 1 else film
     averaged = [it for it in loop.iterations if it.averaged]
     paths = (scan_paths + loop.paths + data.count * (config.weight_renders * config.weight_spp * config.weighted
-                                                     + loop.jacobian_spp) + 16 * r.npix)
+                                                     + loop.jacobian_spp) + FILM_SPP * r.npix)
     if loop.late_steps >= config.average:
         stop = f"mean of {loop.late_steps} averaged steps' targets after {len(loop.iterations)} steps"
     else:
