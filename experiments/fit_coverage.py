@@ -10,7 +10,8 @@ fit noise are both fresh. For each entry: the mean of z^2 = (error / s.e.)^2 (1 
 errors; with n fits its standard deviation is about sqrt(2 / n)), the fractions within 1 and 2
 s.e. (nominal 68.3% and 95.4%), the mean error with its standard error, and the same z^2 for
 the spread of the averaged iterates (render noise only; the target's is common to them).
-Writes results/fit_coverage_SCENE.json and prints the README table.
+Writes results/fit_coverage_SCENE.json and prints the README table; each fit's averaged renders
+(what its errors are computed from) go to experiments/.cache/fit_coverage_SCENE_steps.npz.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import glasspt
 from glasspt.integrator.render import enable_compilation_cache
 
 ROOT = Path(__file__).resolve().parent.parent
+STEPS_CACHE = ROOT / "experiments" / ".cache"  # each fit's averaged renders, to study error models without refitting
 
 
 def main() -> None:
@@ -43,7 +45,8 @@ def main() -> None:
     mats = MATERIALS[args.scene]
     truth = truth_of(scene, mats)
     fit = [f"{m}.{f}" for m in mats for f in ("ior", "Kt")]
-    rows = []
+    rows, steps = [], {}
+    STEPS_CACHE.mkdir(parents=True, exist_ok=True)
     for i in range(args.targets):
         t0 = time.perf_counter()
         target = make_target(scene, mats, args.size, args.target_spp, args.roi_target_spp, seed=50_000 + i)
@@ -53,6 +56,9 @@ def main() -> None:
                      "stderr_iterates": res.extra["stderr_iterates"], "error": (res.value - truth).tolist(),
                      "wall_s": time.perf_counter() - t0})
         print(json.dumps(rows[-1]), flush=True)
+        steps[f"target{i}"] = res.averaged_steps
+    np.savez_compressed(STEPS_CACHE / f"fit_coverage_{args.scene}_steps.npz",
+                        **{f"{t}_{k}": v for t, d in steps.items() for k, v in d.items()})
     err = np.array([r["error"] for r in rows])
     se = np.array([r["stderr"] for r in rows])
     se_it = np.array([r["stderr_iterates"] for r in rows])

@@ -19,9 +19,10 @@ from .scene.types import Scene
 enable_compilation_cache()
 
 
-def load_scene(path: str | Path) -> Scene:
-    """Read and validate a TOML scene file; raises :class:`glasspt.errors.SceneError`."""
-    return _load_scene(path)
+def load_scene(path: str | Path, approximate: bool = False) -> Scene:
+    """Read and validate a TOML scene file or a glTF 2.0 file (``.gltf``/``.glb``, see
+    :func:`glasspt.scene.load_scene`); raises :class:`glasspt.errors.SceneError`."""
+    return _load_scene(path, approximate=approximate)
 
 
 def render(

@@ -64,6 +64,12 @@ def _positive_float(text: str) -> float:
     return v
 
 
+def print_notes(scene) -> None:
+    """List on stderr the approximations a scene's import made (``--approximate``)."""
+    for note in scene.notes:
+        print(f"glasspt: approximated: {note}", file=sys.stderr)
+
+
 def cmd_render(args: argparse.Namespace) -> int:
     distributed = (args.coordinator, args.num_processes, args.process_id)
     if any(x is not None for x in distributed):
@@ -79,7 +85,8 @@ def cmd_render(args: argparse.Namespace) -> int:
     from .integrator.render import Renderer
     from .render_job import RenderJob, default_checkpoint_path, run_render_job
 
-    scene = load_scene(args.scene)
+    scene = load_scene(args.scene, approximate=args.approximate)
+    print_notes(scene)
     out = Path(args.output) if args.output else Path("out") / (Path(args.scene).stem + ".exr")
     if out.suffix.lower() != ".exr":
         raise UsageError(f"-o/--output: expected a path ending in .exr, got {str(out)!r}")
@@ -142,7 +149,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     r = sub.add_parser("render", help="render a scene to EXR + PNG preview")
-    r.add_argument("scene", help="scene file (TOML)")
+    r.add_argument("scene", help="scene file (TOML, or glTF 2.0 .gltf/.glb)")
+    r.add_argument("--approximate", action="store_true",
+                   help="glTF: map what glasspt cannot express as closely as it can (listed) instead of failing")
     r.add_argument("-o", "--output", help="output EXR path (default out/SCENE.exr); the PNG goes beside it")
     _add_film_args(r)
     r.add_argument("--mis", choices=("power", "balance", "nee", "bsdf"), help="light transport strategy")

@@ -13,7 +13,10 @@ _DEFAULT = FitConfig()
 
 def add_fit_parser(sub) -> None:
     f = sub.add_parser("fit", help="recover material parameters (ior, Kt, ...) from a target EXR")
-    f.add_argument("scene", help="scene file (TOML): the known scene, its materials the starting point")
+    f.add_argument("scene", help="scene file (TOML, or glTF 2.0 .gltf/.glb): the known scene, its materials "
+                                 "the starting point")
+    f.add_argument("--approximate", action="store_true",
+                   help="glTF: map what glasspt cannot express as closely as it can (listed) instead of failing")
     f.add_argument("--target", required=True, help="target image (EXR: RGB, RGBA or Y) of the scene's film size")
     f.add_argument("--fit", action="append", required=True, metavar="MATERIAL.FIELD",
                    help="a parameter to fit (repeat for several), e.g. red_glass.ior")
@@ -76,7 +79,9 @@ def cmd_fit(args: argparse.Namespace) -> int:
                        scan_points=args.scan_points, scan_spp=args.scan_spp, scan_max_spp=args.scan_max_spp,
                        global_step=not args.no_global_step, roi_threshold=args.roi_threshold,
                        weighted=not args.unweighted, seed=args.seed)
-    scene = load_scene(args.scene)
+    scene = load_scene(args.scene, approximate=args.approximate)
+    for note in scene.notes:
+        print(f"glasspt: approximated: {note}", file=sys.stderr)
     params = parse_params(args.fit, scene.materials, flag="--fit")
     inits = parse_inits(args.init, params)
     parse_ranges(args.range, params)  # checked here (one-line errors), passed by name below

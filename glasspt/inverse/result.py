@@ -34,6 +34,7 @@ class FitResult:
     pixels_fitted: int = 0
     fitted_image: np.ndarray | None = None  # (H, W, 3) whole film at the estimate, fresh seed
     residual_image: np.ndarray | None = None  # fitted - target (H, W, C)
+    averaged_steps: dict | None = None  # the averaged steps' renders the errors come from (glasspt.inverse.errors)
     extra: dict = field(default_factory=dict)
 
     def table(self) -> str:

@@ -205,6 +205,7 @@ def summarise(setup: Setup, data: PixelData, start: np.ndarray, loop: LoopResult
         check_loss=check_loss, check_spp=loop.jacobian_spp, iterations=loop.iterations, scan=scan, paths=paths,
         wall_s=time.perf_counter() - t_start, stop_reason=stop, pixels_fitted=data.count, fitted_image=film,
         residual_image=(fitted - setup.target.pixels).astype(np.float32),
+        averaged_steps=loop.steps,
         extra={"stderr_iterates": np.sqrt(np.maximum(np.diag(loop.iterate_cov), 0.0) / max(loop.late_steps, 1)
                                           ).tolist(),
                "spp": loop.spp, "jacobian_spp": loop.jacobian_spp, "pixels_per_step": loop.pixels})

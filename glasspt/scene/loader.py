@@ -47,7 +47,11 @@ File format (every key listed; any other key, anywhere, is an error)::
                                  # scale = s or [sx, sy, sz] (non-zero), rotate = [rx, ry, rz]
                                  # degrees (X then Y then Z, about the origin, after scale),
                                  # translate = [x, y, z], normals = "vertex" | "face"
-    material = "NAME"            # every shape: a name from [materials]
+    type = "gltf"                # file (.gltf / .glb): its meshes with their own materials
+                                 # (no material key), see glasspt.scene.gltf; its camera and
+                                 # film aspect and ndf = "ggx" are the defaults where the TOML
+                                 # gives none; approximate = true maps what glasspt lacks
+    material = "NAME"            # every shape but gltf: a name from [materials]
 
 Dielectric shapes (a material with some Kt channel > 0: spheres, boxes, meshes) must not
 overlap, touch or lie one inside another: glasspt has no stack of media, so each is rendered as
@@ -72,6 +76,7 @@ import numpy as np
 from glasspt.errors import ImageError, SceneError
 from glasspt.io.exr import read_exr_rgb
 
+from .gltf import GLTF_SUFFIXES, GltfContent, read_gltf
 from .meshes import load_mesh, rotation_matrix
 from .overlaps import Solid, find_overlap
 from .types import (
@@ -110,13 +115,16 @@ _SHAPE_KEYS = {
     "quad": ("corner", "edge1", "edge2"),
     "box": ("min", "max", "rotate"),
     "mesh": ("file", "scale", "rotate", "translate", "normals"),
+    "gltf": ("file", "approximate"),
 }
 _SHAPE_COMMON = ("type", "material", "name")
+_GLTF_FILM_HEIGHT = 256  # film height of a glTF scene whose TOML gives no [film] (width from the camera's aspect)
 _REQUIRED = {
     "sphere": ("center", "radius"),
     "quad": ("corner", "edge1", "edge2"),
     "box": ("min", "max"),
     "mesh": ("file",),
+    "gltf": ("file",),
 }
 _MATERIAL_DEFAULTS = {
     "Kd": 0.0,
@@ -448,8 +456,8 @@ def _box_quads(lo: np.ndarray, hi: np.ndarray, rotate: np.ndarray) -> list[tuple
     return [(r @ p + c, r @ e1, r @ e2) for p, e1, e2 in local]
 
 
-def _parse_shapes(ck: _Checker, data: dict[str, Any], materials: Materials, base: Path
-                  ) -> tuple[Spheres, Quads, Triangles, list[MeshInfo]]:
+def _parse_shapes(ck: _Checker, data: dict[str, Any], materials: Materials, base: Path,
+                  gltfs: dict[int, GltfContent]) -> tuple[Spheres, Quads, Triangles, list[MeshInfo]]:
     if "shapes" not in data:
         raise ck.fail("shapes", "missing: a scene needs at least one [[shapes]] entry")
     shapes = data["shapes"]
@@ -471,6 +479,18 @@ def _parse_shapes(ck: _Checker, data: dict[str, Any], materials: Materials, base
         if "type" not in shape:
             raise ck.fail(f"{field}.type", f"missing (one of: {', '.join(_SHAPE_KEYS)})")
         kind = ck.choice(shape["type"], f"{field}.type", tuple(_SHAPE_KEYS))
+        if kind == "gltf":  # its meshes carry their own materials
+            for content_mesh in gltfs[i].meshes:
+                mat = materials.index(content_mesh.material)
+                placed = content_mesh.placed
+                t_v.append(placed.vertices)
+                t_n.append(placed.normals)
+                t_m.append(np.full(len(placed.vertices), mat, dtype=np.int32))
+                t_s.append(np.full(len(placed.vertices), placed.smooth, dtype=bool))
+                infos.append(placed.info)
+                if np.max(materials.Kt[mat]) > 0:
+                    solids.append(Solid(i, "mesh", content_mesh.label, triangles=_as_float32(placed.vertices)))
+            continue
         t = ck.table(shape, field, _SHAPE_COMMON + _SHAPE_KEYS[kind])
         ck.require(t, field, _REQUIRED[kind] + ("material",))
         if "name" in t:
@@ -611,11 +631,64 @@ def _check_overlaps(ck: _Checker, solids: list[Solid]) -> None:
                       "overlap, touch or nest (each is rendered as its own medium in air)")
 
 
+def _read_gltfs(ck: _Checker, data: dict[str, Any], base: Path, direct: bool) -> dict[int, GltfContent]:
+    """The glTF files of the scene's ``type = "gltf"`` shapes, by shape index. ``direct``: the
+    scene is a glTF file itself (its errors name the glTF, not a TOML entry)."""
+    out: dict[int, GltfContent] = {}
+    shapes = data.get("shapes")
+    if not isinstance(shapes, list):
+        return out
+    for i, shape in enumerate(shapes):
+        if not (isinstance(shape, dict) and shape.get("type") == "gltf"):
+            continue
+        field = f"shapes[{i}]"
+        t = ck.table(shape, field, ("type", "name") + _SHAPE_KEYS["gltf"])
+        ck.require(t, field, _REQUIRED["gltf"])
+        fname = ck.string(t["file"], f"{field}.file")
+        approximate = t.get("approximate", False)
+        if not isinstance(approximate, bool):
+            raise ck.fail(f"{field}.approximate", f"must be true or false (got {_describe(approximate)})")
+        path = Path(fname) if Path(fname).is_absolute() else base / fname
+        if not path.is_file():
+            raise ck.fail(f"{field}.file", f"glTF file not found: {path}")
+        out[i] = read_gltf(path, None if direct else ck.file, f"{field}.file", approximate)
+    return out
+
+
+def _with_gltf_defaults(ck: _Checker, data: dict[str, Any], gltfs: dict[int, GltfContent]) -> dict[str, Any]:
+    """``data`` with the glTF files' materials added, and their camera, film and GGX as the
+    defaults where the TOML gives none."""
+    if not gltfs:
+        return data
+    data = dict(data)
+    materials = dict(data.get("materials", {})) if isinstance(data.get("materials", {}), dict) else {}
+    for i, content in gltfs.items():
+        for name, row in content.materials.items():
+            if name in materials:
+                raise ck.fail(f"shapes[{i}].file", f"glTF material {name!r} has the name of another material")
+            materials[name] = row
+    data["materials"] = materials
+    first = gltfs[min(gltfs)]
+    if "camera" not in data:
+        cam = next((c.camera for c in gltfs.values() if c.camera is not None), None)
+        if cam is None:
+            raise ck.fail("camera", "missing: the glTF has no perspective camera and the TOML gives no [camera]")
+        data["camera"] = cam
+    if "film" not in data:
+        aspect = first.aspect or 1.0
+        data["film"] = {"width": max(1, round(_GLTF_FILM_HEIGHT * aspect)), "height": _GLTF_FILM_HEIGHT}
+    render = dict(data.get("render", {})) if isinstance(data.get("render", {}), dict) else data.get("render")
+    if isinstance(render, dict) and "ndf" not in render:
+        render["ndf"] = "ggx"  # glTF's microfacet distribution
+        data["render"] = render
+    return data
+
+
 # --------------------------------------------------------------------------------------------
 # entry points
 
 
-def parse_scene(data: dict[str, Any], path: str | Path | None = None) -> Scene:
+def parse_scene(data: dict[str, Any], path: str | Path | None = None, gltf_direct: bool = False) -> Scene:
     """Validate an already-parsed TOML document and build a :class:`Scene`.
 
     ``path`` is the scene file: it names the file in errors and mesh ``file`` entries are
@@ -624,12 +697,14 @@ def parse_scene(data: dict[str, Any], path: str | Path | None = None) -> Scene:
     file = str(path) if path is not None else "<scene>"
     ck = _Checker(file)
     ck.table(data, "", _TOP_KEYS)
+    base = Path(path).parent if path is not None else Path(".")
+    gltfs = _read_gltfs(ck, data, base, direct=gltf_direct)
+    data = _with_gltf_defaults(ck, data, gltfs)
     film = _parse_film(ck, data)
     camera = _parse_camera(ck, data)
     settings = _parse_render(ck, data)
     materials = _parse_materials(ck, data)
-    base = Path(path).parent if path is not None else Path(".")
-    spheres, quads, triangles, infos = _parse_shapes(ck, data, materials, base)
+    spheres, quads, triangles, infos = _parse_shapes(ck, data, materials, base, gltfs)
     environment, materials = _parse_environment(ck, data, materials, base)
     return Scene(
         path=Path(path) if path is not None else None,
@@ -642,16 +717,36 @@ def parse_scene(data: dict[str, Any], path: str | Path | None = None) -> Scene:
         triangles=triangles,
         meshes=infos,
         environment=environment,
+        notes=[n for c in gltfs.values() for n in c.notes],
     )
 
 
-def load_scene(path: str | Path) -> Scene:
-    """Read a TOML scene file (format in the module docstring) into a :class:`Scene`.
+def load_scene(path: str | Path, approximate: bool = False) -> Scene:
+    """Read a TOML scene file (format in the module docstring) or a glTF 2.0 file (``.gltf``,
+    ``.glb``; see :mod:`glasspt.scene.gltf`) into a :class:`Scene`.
+
+    A glTF file's lights (beyond its emissive meshes) and render settings come from the TOML
+    file beside it named after it plus ``.toml`` (``object.glb.toml``), if there is one: any
+    scene table ([film], [camera], [render], [environment], [materials], [[shapes]]), the glTF's
+    meshes added to its shapes. ``approximate`` maps what glTF has and glasspt lacks as closely
+    as it can, listing each approximation in ``Scene.notes``, instead of raising.
 
     Raises :class:`SceneError` for a missing or unreadable file, invalid TOML or any invalid
     field.
     """
     p = Path(path)
+    if p.suffix.lower() in GLTF_SUFFIXES:
+        companion = p.with_name(p.name + ".toml")
+        data = _read_toml(companion) if companion.is_file() else {}
+        shapes = data.get("shapes", [])
+        if not isinstance(shapes, list):
+            raise SceneError(str(companion), "shapes", "must be an array of tables ([[shapes]])")
+        data["shapes"] = [{"type": "gltf", "file": p.name, "approximate": approximate}] + shapes
+        return parse_scene(data, companion if companion.is_file() else p, gltf_direct=True)
+    return parse_scene(_read_toml(p), p)
+
+
+def _read_toml(p: Path) -> dict[str, Any]:
     try:
         raw = p.read_bytes()
     except FileNotFoundError:
@@ -668,4 +763,4 @@ def load_scene(path: str | Path) -> Scene:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise SceneError(str(p), "", f"invalid TOML: {' '.join(str(e).split())}") from None
-    return parse_scene(data, p)
+    return data

@@ -39,7 +39,9 @@ __all__ = [
     "close_holes",
     "load_mesh",
     "place_mesh",
+    "place_mesh_affine",
     "read_and_repair",
+    "repair",
     "rotation_matrix",
 ]
 
@@ -241,14 +243,22 @@ def _corner_permutation(before: np.ndarray, after: np.ndarray) -> np.ndarray:
 def read_and_repair(file: Path, scene_file: str = "<scene>", field: str = "file") -> RepairedMesh:
     """Read ``file`` and repair it (steps 1-2 of the module docstring), in file coordinates."""
     v, f, file_normals = _read(file, scene_file, field)
+    return repair(v, f, file_normals, file.name, scene_file, field)
 
+
+def repair(v: np.ndarray, f: np.ndarray, file_normals: np.ndarray | None, name: str, scene_file: str = "<scene>",
+           field: str = "file") -> RepairedMesh:
+    """Repair a mesh given as arrays (step 2 of the module docstring): vertices (V, 3), faces
+    (F, 3) and per-corner unit normals (F, 3, 3) or None; ``name`` names it in errors."""
+    v = np.asarray(v, dtype=np.float64)
+    f = np.asarray(f, dtype=np.int64)
     v, f = _merge_vertices(v, f)
     keep = _valid_faces(v, f)
     f = f[keep]
     if file_normals is not None:
         file_normals = file_normals[keep]
     if len(f) == 0:
-        raise SceneError(scene_file, field, f"mesh {file.name} has only degenerate faces")
+        raise SceneError(scene_file, field, f"mesh {name} has only degenerate faces")
     n_orig = len(f)
 
     v, f, holes = close_holes(v, f)
@@ -334,8 +344,21 @@ def place_mesh(
     s = np.broadcast_to(np.asarray(scale, dtype=np.float64), (3,))
     if np.any(s == 0):
         raise ValueError("scale factors must be non-zero")
-    linear = rotation_matrix(rotate) @ np.diag(s)
-    normal_matrix = rotation_matrix(rotate) @ np.diag(1.0 / s)  # inv(linear).T
+    r = rotation_matrix(rotate)
+    return place_mesh_affine(mesh, r @ np.diag(s), translate, normals, file, normal_matrix=r @ np.diag(1.0 / s))
+
+
+def place_mesh_affine(mesh: RepairedMesh, linear: np.ndarray, translate: np.ndarray | list[float],
+                      normals: str = "vertex", file: str = "", normal_matrix: np.ndarray | None = None
+                      ) -> PlacedMesh:
+    """Apply ``p_world = linear @ p + translate`` (``linear`` (3, 3), invertible); normals are
+    transformed by ``normal_matrix`` (default the inverse transpose of ``linear``); winding as
+    in :func:`place_mesh`."""
+    linear = np.asarray(linear, dtype=np.float64)
+    if not abs(np.linalg.det(linear)) > 0:
+        raise ValueError("the transform is singular (a zero scale)")
+    if normal_matrix is None:
+        normal_matrix = np.linalg.inv(linear).T
     t = np.asarray(translate, dtype=np.float64)
 
     tri = mesh.vertices[mesh.faces] @ linear.T + t  # (T, 3, 3)

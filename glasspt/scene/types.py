@@ -142,3 +142,4 @@ class Scene:
     triangles: Triangles
     meshes: list[MeshInfo] = field(default_factory=list)
     environment: Environment | None = None
+    notes: list[str] = field(default_factory=list)  # approximations made on import (glTF --approximate)
