@@ -223,3 +223,101 @@ def test_cli_renders_a_glb(glass_glb, tmp_path, capsys):
     out = tmp_path / "ball.exr"
     assert main(["render", str(glass_glb), "-o", str(out), "--spp", "1", "--backend", "brute"]) == 0
     assert out.is_file() and out.with_suffix(".png").is_file()
+
+
+# --- export -------------------------------------------------------------------------------
+
+SCENES = __import__("pathlib").Path(__file__).resolve().parent.parent / "scenes"
+
+
+@pytest.mark.parametrize("name", ["scene1", "scene2", "sky_glass", "lamps_room"])
+def test_toml_writer_round_trips_the_bundled_scenes(name):
+    import tomllib
+
+    from glasspt.scene.export import to_toml
+
+    data = tomllib.loads((SCENES / f"{name}.toml").read_text())
+    assert tomllib.loads(to_toml(data)) == data
+
+
+def test_write_scene_puts_the_fitted_values_into_a_toml_scene(tmp_path):
+    from glasspt.scene.export import write_toml_values
+
+    dest = write_toml_values(SCENES / "scene2.toml", tmp_path / "out" / "fitted.toml",
+                             {"glass_pink": {"ior": 1.512, "Kt": [0.85, 0.12, 0.88]}})
+    a, b = glasspt.load_scene(SCENES / "scene2.toml"), glasspt.load_scene(dest)  # mesh path still found
+    k = a.materials.index("glass_pink")
+    assert b.materials.ior[k] == np.float32(1.512)
+    np.testing.assert_array_equal(b.materials.Kt[k], np.float32([0.85, 0.12, 0.88]))
+    b.materials.ior[k], b.materials.Kt[k] = a.materials.ior[k], a.materials.Kt[k]
+    for key in ("Kd", "Ks", "alpha", "Kt", "ior", "emission"):
+        np.testing.assert_array_equal(getattr(a.materials, key), getattr(b.materials, key))
+    np.testing.assert_array_equal(a.triangles.vertices, b.triangles.vertices)
+
+
+@pytest.mark.parametrize("suffix", [".glb", ".gltf"])
+def test_gltf_export_round_trip_and_fitted_values(glass_glb, tmp_path, suffix):
+    from glasspt.scene.export import write_gltf_values
+
+    (tmp_path / f"same{suffix}.toml").write_text(COMPANION)
+    same = write_gltf_values(glass_glb, tmp_path / f"same{suffix}", {})
+    a, b = glasspt.load_scene(glass_glb), glasspt.load_scene(same)
+    for key in ("Kd", "Ks", "alpha", "Kt", "ior", "emission"):
+        np.testing.assert_array_equal(getattr(a.materials, key), getattr(b.materials, key), err_msg=key)
+    np.testing.assert_array_equal(a.triangles.vertices, b.triangles.vertices)
+    np.testing.assert_array_equal(a.camera.eye, b.camera.eye)
+
+    (tmp_path / f"fitted{suffix}.toml").write_text(COMPANION)
+    fitted = write_gltf_values(glass_glb, tmp_path / f"fitted{suffix}",
+                               {"glass": {"ior": 1.613, "Kt": [0.3, 0.6, 0.7], "alpha": 1000.0}})
+    c = glasspt.load_scene(fitted)
+    k = c.materials.index("glass")
+    assert c.materials.ior[k] == np.float32(1.613)
+    np.testing.assert_allclose(c.materials.Kt[k], [0.3, 0.6, 0.7], rtol=1e-6)
+    assert c.materials.alpha[k] == pytest.approx(1000.0, rel=1e-5)
+    g = pygltflib.GLTF2().load(str(fitted)).materials[0].extensions
+    assert g["KHR_materials_volume"]["attenuationDistance"] == 0.5  # the file's distance kept
+    np.testing.assert_allclose(g["KHR_materials_volume"]["attenuationColor"], np.array([0.3, 0.6, 0.7]) ** 0.5)
+
+
+@pytest.mark.slow
+def test_fit_of_a_glb_writes_the_fitted_values_into_a_glb(glass_glb, tmp_path, capsys):
+    """A short fit (no global step, at most 8 steps) from the command line: the written .glb
+    reads back as the values the fit reported in its summary."""
+    import json
+
+    from glasspt.cli import main
+    from glasspt.io.exr import write_exr
+
+    scene = glasspt.load_scene(glass_glb)
+    write_exr(tmp_path / "target.exr", glasspt.render(scene, spp=64, seed=9, backend="brute"))
+    out = tmp_path / "fitted.glb"
+    (tmp_path / "fitted.glb.toml").write_text(COMPANION)
+    code = main(["fit", str(glass_glb), "--target", str(tmp_path / "target.exr"), "--fit", "glass.ior",
+                 "--fit", "glass.Kt", "--init", "glass.ior=1.41", "--no-global-step", "--average", "2",
+                 "--max-steps", "8", "--step-paths", "40000", "--backend", "brute", "--out", str(tmp_path / "o"),
+                 "--write-gltf", str(out)])
+    assert code == 0
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())["parameters"]
+    back = glasspt.load_scene(out)
+    k = back.materials.index("glass")
+    assert back.materials.ior[k] == pytest.approx(summary["glass.ior"]["value"], rel=1e-6)
+    np.testing.assert_allclose(back.materials.Kt[k], [summary[f"glass.Kt[{c}]"]["value"] for c in range(3)],
+                               rtol=1e-5)
+    assert main(["fit", str(glass_glb), "--target", str(tmp_path / "target.exr"), "--fit", "floor.Kd",
+                 "--write-gltf", str(out)]) == 2
+    assert "--write-gltf: material 'floor' is not one of ball.glb's materials" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_a_loop_that_never_settles_reports_its_last_point_and_unknown_errors(glass_glb):
+    """Every step capped (max_step of 0.01 step scales): no step is averaged, so the value is
+    the last step's point (not the empty mean) and the errors are NaN, as the stop reason says."""
+    scene = glasspt.load_scene(glass_glb)
+    target = glasspt.render(scene, spp=16, seed=9, backend="brute")
+    res = glasspt.fit(scene, target, ["glass.Kt"], init={"glass.Kt": 0.5}, global_step=False, average=2,
+                      max_steps=5, max_step=0.01, step_paths=5000, backend="brute")
+    assert res.stop_reason.startswith("--max-steps 5 reached before the loop settled")
+    assert np.isnan(res.stderr).all()
+    np.testing.assert_allclose(res.value, res.iterations[-1].theta, rtol=1e-6)
+    assert np.all(np.abs(res.value - 0.5) > 0)  # it moved, by capped steps

@@ -60,6 +60,10 @@ def add_fit_parser(sub) -> None:
     f.add_argument("--unweighted", action="store_true",
                    help="plain least squares (default: each pixel weighted by its inverse render variance)")
     f.add_argument("--out", help="output folder (default out/fit_SCENE)")
+    f.add_argument("--write-scene", metavar="OUT.toml",
+                   help="TOML scene: write it again with the fitted values in its materials")
+    f.add_argument("--write-gltf", metavar="OUT.glb",
+                   help="glTF scene: write it again (.glb or .gltf) with the fitted values in its materials")
     f.set_defaults(func=cmd_fit)
 
 
@@ -68,6 +72,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
     from ..io.atomic import check_output
     from ..params import parse_params
     from ..scene import load_scene
+    from ..scene.export import check_writable_gltf, write_gltf_values, write_toml_values
+    from ..scene.gltf import GLTF_SUFFIXES
     from . import fit
     from .inputs import parse_assignments, parse_inits, parse_ranges
 
@@ -89,6 +95,21 @@ def cmd_fit(args: argparse.Namespace) -> int:
               for name, text in parse_assignments(args.range, "--range").items()}
     out = Path(args.out) if args.out else Path("out") / f"fit_{Path(args.scene).stem}"
     check_output("--out", out, folder=True)
+    is_gltf = Path(args.scene).suffix.lower() in GLTF_SUFFIXES
+    fields: dict[str, list[str]] = {}
+    for p in params:
+        fields.setdefault(p.material, []).append(p.field)
+    if args.write_scene:
+        if is_gltf:
+            raise UsageError("--write-scene: the scene is a glTF file; use --write-gltf")
+        check_output("--write-scene", Path(args.write_scene))
+    if args.write_gltf:
+        if not is_gltf:
+            raise UsageError("--write-gltf: the scene is not a glTF file (.gltf/.glb); use --write-scene")
+        if Path(args.write_gltf).suffix.lower() not in GLTF_SUFFIXES:
+            raise UsageError(f"--write-gltf: expected a path ending in .glb or .gltf, got {args.write_gltf!r}")
+        check_writable_gltf(args.scene, fields)
+        check_output("--write-gltf", Path(args.write_gltf))
 
     def progress(line: str) -> None:
         print(line, file=sys.stderr, flush=True)
@@ -102,4 +123,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
     print(f"loss {res.loss:.6g} over the averaged steps, {res.check_loss:.6g} at the estimate with a fresh seed "
           f"at {res.check_spp} spp")
     print(f"wrote {out}/ (summary.json, history.json, convergence.png, fitted.exr/png, residual.exr/png)")
+    if args.write_scene:
+        print(f"wrote {write_toml_values(args.scene, args.write_scene, res.material_values())}")
+    if args.write_gltf:
+        print(f"wrote {write_gltf_values(args.scene, args.write_gltf, res.material_values())}")
     return 0

@@ -35,11 +35,13 @@ import numpy as np
 
 def sandwich_covariance(steps: dict, pixels_per_step: int, theta_hat: np.ndarray) -> np.ndarray:
     """(P, P) covariance of the loop's estimate ``theta_hat`` from its n averaged steps'
-    renders, stacked (see :func:`glasspt.inverse.loop.run_loop`): ``count`` (n, K) 1 where
+    renders, stacked (see :func:`glasspt.inverse.loop.run_loop`; NaN when n = 0): ``count`` (n, K) 1 where
     the step drew the pixel, ``r`` (n, K, C), ``jac`` (n, K, C, P) (0 where not drawn),
     ``theta`` (n, P) the step's point and ``normal`` (n, P, P)."""
     count, r, jac = steps["count"], steps["r"], steps["jac"]
     n, k = count.shape
+    if n == 0:  # the loop never settled: no averaged step to estimate the errors from
+        return np.full((theta_hat.size, theta_hat.size), np.nan)
     share = k / min(pixels_per_step, k)
     drawn = count.sum(axis=0)
     others = np.maximum(drawn[None, :] - count, 1.0)

@@ -37,6 +37,15 @@ class FitResult:
     averaged_steps: dict | None = None  # the averaged steps' renders the errors come from (glasspt.inverse.errors)
     extra: dict = field(default_factory=dict)
 
+    def material_values(self) -> dict[str, dict[str, float | list[float]]]:
+        """The fitted values by material and field, ``{"glass": {"ior": 1.5, "Kt": [r, g, b]}}``
+        (what :mod:`glasspt.scene.export` writes into a scene file)."""
+        out: dict[str, dict[str, list[float]]] = {}
+        for name, v in zip(self.names, self.value):
+            material, field = name.rsplit(".", 1)
+            out.setdefault(material, {}).setdefault(field.split("[")[0], []).append(float(v))
+        return {m: {f: (v[0] if len(v) == 1 else v) for f, v in fs.items()} for m, fs in out.items()}
+
     def table(self) -> str:
         rows = [f"{'parameter':<22} {'initial':>9} {'fitted':>10} {'std err':>9}   sigma = -log Kt"]
         for i, n in enumerate(self.names):

@@ -128,7 +128,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
 
     def postprocess(self, fn, y, aux, args, options, state, tags, result):
         n = jnp.maximum(state.n_late, 1)
-        mean = state.y_sum / n
+        mean = jnp.where(state.n_late > 0, state.y_sum / n, y)  # never settled: the last point
         spread = (state.yy_sum / n - jnp.outer(mean, mean)) * n / jnp.maximum(n - 1, 1)  # sample covariance
         # mean: the running mean the point moved to (the last y), from the sums; spread: the
         # targets' sample covariance (render noise; its mean's is spread / n).

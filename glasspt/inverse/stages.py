@@ -195,9 +195,12 @@ def summarise(setup: Setup, data: PixelData, start: np.ndarray, loop: LoopResult
                                                      + loop.jacobian_spp) + FILM_SPP * r.npix)
     if loop.late_steps >= config.average:
         stop = f"mean of {loop.late_steps} averaged steps' targets after {len(loop.iterations)} steps"
-    else:
+    elif loop.late_steps > 0:
         stop = (f"--max-steps {config.max_steps} reached with {loop.late_steps} of {config.average} steps "
                 "averaged: the loop did not settle (errors are from those)")
+    else:
+        stop = (f"--max-steps {config.max_steps} reached before the loop settled: no step was averaged; the "
+                "value is the last step's point and its errors are unknown (NaN)")
     return FitResult(
         names=setup.names, initial=setup.theta0, start=start, value=value, stderr=stderr, covariance=cov,
         sigma=sigma, sigma_stderr=sigma_se,
