@@ -53,7 +53,7 @@ def safe_sqrt(x: Array) -> Array:
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
 
 
-def safe_div(num: Array, den: Array, fallback: float = 0.0, eps: float = 0.0) -> Array:
+def safe_div(num: Array | float, den: Array, fallback: float = 0.0, eps: float = 0.0) -> Array:
     """num / den where |den| > eps, else ``fallback``; finite derivatives everywhere."""
     ok = jnp.abs(den) > eps
     return jnp.where(ok, num / jnp.where(ok, den, 1.0), fallback)
