@@ -22,7 +22,7 @@ class Hit(NamedTuple):
     ns: Array  # (3,) outward shading normal
     material: Array  # () int32 material index (0 on a miss)
     kind: Array  # () int32: NONE, SPHERE, QUAD or TRIANGLE
-    index: Array  # () int32 primitive index within its kind (-1 on a miss)
+    prim: Array  # () int32 primitive index within its kind (-1 on a miss)
 
     @property
     def found(self) -> Array:

@@ -201,7 +201,7 @@ def bounce(
     the materials that set ``touched`` once the path hits one of them (any number of materials;
     without it ``touched`` stays False and costs nothing).
     """
-    use_nee = cfg.mis != "bsdf" and lights.count > 0
+    use_nee = cfg.mis != "bsdf" and lights.n_items > 0
     bcfg = cfg.bsdf
 
     hit = closest_hit(geo, backend, s.o, s.d)
@@ -235,7 +235,7 @@ def bounce(
     w_emit = _bsdf_hit_weight(is_light, s.prev_pdf, p_light, cfg.mis, i)
     emitted = mats.emission[hit.material]
     radiance = s.radiance + jnp.where(alive, beta * emitted * w_emit, 0.0)
-    hit_index = hit.index
+    hit_index = hit.prim
     if geo.env is not None:  # a ray that escaped sees the sky
         le_env, p_env, texel = environment_radiance(lights, mats, geo, s.d)
         escaped = s.alive & ~hit.found

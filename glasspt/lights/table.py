@@ -52,7 +52,8 @@ class LightTable(NamedTuple):
     env_prob: Array  # () selection probability of the environment (0 without one)
 
     @property
-    def count(self) -> int:
+    def n_items(self) -> int:
+        """NS + NT + E, the number of items a light sample chooses from."""
         return int(self.prob.shape[0])
 
 
@@ -102,7 +103,7 @@ def sample_light(lights: LightTable, mats: DeviceMaterials, geo: DeviceGeometry,
     The uniform left over inside the chosen item's slice of ``u[0]`` serves as the
     environment's fourth random number (it is uniform and independent of the choice)."""
     ns, nt = lights.sphere.shape[0], lights.tri.shape[0]
-    n = lights.count
+    n = lights.n_items
     j = jnp.minimum(jnp.searchsorted(lights.cdf, u[0], side="right"), n - 1)
     lo = jnp.where(j > 0, lights.cdf[jnp.maximum(j - 1, 0)], 0.0)
     u_rest = jnp.clip(safe_div(u[0] - lo, lights.prob[j]), 0.0, 1.0 - 2.0 ** -24)
@@ -143,7 +144,7 @@ def light_visible(sample: LightSample, shadow: Hit) -> Array:
     """Whether the shadow ray along ``sample.direction`` reached the sampled light first."""
     hit_light = jnp.where(sample.kind == SPHERE_LIGHT, shadow.kind == SPHERE, shadow.kind == TRIANGLE)
     return jnp.where(sample.kind == ENV_LIGHT, shadow.kind == NONE,
-                     hit_light & (shadow.index == sample.target))
+                     hit_light & (shadow.prim == sample.target))
 
 
 def emitter_pdf(lights: LightTable, geo: DeviceGeometry, prev_p: Float[Array, " 3"], hit: Hit) -> tuple[Array, Array]:
@@ -152,12 +153,12 @@ def emitter_pdf(lights: LightTable, geo: DeviceGeometry, prev_p: Float[Array, " 
     is_light = jnp.asarray(False)
     pdf = jnp.float32(0.0)
     if geo.sphere_center.shape[0] > 0 and lights.sphere.shape[0] > 0:
-        si = jnp.maximum(hit.index, 0)
+        si = jnp.maximum(hit.prim, 0)
         on = (hit.kind == SPHERE) & (lights.sphere_prob[si] > 0.0)
         p_s = lights.sphere_prob[si] * cone_pdf(prev_p, geo.sphere_center[si], geo.sphere_radius[si])
         is_light, pdf = on, jnp.where(on, p_s, pdf)
     if lights.tri.shape[0] > 0:
-        ti = jnp.maximum(hit.index, 0)
+        ti = jnp.maximum(hit.prim, 0)
         on = (hit.kind == TRIANGLE) & (lights.tri_prob[ti] > 0.0)
         p_t = lights.tri_prob[ti] * triangle_solid_angle_pdf(prev_p, hit.p, geo.tri_vertices[ti])
         is_light, pdf = is_light | on, jnp.where(on, p_t, pdf)
