@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from typing import TypeAlias
 
 import jax
 import numpy as np
@@ -41,6 +42,11 @@ def initialize_distributed(coordinator: str, num_processes: int, process_id: int
     except Exception as e:  # JAX raises runtime errors of several types here
         msg = " ".join(str(e).split())[:300] or type(e).__name__
         raise UsageError(f"--coordinator: cannot join the render at {coordinator}: {msg}") from None
+
+
+# Which local devices render: None (the default device, or GLASSPT_DEVICES), "all", a count, or
+# the devices themselves (see select_devices and Renderer.devices).
+DeviceSpec: TypeAlias = str | int | list[jax.Device] | tuple[jax.Device, ...] | None
 
 
 def select_devices(spec: str | int | None) -> list:

@@ -27,7 +27,7 @@ from .accumulator import Accumulator, to_fixed
 from .caches import LRUCache, by_identity
 from .camera import CameraFrame, camera_frame, primary_ray
 from .device_scene import device_geometry, device_materials
-from .devices import DevicePlan, select_devices
+from .devices import DevicePlan, DeviceSpec, select_devices
 from .path import TraceConfig, light_table, trace
 from .refill import render_paths
 from .rng import hash32, path_key, uniforms
@@ -180,7 +180,7 @@ class PassFunction:
     query added 310 MiB of resident memory, against 80 MiB with the arrays as an argument.
     """
 
-    def __init__(self, jitted: Callable, backend):
+    def __init__(self, jitted: jax.stages.Wrapped, backend):
         self.jitted = jitted
         self.backend = backend
         self.mesh_leaves = jax.tree_util.tree_leaves(backend)
@@ -247,7 +247,7 @@ def _digest(tree) -> str:
     return h.hexdigest()
 
 
-@dataclass
+@dataclass(init=False)
 class Renderer:
     """A scene prepared for rendering: device arrays, mesh backend and compiled pass functions.
 
@@ -259,23 +259,36 @@ class Renderer:
     ``devices`` (``None``: the default device, ``"all"``, a count, or a list of ``jax.Device``)
     are the local devices :meth:`render` deals batches to (see :mod:`.devices`); the other
     methods run on the default device.
+
+    The fields hold the resolved values (``width``, ``height`` and ``batch_paths`` are never
+    None after construction); the constructor takes None for "the scene's or the default".
     """
 
     scene: Scene
-    width: int | None = None
-    height: int | None = None
-    max_depth: int | None = None
-    mis: str | None = None
-    backend: str | None = None
-    rr_depth: int | None = None
-    batch_paths: int | None = None
-    lanes: int = DEFAULT_LANES
-    devices: object = None
+    width: int
+    height: int
+    max_depth: int | None
+    mis: str | None
+    backend: str | None
+    rr_depth: int | None
+    batch_paths: int
+    lanes: int
+    devices: DeviceSpec
 
-    def __post_init__(self) -> None:
+    def __init__(self, scene: Scene, width: int | None = None, height: int | None = None,
+                 max_depth: int | None = None, mis: str | None = None, backend: str | None = None,
+                 rr_depth: int | None = None, batch_paths: int | None = None, lanes: int = DEFAULT_LANES,
+                 devices: DeviceSpec = None) -> None:
+        self.scene = scene
+        self.max_depth = max_depth
+        self.mis = mis
+        self.backend = backend
+        self.rr_depth = rr_depth
+        self.lanes = lanes
+        self.devices = devices
         st = self.scene.settings
-        self.width = int(self.width or self.scene.film.width)
-        self.height = int(self.height or self.scene.film.height)
+        self.width = int(width or self.scene.film.width)
+        self.height = int(height or self.scene.film.height)
         self.cfg = TraceConfig(
             max_depth=int(self.max_depth if self.max_depth is not None else st.max_depth),
             rr_depth=int(self.rr_depth if self.rr_depth is not None else st.rr_depth),
@@ -295,13 +308,14 @@ class Renderer:
         kind = self.backend or st.mesh_backend
         self.mesh_backend = make_backend(kind, np.asarray(tris, np.float32)) if len(tris) else None
         self.backend_name = self.mesh_backend.name if self.mesh_backend is not None else "none"
-        if self.batch_paths is None:
-            self.batch_paths = DEFAULT_REFILL_BATCH_PATHS if self.lanes > 0 else DEFAULT_BATCH_PATHS
+        if batch_paths is None:
+            batch_paths = DEFAULT_REFILL_BATCH_PATHS if self.lanes > 0 else DEFAULT_BATCH_PATHS
+        self.batch_paths = batch_paths
         devs = self.devices if isinstance(self.devices, (list, tuple)) else select_devices(self.devices)
         self.device_plan = DevicePlan.for_devices(devs)
         self._replicas: dict = {}
 
-    def with_devices(self, devices) -> Renderer:
+    def with_devices(self, devices: DeviceSpec) -> Renderer:
         """This renderer (same mesh backend, same compiled functions) dealing its batches to
         other local ``devices`` (as the ``devices`` field)."""
         other = copy.copy(self)
@@ -450,6 +464,7 @@ class Renderer:
             snap = want_snapshot is not None and want_snapshot()
             ok, stop, snap = plan.agree(ok, stop, snap)
             if ok:
+                assert fixed is not None  # all processes finished the round, this one included
                 local.add(fixed, sum(n for _, n in round_batches))
                 rounds += 1
                 if progress is not None:
@@ -642,7 +657,7 @@ class Renderer:
                                first, select, None, ids)
         return total
 
-    def _sharded_pixels(self, materials: DeviceMaterials, ids: Array, seed, first: int, per_device: int,
+    def _sharded_pixels(self, materials: DeviceMaterials, ids: Array, seed, first: int | Array, per_device: int,
                         select: DeviceMaterials | None) -> Array:
         """(K, 3) sum of passes ``first .. first + D * per_device`` of the pixels ``ids``, device d
         of the D local devices tracing ``per_device`` of them."""
