@@ -57,9 +57,16 @@ class Solid:
         return f"shapes[{self.index}] ({self.what})"
 
     @property
+    def sphere_center(self) -> np.ndarray:
+        """``center``, for a sphere (a solid without triangles has one)."""
+        if self.center is None:
+            raise ValueError(f"{self.label}: a solid without triangles needs a center")
+        return self.center
+
+    @property
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         if self.triangles is None:
-            return self.center - self.radius, self.center + self.radius
+            return self.sphere_center - self.radius, self.sphere_center + self.radius
         v = self.triangles.reshape(-1, 3)
         return v.min(0), v.max(0)
 
@@ -80,21 +87,22 @@ def pair_relation(a: Solid, b: Solid) -> str | None:
     (alo, ahi), (blo, bhi) = a.bounds, b.bounds
     if np.any(ahi < blo) or np.any(bhi < alo):
         return None
-    if a.triangles is None and b.triangles is None:
-        return _spheres(a, b)
-    if a.triangles is None:
-        return _sphere_triangles(a.center, a.radius, b.triangles)
-    if b.triangles is None:
-        return _flip(_sphere_triangles(b.center, b.radius, a.triangles))
-    return _triangles(a.triangles, b.triangles)
+    ta, tb = a.triangles, b.triangles
+    if ta is None:
+        return _spheres(a, b) if tb is None else _sphere_triangles(a.sphere_center, a.radius, tb)
+    if tb is None:
+        return _flip(_sphere_triangles(b.sphere_center, b.radius, ta))
+    return _triangles(ta, tb)
 
 
 def _flip(how: str | None) -> str | None:
+    if how is None:
+        return None
     return {"is inside": "contains", "contains": "is inside"}.get(how, how)
 
 
 def _spheres(a: Solid, b: Solid) -> str | None:
-    d2 = float(np.sum((a.center - b.center) ** 2))
+    d2 = float(np.sum((a.sphere_center - b.sphere_center) ** 2))
     if d2 > (a.radius + b.radius) ** 2:
         return None
     if d2 < (a.radius - b.radius) ** 2:
