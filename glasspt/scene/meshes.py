@@ -22,6 +22,7 @@ from __future__ import annotations
 import logging
 import os
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -77,7 +78,7 @@ class PlacedMesh:
     info: MeshInfo
 
 
-def rotation_matrix(degrees: np.ndarray | list[float]) -> np.ndarray:
+def rotation_matrix(degrees: np.ndarray | Sequence[float]) -> np.ndarray:
     """``Rz @ Ry @ Rx`` for angles ``[rx, ry, rz]`` in degrees (right-handed, counter-clockwise
     looking down each axis towards the origin): applied to a column vector it rotates about X
     first, then Y, then Z. Returns a (3, 3) float64 matrix."""
@@ -133,7 +134,7 @@ def _read(file: Path, scene_file: str, field: str) -> tuple[np.ndarray, np.ndarr
     if not parts:
         raise SceneError(scene_file, field, f"mesh {file.name} has no triangle faces")
 
-    verts, faces, normals = [], [], []
+    verts, faces, normals = [], [], []  # normals: (F, 3, 3) corner normals of the parts that have them
     offset = 0
     all_normals = True
     for p in parts:
@@ -143,7 +144,8 @@ def _read(file: Path, scene_file: str, field: str) -> tuple[np.ndarray, np.ndarr
         all_normals &= n is not None
         verts.append(v)
         faces.append(f + offset)
-        normals.append(None if n is None else n[f])
+        if n is not None:
+            normals.append(n[f])
         offset += len(v)
     v = np.concatenate(verts)
     f = np.concatenate(faces)
@@ -330,8 +332,8 @@ def _read_and_repair_cached(file: Path, scene_file: str, field: str) -> Repaired
 def place_mesh(
     mesh: RepairedMesh,
     scale: np.ndarray | float = 1.0,
-    rotate: np.ndarray | list[float] = (0.0, 0.0, 0.0),
-    translate: np.ndarray | list[float] = (0.0, 0.0, 0.0),
+    rotate: np.ndarray | Sequence[float] = (0.0, 0.0, 0.0),
+    translate: np.ndarray | Sequence[float] = (0.0, 0.0, 0.0),
     normals: str = "vertex",
     file: str = "",
 ) -> PlacedMesh:
@@ -393,8 +395,8 @@ def load_mesh(
     scene_file: str = "<scene>",
     field: str = "file",
     scale: np.ndarray | float = 1.0,
-    rotate: np.ndarray | list[float] = (0.0, 0.0, 0.0),
-    translate: np.ndarray | list[float] = (0.0, 0.0, 0.0),
+    rotate: np.ndarray | Sequence[float] = (0.0, 0.0, 0.0),
+    translate: np.ndarray | Sequence[float] = (0.0, 0.0, 0.0),
     normals: str = "vertex",
 ) -> PlacedMesh:
     """Read, repair and place one mesh file (see the module docstring).
