@@ -168,13 +168,13 @@ def build_bvh(
                 key = si * B + b
                 cnt = np.bincount(key, minlength=Ki * B).reshape(Ki, B)
                 # Per-bin triangle bounds (1-D ufunc.at per coordinate is ~4x faster than 2-D).
-                mn = np.full((3, Ki * B), np.inf, np.float32)
-                mx = np.full((3, Ki * B), -np.inf, np.float32)
+                mn_c = np.full((3, Ki * B), np.inf, np.float32)
+                mx_c = np.full((3, Ki * B), -np.inf, np.float32)
                 for k in range(3):
-                    np.minimum.at(mn[k], key, tmin_t[k])
-                    np.maximum.at(mx[k], key, tmax_t[k])
-                mn = mn.T.reshape(Ki, B, 3)
-                mx = mx.T.reshape(Ki, B, 3)
+                    np.minimum.at(mn_c[k], key, tmin_t[k])
+                    np.maximum.at(mx_c[k], key, tmax_t[k])
+                mn = mn_c.T.reshape(Ki, B, 3)
+                mx = mx_c.T.reshape(Ki, B, 3)
                 lcnt = np.cumsum(cnt, axis=1)[:, :-1]
                 rcnt = np.cumsum(cnt[:, ::-1], axis=1)[:, ::-1][:, 1:]
                 lmn = np.minimum.accumulate(mn, axis=1)[:, :-1]
@@ -316,7 +316,7 @@ def _traverse_wavefront(A: dict[str, Array], O: Array, D: Array, L: int, T: int,
     init = jax.vmap(lambda o, iv: _ray_init(A, o, iv))
     step = jax.vmap(lambda o, d, iv, s: _ray_step(A, L, T, o, d, iv, s))
     ray0 = jnp.arange(W, dtype=jnp.int32)
-    carry = dict(
+    carry: dict[str, Any] = dict(  # the while_loop's state: arrays and the lanes' traversal tuples
         ray=ray0, state=init(O[:W], inv_all[:W]), next=jnp.asarray(W, jnp.int32),
         out_t=jnp.full(N, jnp.inf, jnp.float32), out_i=jnp.full(N, -1, jnp.int32),
         out_s=jnp.zeros(N, jnp.int32),

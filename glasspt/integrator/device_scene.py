@@ -63,7 +63,7 @@ def scene_bounding_radius(scene: Scene) -> float:
     if not lo:
         return 1.0
     a, b = np.min(lo, axis=0), np.max(hi, axis=0)
-    return float(max(0.5 * np.linalg.norm(b.astype(np.float64) - a), 1e-6))
+    return max(float(0.5 * np.linalg.norm(b.astype(np.float64) - a)), 1e-6)
 
 
 def _device_environment(scene: Scene) -> DeviceEnvironment | None:
