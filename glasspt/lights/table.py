@@ -108,7 +108,7 @@ def sample_light(lights: LightTable, mats: DeviceMaterials, geo: DeviceGeometry,
     lo = jnp.where(j > 0, lights.cdf[jnp.maximum(j - 1, 0)], 0.0)
     u_rest = jnp.clip(safe_div(u[0] - lo, lights.prob[j]), 0.0, 1.0 - 2.0 ** -24)
     select_p = lights.prob[j]
-    cands: list[tuple[Array, Array, Array, Array, Array, Array]] = []  # (is, dir, pdf, le, kind, target)
+    cands: list[tuple[Array, Array, Array, Array, int, Array]] = []  # (is, dir, pdf, le, kind, target)
     branch = jnp.asarray(False)
     if ns > 0:
         li = lights.sphere[jnp.clip(j, 0, ns - 1)]
@@ -129,8 +129,8 @@ def sample_light(lights: LightTable, mats: DeviceMaterials, geo: DeviceGeometry,
         w = sample_environment(geo.env, jnp.stack([u[1], u[2], u[3], u_rest]))
         le, pdf, _ = env_lookup(geo.env, mats.emission[geo.env.material], w)
         cands.append((j == n - 1, w, pdf, le, ENV_LIGHT, jnp.int32(-1)))
-    d, pdf, le, kind, target = cands[-1][1:]
-    kind, target = jnp.int32(kind), jnp.asarray(target, jnp.int32)
+    d, pdf, le, last_kind, last_target = cands[-1][1:]
+    kind, target = jnp.int32(last_kind), jnp.asarray(last_target, jnp.int32)
     for is_it, w_c, p_c, le_c, k_c, t_c in cands[-2::-1]:
         d = jnp.where(is_it, w_c, d)
         pdf = jnp.where(is_it, p_c, pdf)
@@ -168,6 +168,9 @@ def emitter_pdf(lights: LightTable, geo: DeviceGeometry, prev_p: Float[Array, " 
 def environment_radiance(lights: LightTable, mats: DeviceMaterials, geo: DeviceGeometry,
                          d: Float[Array, " 3"]) -> tuple[Array, Array, Array]:
     """For a ray that escaped along ``d``: the sky's radiance (3,), the pdf of light sampling
-    drawing ``d`` (selection probability included) and the texel's flat index."""
-    le, pdf, texel = env_lookup(geo.env, mats.emission[geo.env.material], d)
+    drawing ``d`` (selection probability included) and the texel's flat index. Only for a
+    scene with an environment."""
+    env = geo.env
+    assert env is not None, "environment_radiance: the scene has no environment"
+    le, pdf, texel = env_lookup(env, mats.emission[env.material], d)
     return le, lights.env_prob * pdf, texel
