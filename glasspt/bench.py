@@ -28,11 +28,8 @@ def _worker(scene_path: str, opts: dict, backend: str, queue) -> None:
                      backend=backend)
         spp = opts["spp"] or max(1, min(scene.settings.spp, (1 << 18) // r.npix))
         img, first = r.render(spp, 0)
-        best = None
-        for rep in range(opts["repeats"]):
-            _, st = r.render(spp, rep + 1)
-            if best is None or st.samples_per_s > best.samples_per_s:
-                best = st
+        # the first fastest of the timed renders (--repeats is at least 1)
+        best = max((r.render(spp, rep + 1)[1] for rep in range(opts["repeats"])), key=lambda st: st.samples_per_s)
         peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
         queue.put({
             "backend": r.backend_name, "width": r.width, "height": r.height, "spp": spp,

@@ -91,6 +91,7 @@ def cmd_render(args: argparse.Namespace) -> int:
     if out.suffix.lower() != ".exr":
         raise UsageError(f"-o/--output: expected a path ending in .exr, got {str(out)!r}")
     keep_checkpoint = args.checkpoint or args.resume or args.time_limit or args.preview_every
+    checkpoint: Path | None
     if args.checkpoint:
         checkpoint = Path(args.checkpoint)
     else:

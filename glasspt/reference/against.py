@@ -149,11 +149,11 @@ class AgainstReport:
             lines.append(f"{runs.name:<22} {statistics.median(sps):>19,.0f} {min(sps):>12,.0f} {max(sps):>12,.0f}"
                          + tail)
         lines.append(f"samples/s ratio glasspt / Mitsuba: {self.speed_ratio:.3f}")
-        er = self.efficiency_ratio
-        if er is None:
+        er, g_eff, m_eff = self.efficiency_ratio, self.glasspt_eff, self.mitsuba_eff
+        if er is None or g_eff is None or m_eff is None:  # er is None exactly when either is
             lines.append("efficiency on the glass pixels: n/a (no glass pixels)")
         else:
-            rel = float(np.hypot(self.glasspt_eff.variance_rel_se, self.mitsuba_eff.variance_rel_se))
+            rel = float(np.hypot(g_eff.variance_rel_se, m_eff.variance_rel_se))
             lines.append(f"efficiency ratio on the {int(self.glass_mask.sum())} glass pixels, glasspt / Mitsuba: "
                          f"{er:.3f} (+- {er * rel:.3f} from the variances' standard errors)")
         return "\n".join(lines)
