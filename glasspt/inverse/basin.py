@@ -149,6 +149,7 @@ class Scan:
         theta = np.asarray(theta, np.float64).copy()
         lo, hi = self.coords.lo[k] + 1e-3, self.coords.hi[k] - 1e-3
         grid = np.linspace(lo, hi, cfg.scan_points)
+        levels: list[Level]
         block, levels, shifts = cfg.scan_block, [], 0
         reach = cfg.max_step * STEP_SCALE["ior"]
         while True:

@@ -129,8 +129,8 @@ def run_loop(model: PixelModel, data: PixelData, coords: Coordinates, theta0: np
     solver = StochasticGaussNewton(average=config.average, burn_in=config.burn_in, settle=config.settle,
                                    search=StepCap(config.max_step), report=report)
     y0 = jnp.asarray(coords.to_internal(theta0) / coords.scale, jnp.float32)
-    sol = optx.least_squares(fn, solver, y0, StepArgs(jnp.int32(0)), has_aux=True, max_steps=config.max_steps,
-                             throw=False)
+    sol: optx.Solution = optx.least_squares(fn, solver, y0, StepArgs(jnp.int32(0)), has_aux=True,
+                                            max_steps=config.max_steps, throw=False)
     mean_u = np.asarray(sol.value, np.float64) * coords.scale
     value = np.asarray(coords.to_theta(jnp.asarray(mean_u, jnp.float32)), np.float64)
     d = np.asarray(coords.dtheta_du(jnp.asarray(mean_u, jnp.float32)), np.float64) * coords.scale

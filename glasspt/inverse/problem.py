@@ -89,7 +89,7 @@ class PixelModel:
         self.chunk = min(MAX_CHUNK_SPP, 1 << (cap.bit_length() - 1))
         self.n_entries = int(sum(p.size for p in params))
         self._image = jax.jit(self._image_fn)
-        self._rj: dict[tuple[int, ...], object] = {}
+        self._rj: dict[tuple[int, ...], jax.stages.Wrapped] = {}
 
     def chunks_of(self, spp: int) -> int:
         return max(1, -(-int(spp) // self.chunk))
@@ -134,7 +134,8 @@ class PixelModel:
                             jnp.asarray(target, jnp.float32), jnp.asarray(w, jnp.float32),
                             *(jnp.uint32(s) for s in seeds), jnp.int32(self.chunks_of(spp)),
                             jnp.int32(self.chunks_of(jac_spp)))
-        return tuple(np.asarray(o, np.float64) for o in out)
+        res, jac, norm2, res_jac = (np.asarray(o, np.float64) for o in out)
+        return res, jac, norm2, res_jac
 
     def _rj_fn(self, wanted, theta, select, ids, target, w, seed, jac_seed, jac_seed_2, n_chunks, jac_chunks):
         lum = self.luminance_only

@@ -75,10 +75,12 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     module docstring). ``report(step, y, loss, step_size, averaged)``, if given, is called on
     the host after each step (progress)."""
 
-    average: int
-    burn_in: int
-    settle: int
-    search: StepCap
+    # The ignores on these four: mypy places the inherited AbstractVars (rtol, atol, norm, given
+    # defaults below) first, so they seem to follow defaults; equinox drops AbstractVars, they do not
+    average: int  # type: ignore[misc]
+    burn_in: int  # type: ignore[misc]
+    settle: int  # type: ignore[misc]
+    search: StepCap  # type: ignore[misc]
     descent: optx.NewtonDescent = optx.NewtonDescent(linear_solver=lx.SVD())
     report: Callable | None = eqx.field(static=True, default=None)
     rtol: float = 0.0
