@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Mapping, Sequence
 
 from ..errors import UsageError
 from ..scene.types import Scene
@@ -30,7 +30,7 @@ __all__ = ["fit", "fitted_pixels", "FitConfig", "FitResult", "Target"]
 
 
 def fit(scene: Scene | str | Path, target: str | Path, fit: list[str], *,
-        init: dict[str, float | list[float]] | None = None, ranges: dict[str, tuple[float, float]] | None = None,
+        init: Mapping[str, float | Sequence[float]] | None = None, ranges: Mapping[str, Sequence[float]] | None = None,
         mask: str | Path | None = None, config: FitConfig | None = None, width: int | None = None,
         height: int | None = None, max_depth: int | None = None, backend: str | None = None,
         devices: str | int | None = None, out_dir: str | Path | None = None,

@@ -6,7 +6,7 @@ from __future__ import annotations
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable, Mapping
 
 import jax.numpy as jnp
 import numpy as np
@@ -28,6 +28,9 @@ from .result import FitResult
 from .seeds import Stream, seed_of
 from .weighting import noise_weights, render_all
 
+if TYPE_CHECKING:
+    from ..integrator.render import Renderer
+
 FILM_SPP = 16  # samples per pixel of the fitted film (a picture of the fit, not used in its numbers)
 
 
@@ -35,7 +38,7 @@ FILM_SPP = 16  # samples per pixel of the fitted film (a picture of the fit, not
 class Setup:
     """A fit's checked inputs and the objects every stage shares."""
 
-    renderer: object
+    renderer: Renderer
     params: list[Param]
     names: list[str]
     coords: Coordinates
@@ -46,7 +49,7 @@ class Setup:
     scan_positions: dict[int, np.ndarray]  # ior entry -> data rows of the pixels its material reaches
 
 
-def _as_items(d: dict | None) -> list[str]:
+def _as_items(d: Mapping | None) -> list[str]:
     out = []
     for k, v in (d or {}).items():
         vals = v if isinstance(v, (list, tuple, np.ndarray)) else [v]
@@ -97,7 +100,7 @@ def _start(params: list[Param], renderer, inits: dict, lo: np.ndarray, hi: np.nd
     return theta
 
 
-def prepare(scene: Scene, target, fit: list[str], init: dict | None, ranges: dict | None, mask,
+def prepare(scene: Scene, target, fit: list[str], init: Mapping | None, ranges: Mapping | None, mask,
             config: FitConfig, width: int | None, height: int | None, max_depth: int | None,
             backend: str | None, devices, progress: Callable[[str], None] | None) -> Setup:
     """Check every input (one-line errors) and choose the fitted pixels."""
