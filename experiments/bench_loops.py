@@ -4,7 +4,7 @@
 
 For each scene: samples/s after compilation of the fixed ``max_depth + 1`` loop (the
 differentiable one) and of lane refill (what ``glasspt render`` uses), best of 2 renders each,
-and their ratio. Writes docs/img/bench_loops.json.
+and their ratio. Writes results/bench_loops.json.
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ def main() -> None:
                "refill_compile_s": round(r_compile, 1), "speedup": round(r_rate / f_rate, 2)}
         rows.append(row)
         print(json.dumps(row), flush=True)
-    out = ROOT / "docs" / "img" / "bench_loops.json"
+    out = ROOT / "results" / "bench_loops.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(rows, indent=2))
 

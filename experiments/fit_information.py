@@ -9,7 +9,7 @@ its derivative in each Kt channel. With N spp in the fit's renders and M in the 
 smallest standard error any unbiased fit of one channel (the others known) can reach is
 1 / sqrt(sum_k J_k^2 / (var_k (1/N + 1/M))), reached by inverse-variance weighting; plain
 least squares gives sqrt(sum_k J_k^2 var_k (1/N + 1/M)) / sum_k J_k^2. Writes
-docs/img/fit_information.json and prints the README table.
+results/fit_information.json and prints the README table.
 """
 
 from __future__ import annotations
@@ -70,8 +70,8 @@ def main() -> None:
                 row[f"ols_Kt{c}"] = float(np.sqrt(np.sum(j**2 * v)) / np.sum(j**2))
             rows.append(row)
     out = {**vars(args), "rows": rows}
-    (ROOT / "docs" / "img").mkdir(parents=True, exist_ok=True)
-    (ROOT / "docs" / "img" / "fit_information.json").write_text(json.dumps(out, indent=1))
+    (ROOT / "results").mkdir(parents=True, exist_ok=True)
+    (ROOT / "results" / "fit_information.json").write_text(json.dumps(out, indent=1))
     print("| pixels | fit spp | target spp | least s.e. Kt[0] (weighted / plain) | Kt[1] | Kt[2] |")
     print("|---|---|---|---|---|---|")
     for w in rows:

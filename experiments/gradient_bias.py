@@ -19,7 +19,7 @@ Per seed s (an independent render of ``spp`` samples per pixel):
 The difference of the two means is the bias of the autodiff estimator (the edge terms it leaves
 out); its standard error comes from the per-seed differences (paired: the two share each seed).
 The per-seed standard deviations are the two estimators' noise. Writes
-docs/img/gradient_bias.json and docs/img/gradient_bias.png.
+results/gradient_bias.json and docs/img/gradient_bias.png.
 """
 
 from __future__ import annotations
@@ -90,14 +90,15 @@ def main() -> None:
            "target_spp": args.target_spp, "point": POINT.tolist(), "truth": truth.tolist(),
            "wall_s": time.perf_counter() - t0, "rows": rows,
            "autodiff": ad.tolist(), "finite_diff": fd.tolist()}
-    (ROOT / "docs" / "img").mkdir(parents=True, exist_ok=True)
-    (ROOT / "docs" / "img" / "gradient_bias.json").write_text(json.dumps(out, indent=1))
+    (ROOT / "results").mkdir(parents=True, exist_ok=True)
+    (ROOT / "results" / "gradient_bias.json").write_text(json.dumps(out, indent=1))
 
     print(f"{'parameter':<18} {'autodiff':>22} {'finite diff':>22} {'bias':>22} {'std AD':>9} {'std FD':>9}")
     for row in rows:
         print(f"{row['param']:<18} {row['autodiff_mean']:>12.4g} ± {row['autodiff_se']:<8.2g}"
               f"{row['fd_mean']:>12.4g} ± {row['fd_se']:<8.2g}{row['bias']:>12.4g} ± {row['bias_se']:<8.2g}"
               f"{row['autodiff_std']:>9.2g} {row['fd_std']:>9.2g}")
+    (ROOT / "docs" / "img").mkdir(parents=True, exist_ok=True)
     plot(out, ROOT / "docs" / "img" / "gradient_bias.png")
 
 

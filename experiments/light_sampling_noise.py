@@ -1,6 +1,7 @@
 """Noise at equal time for the new lights, and the README's pictures of the two light scenes.
 
     python experiments/light_sampling_noise.py [--reps 8] [--spp 32] [--out docs/img]
+        [--results results/light_sampling.json]
 
 Two comparisons, each between two estimators of the same image, rendered R times with
 independent seeds at the same spp:
@@ -21,8 +22,8 @@ time: per replicate, after compilation, in the same process. A variance ratio at
 equal time is the ratio at equal spp times ``time_b / time_a``: how many times more time b
 needs to reach a's noise. The replicates of a and b alternate (a, b, a, b, ...) so that load
 from other processes on a shared machine falls on both alike, and the time ratio is the ratio
-of their median replicate times. Writes ``light_sampling.json`` and the pictures ``sky_glass.png``,
-``lamps_room.png`` (+ EXR) under ``--out``.
+of their median replicate times. Writes the numbers to ``--results`` and the pictures
+``sky_glass.png``, ``lamps_room.png`` (+ EXR) under ``--out``.
 """
 
 from __future__ import annotations
@@ -106,9 +107,12 @@ def main() -> None:
     ap.add_argument("--spp", type=int, default=32)
     ap.add_argument("--picture-spp", type=int, default=128)
     ap.add_argument("--no-pictures", action="store_true", help="only the noise comparisons")
-    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "img")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "img", help="folder of the pictures")
+    ap.add_argument("--results", type=Path, default=ROOT / "results" / "light_sampling.json",
+                    help="the JSON of the numbers")
     a = ap.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)
+    a.results.parent.mkdir(parents=True, exist_ok=True)
 
     room = glasspt.load_scene(ROOT / "scenes" / "lamps_room.toml")
     uniform = replace(room, settings=replace(room.settings, light_select="uniform"))
@@ -119,7 +123,7 @@ def main() -> None:
                      (96, 72), a.spp, a.reps, a.out)
     pics = [] if a.no_pictures else [picture("sky_glass", (256, 192), a.picture_spp, a.out),
                                      picture("lamps_room", (192, 192), a.picture_spp // 2, a.out)]
-    (a.out / "light_sampling.json").write_text(json.dumps(
+    a.results.write_text(json.dumps(
         {"lamps_room_power_vs_uniform": lamps, "sky_glass_importance_vs_cosine": skyres, "pictures": pics},
         indent=2) + "\n")
 

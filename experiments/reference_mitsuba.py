@@ -3,10 +3,11 @@
     python experiments/reference_mitsuba.py            # everything
     python experiments/reference_mitsuba.py --cases room,bunny --no-speed      # a subset
 
-Writes ``docs/img/reference/CASE.png`` (both mean images, pixel z, tile z) and
-``docs/img/reference/results.json`` (every comparison's statistics, the speed table, versions
-and date), and prints the README's tables. Needs ``pip install -e '.[reference]'``; the speed
-runs use Mitsuba's ``llvm_ad_rgb`` (Debian: ``apt-get install libllvm19``).
+Writes ``docs/img/reference/CASE.png`` (both mean images, pixel z, tile z; ``--out``) and
+``results/reference/results.json`` (every comparison's statistics, the speed table, versions
+and date; ``--results``), and prints the README's tables. Needs ``pip install -e
+'.[reference]'``; the speed runs use Mitsuba's ``llvm_ad_rgb`` (Debian: ``apt-get install
+libllvm19``).
 """
 
 from __future__ import annotations
@@ -66,23 +67,26 @@ def main() -> int:
     ap.add_argument("--speed-size", type=int, default=256)
     ap.add_argument("--speed-spp", type=int, default=16)
     ap.add_argument("--no-speed", action="store_true")
-    ap.add_argument("--out", default=str(ROOT / "docs" / "img" / "reference"))
-    ap.add_argument("--tables", action="store_true", help="only print the tables of the saved results.json")
+    ap.add_argument("--out", default=str(ROOT / "docs" / "img" / "reference"), help="folder of the pictures")
+    ap.add_argument("--results", default=str(ROOT / "results" / "reference" / "results.json"),
+                    help="the JSON of the numbers (a subset rerun replaces only its own rows)")
+    ap.add_argument("--tables", action="store_true", help="only print the tables of the saved --results")
     args = ap.parse_args()
 
     out = Path(args.out)
+    results_path = Path(args.results)
     if args.tables:
-        saved = json.loads((out / "results.json").read_text())
+        saved = json.loads(results_path.read_text())
         print(CASE_HEADER, *map(case_row, saved["cases"]), "", SPEED_HEADER, *map(speed_row, saved["speed"]),
               sep="\n")
         return 0
     out.mkdir(parents=True, exist_ok=True)
+    results_path.parent.mkdir(parents=True, exist_ok=True)
     names = list(ALL_CASES) if args.cases == "all" else args.cases.split(",")
     results = {"date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
                "versions": versions(), "settings": vars(args), "cases": [], "speed": []}
-    previous = out / "results.json"
-    if args.cases != "all" and previous.exists():  # a subset rerun replaces only its own rows
-        old = json.loads(previous.read_text())
+    if args.cases != "all" and results_path.exists():  # a subset rerun replaces only its own rows
+        old = json.loads(results_path.read_text())
         results["cases"] = [c for c in old.get("cases", []) if c["case"] not in names]
         results["speed"] = old.get("speed", []) if args.no_speed else []
 
@@ -95,7 +99,7 @@ def main() -> int:
         s["mitsuba_samples_per_s"] = r.mitsuba.samples_per_s
         results["cases"].append(s)
         write_comparison_png(out / f"{name}.png", r.glasspt.images, r.mitsuba.images, r.comparison, name)
-        write_json(out / "results.json", results)
+        write_json(results_path, results)
         print(case_row(s), flush=True)
 
     if not args.no_speed:
@@ -108,7 +112,7 @@ def main() -> int:
             row = {"scene": scene_name, "size": args.speed_size, "spp": args.speed_spp, "max_depth": depth,
                    "glasspt": vars(g), "mitsuba": vars(m), "ratio": g.samples_per_s / m.samples_per_s}
             results["speed"].append(row)
-            write_json(out / "results.json", results)
+            write_json(results_path, results)
             print(speed_row(row), flush=True)
     print(json.dumps(results["versions"]))
     return 0

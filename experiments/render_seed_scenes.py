@@ -2,12 +2,13 @@
 scene1 under the balance and the power heuristic at equal spp with a number for the difference.
 
     python experiments/render_seed_scenes.py [--size 256] [--spp 256] [--mesh-size 96]
-        [--mesh-spp 16] [--out docs/img]
+        [--mesh-spp 16] [--out docs/img] [--results results/render_seed_scenes.json]
 
 The MIS comparison renders scene1 with both heuristics at the same spp and seeds, R times each
 (independent seeds), and reports, per heuristic: the mean per-pixel variance across the
 replicates (lower is better) and the firefly count, the number of pixels brighter than 4x the
-median of the same pixel over all renders of both heuristics.
+median of the same pixel over all renders of both heuristics. The pictures and EXRs go under
+``--out``, the numbers (each render's settings and time, the MIS comparison) to ``--results``.
 """
 
 from __future__ import annotations
@@ -72,10 +73,14 @@ def main() -> None:
     ap.add_argument("--mis-spp", type=int, default=32)
     ap.add_argument("--mis-reps", type=int, default=4)
     ap.add_argument("--scenes", default="room,bunny_room,scene1,scene2,scene3")
-    ap.add_argument("--out", default=str(ROOT / "docs" / "img"))
+    ap.add_argument("--out", default=str(ROOT / "docs" / "img"), help="folder of the pictures and EXRs")
+    ap.add_argument("--results", default=str(ROOT / "results" / "render_seed_scenes.json"),
+                    help="the JSON of the numbers")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    results = Path(args.results)
+    results.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     rows = []
     for n in (n for n in args.scenes.split(",") if n):
@@ -83,7 +88,7 @@ def main() -> None:
         size, spp = (args.mesh_size, args.mesh_spp) if has_mesh else (args.size, args.spp)
         rows.append(render_one(n, size, spp, out))
     mis = mis_comparison(args.size // 2, args.mis_spp, args.mis_reps, out)
-    (out / "results.json").write_text(json.dumps({"renders": rows, "mis": mis}, indent=2))
+    results.write_text(json.dumps({"renders": rows, "mis": mis}, indent=2))
     print(f"done in {time.time() - t0:.0f} s")
 
 

@@ -4,7 +4,7 @@
 
 Each mode runs in a fresh process: its peak resident memory (ru_maxrss) is its own. Reverse mode
 is ``Renderer.image_vjp``: batches of at most 131,072 paths, each with checkpointed bounces, so
-its memory does not grow with spp. Writes docs/img/reverse_memory.json.
+its memory does not grow with spp. Writes results/reverse_memory.json.
 """
 
 from __future__ import annotations
@@ -62,7 +62,8 @@ def main() -> None:
         rows.append(q.get())
         p.join()
         print(json.dumps(rows[-1]), flush=True)
-    out = ROOT / "docs" / "img" / "reverse_memory.json"
+    out = ROOT / "results" / "reverse_memory.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(rows, indent=2))
 
 
