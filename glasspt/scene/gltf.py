@@ -81,7 +81,8 @@ class _Issues:
     """Raises for an unmappable feature, or records it as an approximation."""
 
     def __init__(self, file: str, approximate: bool) -> None:
-        self.file, self.approximate, self.notes = file, approximate, []
+        self.file, self.approximate = file, approximate
+        self.notes: list[str] = []
 
     def unmappable(self, field: str, message: str, approximation: str) -> None:
         if not self.approximate:
@@ -271,6 +272,7 @@ def _primitive(gltf, prim, world: np.ndarray, label: str, buffers: dict, path: P
     if prim.attributes.POSITION is None:
         raise SceneError(file, f"{label}.attributes.POSITION", "missing")
     v = _accessor(gltf, prim.attributes.POSITION, buffers, path.parent, file)
+    faces: np.ndarray  # flat indices, then (F, 3)
     if prim.indices is not None:
         faces = _accessor(gltf, prim.indices, buffers, path.parent, file).reshape(-1)
     else:

@@ -350,7 +350,7 @@ def place_mesh(
     return place_mesh_affine(mesh, r @ np.diag(s), translate, normals, file, normal_matrix=r @ np.diag(1.0 / s))
 
 
-def place_mesh_affine(mesh: RepairedMesh, linear: np.ndarray, translate: np.ndarray | list[float],
+def place_mesh_affine(mesh: RepairedMesh, linear: np.ndarray, translate: np.ndarray | Sequence[float],
                       normals: str = "vertex", file: str = "", normal_matrix: np.ndarray | None = None
                       ) -> PlacedMesh:
     """Apply ``p_world = linear @ p + translate`` (``linear`` (3, 3), invertible); normals are
