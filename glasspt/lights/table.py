@@ -52,7 +52,8 @@ class LightTable(NamedTuple):
     env_prob: Array  # () selection probability of the environment (0 without one)
 
     @property
-    def count(self) -> int:
+    def n_items(self) -> int:
+        """NS + NT + E, the number of items a light sample chooses from."""
         return int(self.prob.shape[0])
 
 
@@ -102,12 +103,12 @@ def sample_light(lights: LightTable, mats: DeviceMaterials, geo: DeviceGeometry,
     The uniform left over inside the chosen item's slice of ``u[0]`` serves as the
     environment's fourth random number (it is uniform and independent of the choice)."""
     ns, nt = lights.sphere.shape[0], lights.tri.shape[0]
-    n = lights.count
+    n = lights.n_items
     j = jnp.minimum(jnp.searchsorted(lights.cdf, u[0], side="right"), n - 1)
     lo = jnp.where(j > 0, lights.cdf[jnp.maximum(j - 1, 0)], 0.0)
     u_rest = jnp.clip(safe_div(u[0] - lo, lights.prob[j]), 0.0, 1.0 - 2.0 ** -24)
     select_p = lights.prob[j]
-    cands: list[tuple[Array, Array, Array, Array, Array, Array]] = []  # (is, dir, pdf, le, kind, target)
+    cands: list[tuple[Array, Array, Array, Array, int, Array]] = []  # (is, dir, pdf, le, kind, target)
     branch = jnp.asarray(False)
     if ns > 0:
         li = lights.sphere[jnp.clip(j, 0, ns - 1)]
@@ -128,8 +129,8 @@ def sample_light(lights: LightTable, mats: DeviceMaterials, geo: DeviceGeometry,
         w = sample_environment(geo.env, jnp.stack([u[1], u[2], u[3], u_rest]))
         le, pdf, _ = env_lookup(geo.env, mats.emission[geo.env.material], w)
         cands.append((j == n - 1, w, pdf, le, ENV_LIGHT, jnp.int32(-1)))
-    d, pdf, le, kind, target = cands[-1][1:]
-    kind, target = jnp.int32(kind), jnp.asarray(target, jnp.int32)
+    d, pdf, le, last_kind, last_target = cands[-1][1:]
+    kind, target = jnp.int32(last_kind), jnp.asarray(last_target, jnp.int32)
     for is_it, w_c, p_c, le_c, k_c, t_c in cands[-2::-1]:
         d = jnp.where(is_it, w_c, d)
         pdf = jnp.where(is_it, p_c, pdf)
@@ -143,7 +144,7 @@ def light_visible(sample: LightSample, shadow: Hit) -> Array:
     """Whether the shadow ray along ``sample.direction`` reached the sampled light first."""
     hit_light = jnp.where(sample.kind == SPHERE_LIGHT, shadow.kind == SPHERE, shadow.kind == TRIANGLE)
     return jnp.where(sample.kind == ENV_LIGHT, shadow.kind == NONE,
-                     hit_light & (shadow.index == sample.target))
+                     hit_light & (shadow.prim == sample.target))
 
 
 def emitter_pdf(lights: LightTable, geo: DeviceGeometry, prev_p: Float[Array, " 3"], hit: Hit) -> tuple[Array, Array]:
@@ -152,12 +153,12 @@ def emitter_pdf(lights: LightTable, geo: DeviceGeometry, prev_p: Float[Array, " 
     is_light = jnp.asarray(False)
     pdf = jnp.float32(0.0)
     if geo.sphere_center.shape[0] > 0 and lights.sphere.shape[0] > 0:
-        si = jnp.maximum(hit.index, 0)
+        si = jnp.maximum(hit.prim, 0)
         on = (hit.kind == SPHERE) & (lights.sphere_prob[si] > 0.0)
         p_s = lights.sphere_prob[si] * cone_pdf(prev_p, geo.sphere_center[si], geo.sphere_radius[si])
         is_light, pdf = on, jnp.where(on, p_s, pdf)
     if lights.tri.shape[0] > 0:
-        ti = jnp.maximum(hit.index, 0)
+        ti = jnp.maximum(hit.prim, 0)
         on = (hit.kind == TRIANGLE) & (lights.tri_prob[ti] > 0.0)
         p_t = lights.tri_prob[ti] * triangle_solid_angle_pdf(prev_p, hit.p, geo.tri_vertices[ti])
         is_light, pdf = is_light | on, jnp.where(on, p_t, pdf)
@@ -167,6 +168,9 @@ def emitter_pdf(lights: LightTable, geo: DeviceGeometry, prev_p: Float[Array, " 
 def environment_radiance(lights: LightTable, mats: DeviceMaterials, geo: DeviceGeometry,
                          d: Float[Array, " 3"]) -> tuple[Array, Array, Array]:
     """For a ray that escaped along ``d``: the sky's radiance (3,), the pdf of light sampling
-    drawing ``d`` (selection probability included) and the texel's flat index."""
-    le, pdf, texel = env_lookup(geo.env, mats.emission[geo.env.material], d)
+    drawing ``d`` (selection probability included) and the texel's flat index. Only for a
+    scene with an environment."""
+    env = geo.env
+    assert env is not None, "environment_radiance: the scene has no environment"
+    le, pdf, texel = env_lookup(env, mats.emission[env.material], d)
     return le, lights.env_prob * pdf, texel
