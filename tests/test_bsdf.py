@@ -444,3 +444,37 @@ def test_ndf_finite_at_grazing_microfacets(kind, alpha):
     g_cos, g_alpha = jax.vmap(jax.grad(f, argnums=(0, 1)), (0, None))(c, a)
     for x in (tangent, g_cos, g_alpha):
         assert np.all(np.isfinite(np.asarray(x))), (kind, alpha, np.asarray(x))
+
+
+def test_a_model_chosen_per_material_is_that_model_exactly():
+    """With a tuple of NDFs / Fresnel models, a material's index picks one: sample, pdf and
+    evaluate equal those of the single-model config, for every model, to the bit (16 random
+    directions each, the lobe drawn too)."""
+    import jax
+    import jax.numpy as jnp
+
+    from glasspt.bsdf import bsdf
+
+    rng = np.random.default_rng(3)
+    ng = jnp.array([0.0, 0.0, 1.0])
+    kinds = ("beckmann", "ggx", "phong")
+    v = rng.normal(size=(16, 3))
+    v = jnp.asarray(v / np.linalg.norm(v, axis=1, keepdims=True), jnp.float32)
+    u = jnp.asarray(rng.uniform(size=(16, 3)), jnp.float32)
+
+    def run(mat, cfg):
+        smp = jax.vmap(lambda v_, u_: bsdf.sample(v_, ng, ng, mat, u_, cfg))(v, u)
+        f, p = jax.vmap(lambda v_, l_: bsdf.eval_and_pdf(v_, l_, ng, ng, mat, cfg))(v, smp.direction)
+        return [np.asarray(x) for x in (*smp, f, p)]
+
+    for dielectric, fresnels in ((True, ("exact", "schlick")), (False, ("none", "schlick"))):
+        kt = jnp.array([0.8, 0.6, 0.5]) if dielectric else jnp.zeros(3)
+        ks = jnp.ones(3) if dielectric else jnp.array([0.7, 0.5, 0.3])
+        mat1 = bsdf.SurfaceMaterial(jnp.zeros(3), ks, jnp.float32(60.0), kt, jnp.float32(1.45))
+        for ni, nk in enumerate(kinds):
+            for fi, fk in enumerate(fresnels):
+                a = run(mat1, bsdf.BsdfConfig(nk, fk))
+                b = run(mat1._replace(ndf=jnp.int32(ni), fresnel=jnp.int32(fi)), bsdf.BsdfConfig(kinds, fresnels))
+                assert np.any(a[2] > 0)
+                for x, y in zip(a, b):
+                    np.testing.assert_array_equal(x, y)

@@ -737,3 +737,20 @@ def test_overlap_check_of_the_bunny_is_fast(bunny_scene):
         start = time.perf_counter()
         assert pair_relation(bunny, other) == how
         assert time.perf_counter() - start < 1.0
+
+
+def test_per_material_models():
+    """A material's own ndf / fresnel override the render's; the renderer gets one model name
+    when every material shares it and the per-material tuple otherwise."""
+    s = parse_scene(base(), FILE)
+    assert s.materials.ndf == ["phong", "phong"] and s.materials.models("ndf", "phong") == "phong"
+    d = with_("materials.white.ndf", "ggx", with_("materials.white.fresnel", "none",
+                                                   with_("materials.glass.fresnel", "exact")))
+    s = parse_scene(d, FILE)
+    assert s.materials.ndf == ["ggx", "phong"] and s.materials.fresnel == ["none", "exact"]
+    assert s.materials.models("ndf", "phong") == ("ggx", "phong")
+    expect(with_("materials.glass.fresnel", "none"), "materials.glass.fresnel", "opaque materials")
+    expect(with_("materials.white.fresnel", "exact"), "materials.white.fresnel", "needs a dielectric")
+    expect(with_("materials.white.ndf", "cook"), "materials.white.ndf", "ggx")
+    env = parse_scene(with_("environment", {"radiance": 1.0}, d), FILE)
+    assert len(env.materials.ndf) == len(env.materials.names) == 3

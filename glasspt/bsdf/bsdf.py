@@ -62,6 +62,9 @@ DIELECTRIC_SAMPLING = ("microfacet", "macro")
 class BsdfConfig(NamedTuple):
     """Static (compile-time) choices of models.
 
+    ``ndf`` and ``fresnel`` name one model for every material, or a tuple of the models the
+    scene's materials use, which each material's ``SurfaceMaterial.ndf`` / ``.fresnel`` index.
+
     ``dielectric_sampling`` is how a dielectric's sampler splits reflection from refraction:
     ``"microfacet"`` draws the microfacet normal m first and then reflects with probability
     ``Ks F(v.m) / (Ks F(v.m) + 1 - F(v.m))`` (mean Ks), so f/pdf carries no Fresnel ratio;
@@ -70,19 +73,22 @@ class BsdfConfig(NamedTuple):
     (transmission at least :data:`TRANSMIT_FLOOR`) before m is drawn.
     """
 
-    ndf: str = "phong"
-    fresnel: str = "schlick"
+    ndf: str | tuple[str, ...] = "phong"
+    fresnel: str | tuple[str, ...] = "schlick"
     dielectric_sampling: str = "macro"
 
 
 class SurfaceMaterial(NamedTuple):
-    """The material at one hit. Colours (3,), scalars ()."""
+    """The material at one hit. Colours (3,), scalars (). ``ndf`` and ``fresnel`` index the
+    model names of :class:`BsdfConfig` (0 where it names one model for every material)."""
 
     Kd: Array
     Ks: Array
     alpha: Array
     Kt: Array
     ior: Array
+    ndf: Array | int = 0
+    fresnel: Array | int = 0
 
 
 class Sample(NamedTuple):
@@ -107,17 +113,18 @@ class _Frame(NamedTuple):
     eta_v: Array
     eta_l: Array
     dielectric: Array  # bool
+    fresnel: Array | int  # the material's Fresnel model (index into BsdfConfig.fresnel)
 
 
 def _frame(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial) -> _Frame:
     ns = jnp.where(dot(ns, ng) < 0.0, -ns, ns)
     side = jnp.where(dot(v, ng) > 0.0, 1.0, -1.0)
     eta_v, eta_l = compute_eta(v, ng, mat.ior)
-    return _Frame(ns * side, side, eta_v, eta_l, max3(mat.Kt) > 0.0)
+    return _Frame(ns * side, side, eta_v, eta_l, max3(mat.Kt) > 0.0, mat.fresnel)
 
 
 def _dielectric_f(cos_v: Array, fr_: _Frame, cfg: BsdfConfig) -> Array:
-    return fr.dielectric(cos_v, fr_.eta_v, fr_.eta_l, cfg.fresnel)
+    return fr.dielectric(cos_v, fr_.eta_v, fr_.eta_l, cfg.fresnel, fr_.fresnel)
 
 
 def lobe_weights(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial, cfg: BsdfConfig) -> Array:
@@ -134,7 +141,7 @@ def _reflect_probability(v: Array, m: Array, ng: Array, sel: SurfaceMaterial, cf
     sel = jax.lax.stop_gradient(sel)
     vm = jax.lax.stop_gradient(dot(v, m))
     eta_v, eta_l = compute_eta(v, ng, sel.ior)
-    f = fr.dielectric(vm, eta_v, eta_l, cfg.fresnel)
+    f = fr.dielectric(vm, eta_v, eta_l, cfg.fresnel, sel.fresnel)
     r = mean3(sel.Ks) * f
     total = r + (1.0 - f)
     p = jnp.where(total > 0.0, r / jnp.where(total > 0.0, total, 1.0), 1.0)
@@ -237,16 +244,18 @@ def _evaluate(v, l, ng, fm: _Frame, mat: SurfaceMaterial, cfg: BsdfConfig, g: _G
     diffuse = mat.Kd / math.pi
 
     vh = dot(v, g.h)
-    d_r = ndf.distribution(dot(g.h, fm.n), mat.alpha, cfg.ndf)
-    g_r = ndf.smith_g1(g.cos_v, vh, mat.alpha, cfg.ndf) * ndf.smith_g1(g.cos_l, dot(l, g.h), mat.alpha, cfg.ndf)
+    d_r = ndf.distribution(dot(g.h, fm.n), mat.alpha, cfg.ndf, mat.ndf)
+    g_r = ndf.smith_g1(g.cos_v, vh, mat.alpha, cfg.ndf, mat.ndf) * ndf.smith_g1(g.cos_l, dot(l, g.h), mat.alpha,
+                                                                     cfg.ndf, mat.ndf)
     # Ks = 0 means no specular layer at all (Schlick alone would still reflect at grazing).
-    opaque_f = jnp.where(max3(mat.Ks) > 0.0, fr.schlick_colour(vh, mat.Ks), 0.0)
+    opaque_f = jnp.where(max3(mat.Ks) > 0.0, fr.opaque(vh, mat.Ks, cfg.fresnel, mat.fresnel), 0.0)
     f_colour = jnp.where(fm.dielectric, mat.Ks * _dielectric_f(vh, fm, cfg), opaque_f)
     specular = f_colour * (d_r * g_r / (4.0 * cos_v * abs_cos_l))
     f_reflect = jnp.where(g.reflect_ok, diffuse + specular, 0.0)
 
-    d_t = ndf.distribution(dot(g.ht, fm.n), mat.alpha, cfg.ndf)
-    g_t = ndf.smith_g1(g.cos_v, g.vh_t, mat.alpha, cfg.ndf) * ndf.smith_g1(g.cos_l, g.lh_t, mat.alpha, cfg.ndf)
+    d_t = ndf.distribution(dot(g.ht, fm.n), mat.alpha, cfg.ndf, mat.ndf)
+    g_t = ndf.smith_g1(g.cos_v, g.vh_t, mat.alpha, cfg.ndf, mat.ndf) * ndf.smith_g1(g.cos_l, g.lh_t, mat.alpha,
+                                                                          cfg.ndf, mat.ndf)
     one_minus_f = 1.0 - _dielectric_f(g.vh_t, fm, cfg)
     bt = one_minus_f * d_t * g_t * jnp.abs(g.lh_t) * g.vh_t * fm.eta_v**2
     bt = safe_div(bt, g.denom_t * abs_cos_l * cos_v)
@@ -258,13 +267,13 @@ def _pdf(v, l, fm: _Frame, mat: SurfaceMaterial, cfg: BsdfConfig, g: _Geometry, 
     p_d = jnp.where(g.reflect_ok, g.cos_l / math.pi, 0.0)
     hn = dot(g.h, fm.n)
     vh = dot(v, g.h)
-    p_half = ndf.distribution(hn, mat.alpha, cfg.ndf) * hn
+    p_half = ndf.distribution(hn, mat.alpha, cfg.ndf, mat.ndf) * hn
     p_r = jnp.where(g.reflect_ok, safe_div(p_half, 4.0 * vh), 0.0)
     # The transmission lobe reflects about m under TIR: the same test at m = h.
     p_t_tir = jnp.where(g.reflect_ok & fm.dielectric & _tir_at(vh, fm), p_r, 0.0)
     htn = dot(g.ht, fm.n)
     jac = safe_div(fm.eta_l**2 * jnp.abs(g.lh_t), g.denom_t)
-    p_t_refract = jnp.where(g.transmit_ok, ndf.distribution(htn, mat.alpha, cfg.ndf) * htn * jac, 0.0)
+    p_t_refract = jnp.where(g.transmit_ok, ndf.distribution(htn, mat.alpha, cfg.ndf, mat.ndf) * htn * jac, 0.0)
     return w[0] * p_d + w[1] * p_r + w[2] * (p_t_tir + p_t_refract)
 
 
@@ -313,7 +322,7 @@ def sample(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial, u: Array, cfg: 
     r = jnp.sqrt(u[1])
     l_diffuse = to_world(jnp.stack([r * jnp.cos(phi), r * jnp.sin(phi), safe_sqrt(1.0 - u[1])]), fm.n)
 
-    cos_m, sin_m = ndf.sample_cos_theta(u[1], mat.alpha, cfg.ndf)
+    cos_m, sin_m = ndf.sample_cos_theta(u[1], mat.alpha, cfg.ndf, mat.ndf)
     m = to_world(jnp.stack([sin_m * jnp.cos(phi), sin_m * jnp.sin(phi), cos_m]), fm.n)
     # The microfacet is drawn before the lobe: microfacet-first sampling chooses at m.
     w = _select_weights(v, ng, ns, fm, mat, select, cfg, jax.lax.stop_gradient(m))

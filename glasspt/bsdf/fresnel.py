@@ -1,6 +1,9 @@
 """Fresnel reflectance.
 
-- Opaque materials: Schlick with F0 = Ks (an RGB colour), the previous chapter's model.
+- Opaque materials: Schlick with F0 = Ks (an RGB colour), the previous chapter's model, under
+  ``schlick`` (and under ``exact``, which names the dielectrics' model: an opaque lobe has no
+  index to be exact with); ``none`` is no Fresnel at all, F = Ks at every angle (Mitsuba's
+  ``roughconductor`` with ``material = "none"``).
 - Dielectrics (any material with Kt > 0): F is a scalar that depends on the relative index,
   either Schlick with F0 = ((ior - 1)/(ior + 1))^2 evaluated at the cosine on the *less dense*
   side (TIR-aware: F = 1 beyond the critical angle), or the exact unpolarised dielectric
@@ -9,6 +12,8 @@
 
 ``cos_v`` is |V.m|, the cosine between the direction on V's side and the (micro)normal;
 ``eta_v`` / ``eta_l`` are the indices on V's and L's side (:func:`glasspt.bsdf.eta.compute_eta`).
+``kind`` is one model name or a tuple of them indexed by the material's ``which``, as in
+:mod:`glasspt.bsdf.ndf`. A dielectric never has ``none`` (the scene loader refuses it).
 """
 
 from __future__ import annotations
@@ -17,8 +22,9 @@ import jax.numpy as jnp
 from jax import Array
 
 from ..mathutil import safe_sqrt
+from .ndf import kinds_of, pick
 
-FRESNEL_KINDS = ("schlick", "exact")
+FRESNEL_KINDS = ("schlick", "exact", "none")
 
 
 def schlick_colour(cos_v: Array, f0: Array) -> Array:
@@ -37,8 +43,19 @@ def cos_transmitted_sq(cos_v: Array, eta_v: Array, eta_l: Array) -> Array:
     return 1.0 - eta * eta * (1.0 - cos_v * cos_v)
 
 
-def dielectric(cos_v: Array, eta_v: Array, eta_l: Array, kind: str) -> Array:
+def opaque(cos_v: Array, f0: Array, kind: str | tuple[str, ...], which: Array | int = 0) -> Array:
+    """(3,) Fresnel reflectance of an opaque specular lobe of colour ``f0`` (= Ks)."""
+    return pick(which, [f0 + 0.0 * cos_v if k == "none" else schlick_colour(cos_v, f0) for k in kinds_of(kind)])
+
+
+def dielectric(cos_v: Array, eta_v: Array, eta_l: Array, kind: str | tuple[str, ...], which: Array | int = 0
+               ) -> Array:
     """Scalar Fresnel reflectance of a dielectric interface, 1 under total internal reflection."""
+    kinds = tuple("schlick" if k == "none" else k for k in kinds_of(kind))
+    return pick(which, [_dielectric(cos_v, eta_v, eta_l, k) for k in kinds])
+
+
+def _dielectric(cos_v: Array, eta_v: Array, eta_l: Array, kind: str) -> Array:
     c = jnp.clip(jnp.abs(cos_v), 0.0, 1.0)
     r = cos_transmitted_sq(c, eta_v, eta_l)
     tir = r < 0.0

@@ -8,6 +8,10 @@ only offer Beckmann or GGX.
 All functions take ``cos_m`` = cos(theta_m), the cosine between the microfacet normal m and the
 macro normal n (m and n on the same side, cos_m > 0 where D is non-zero). The microfacet pdf is
 ``D(m) cos_m`` in solid angle around n, so sampling and density agree by construction.
+
+``kind`` is one NDF name (every material has it; static) or a tuple of names, of which the
+material's ``which`` (an int32 index into the tuple) is chosen per evaluation (scenes whose
+materials differ in NDF: each named NDF is evaluated and one kept).
 """
 
 from __future__ import annotations
@@ -23,6 +27,19 @@ from . import phong_smith
 NDF_KINDS = ("phong", "beckmann", "ggx")
 
 
+def kinds_of(kind: str | tuple[str, ...]) -> tuple[str, ...]:
+    """The model names a ``kind`` argument stands for (one name, or the tuple itself)."""
+    return (kind,) if isinstance(kind, str) else tuple(kind)
+
+
+def pick(which: Array | int, values: list) -> Array:
+    """``values[which]`` for a traced index (all values computed; the one chosen kept)."""
+    out = values[-1]
+    for k in range(len(values) - 2, -1, -1):
+        out = jnp.where(jnp.asarray(which) == k, values[k], out)
+    return out
+
+
 def width(alpha: Array) -> Array:
     """Beckmann/GGX width equivalent to the Phong exponent ``alpha``."""
     return jnp.sqrt(2.0 / (alpha + 2.0))
@@ -33,8 +50,12 @@ def _tan2(cos_m: Array) -> Array:
     return safe_div((1.0 - c) * (1.0 + c), c * c)
 
 
-def distribution(cos_m: Array, alpha: Array, kind: str) -> Array:
+def distribution(cos_m: Array, alpha: Array, kind: str | tuple[str, ...], which: Array | int = 0) -> Array:
     """D(m) in 1/sr, zero for cos_m <= 0. Normalised: integral of D(m) cos_m dm = 1."""
+    return pick(which, [_distribution(cos_m, alpha, k) for k in kinds_of(kind)])
+
+
+def _distribution(cos_m: Array, alpha: Array, kind: str) -> Array:
     up = cos_m > 0.0
     c = jnp.where(up, cos_m, 1.0)
     if kind == "phong":
@@ -63,12 +84,18 @@ def _beckmann(c: Array, a2: Array) -> Array:
     return jnp.where(live, d, 0.0)
 
 
-def sample_cos_theta(u: Array, alpha: Array, kind: str) -> tuple[Array, Array]:
+def sample_cos_theta(u: Array, alpha: Array, kind: str | tuple[str, ...], which: Array | int = 0
+                     ) -> tuple[Array, Array]:
     """Sample theta_m with density D(m) cos_m; returns (cos, sin) computed without cancellation.
 
     ``u`` in [0, 1). For large Phong exponents ``1 - cos`` is formed with expm1 so that a
     near-smooth lobe (alpha = 1e6) still gives a usable sin(theta).
     """
+    pairs = [_sample_cos_theta(u, alpha, k) for k in kinds_of(kind)]
+    return pick(which, [c for c, _ in pairs]), pick(which, [s for _, s in pairs])
+
+
+def _sample_cos_theta(u: Array, alpha: Array, kind: str) -> tuple[Array, Array]:
     u = jnp.clip(u, 0.0, 1.0 - 1e-7)
     if kind == "phong":
         # cos = (1-u)^(1/(alpha+2)); 1 - cos = -expm1(log(1-u)/(alpha+2))
@@ -89,13 +116,18 @@ def sample_cos_theta(u: Array, alpha: Array, kind: str) -> tuple[Array, Array]:
     return cos, sin
 
 
-def smith_g1(cos_v: Array, cos_vm: Array, alpha: Array, kind: str) -> Array:
+def smith_g1(cos_v: Array, cos_vm: Array, alpha: Array, kind: str | tuple[str, ...], which: Array | int = 0
+             ) -> Array:
     """Smith masking G1(v, m): Phong's own, tabulated (:mod:`.phong_smith`; Walter's rational
     approximation above alpha = 1e4, where the lobe is Beckmann-shaped), Walter's rational
     approximation for Beckmann, exact for GGX.
 
     ``cos_v`` = v.n, ``cos_vm`` = v.m. Zero when v sees the back of m relative to n (chi+).
     """
+    return pick(which, [_smith_g1(cos_v, cos_vm, alpha, k) for k in kinds_of(kind)])
+
+
+def _smith_g1(cos_v: Array, cos_vm: Array, alpha: Array, kind: str) -> Array:
     chi = (cos_vm * cos_v) > 0.0
     c = jnp.clip(jnp.abs(cos_v), 1e-12, 1.0)
     tan_v = safe_sqrt(_tan2(c))

@@ -51,8 +51,9 @@ class TraceConfig(NamedTuple):
     max_depth: int = 8
     rr_depth: int = 3
     mis: str = "power"  # power | balance | nee | bsdf
-    ndf: str = "phong"
-    fresnel: str = "schlick"
+    # one model for every material, or one per material (by material index; see :meth:`bsdf`)
+    ndf: str | tuple[str, ...] = "phong"
+    fresnel: str | tuple[str, ...] = "schlick"
     light_select: str = "power"  # power | uniform (see glasspt.lights.table)
     dielectric_sampling: str = "macro"  # macro | microfacet (see glasspt.bsdf.BsdfConfig)
     # Russian roulette's survival probability: "eta" max3(beta * eta_scale) (the throughput with
@@ -64,7 +65,25 @@ class TraceConfig(NamedTuple):
 
     @property
     def bsdf(self) -> bsdf.BsdfConfig:
-        return bsdf.BsdfConfig(self.ndf, self.fresnel, self.dielectric_sampling)
+        """The BSDF's models: a per-material choice becomes the tuple of the models used, which
+        :func:`model_ids` index."""
+        return bsdf.BsdfConfig(_models(self.ndf), _models(self.fresnel), self.dielectric_sampling)
+
+
+def _models(spec: str | tuple[str, ...]) -> str | tuple[str, ...]:
+    if isinstance(spec, str):
+        return spec
+    kinds = tuple(sorted(set(spec)))
+    return kinds[0] if len(kinds) == 1 else kinds
+
+
+def model_ids(spec: str | tuple[str, ...], material: Array) -> Array | int:
+    """Index into ``_models(spec)`` of material ``material``'s model (0 for one model)."""
+    models = _models(spec)
+    if isinstance(models, str):
+        return 0
+    ids = jnp.asarray([models.index(k) for k in spec], jnp.int32)
+    return ids[material]
 
 
 _PDF_MAX = float(jnp.finfo(jnp.float32).max)
@@ -117,8 +136,9 @@ def _bsdf_hit_weight(is_light: Array, prev_pdf: Array, p_light: Array, mode: str
     return jnp.where(i == 0, 1.0, w)
 
 
-def _material(mats: DeviceMaterials, i: Array) -> bsdf.SurfaceMaterial:
-    return bsdf.SurfaceMaterial(mats.Kd[i], mats.Ks[i], mats.alpha[i], mats.Kt[i], mats.ior[i])
+def _material(mats: DeviceMaterials, i: Array, cfg: TraceConfig) -> bsdf.SurfaceMaterial:
+    return bsdf.SurfaceMaterial(mats.Kd[i], mats.Ks[i], mats.alpha[i], mats.Kt[i], mats.ior[i],
+                                model_ids(cfg.ndf, i), model_ids(cfg.fresnel, i))
 
 
 def _albedo_survival(mats: DeviceMaterials, i: Array) -> Array:
@@ -206,9 +226,9 @@ def bounce(
 
     hit = closest_hit(geo, backend, s.o, s.d)
     alive = s.alive & hit.found
-    mat = _material(mats, hit.material)
+    mat = _material(mats, hit.material, cfg)
     if frozen_w is None:
-        select_mat = mat if sel_mats is None else _material(sel_mats, hit.material)
+        select_mat = mat if sel_mats is None else _material(sel_mats, hit.material, cfg)
         lobe_w = bsdf.lobe_weights(-s.d, hit.ng, hit.ns, select_mat, bcfg)
         # Macro lobe choice: one set of weights for the vertex. Microfacet first: the weights
         # depend on the microfacet, so the BSDF computes them from the selecting material.

@@ -293,8 +293,8 @@ class Renderer:
             max_depth=int(self.max_depth if self.max_depth is not None else st.max_depth),
             rr_depth=int(self.rr_depth if self.rr_depth is not None else st.rr_depth),
             mis=self.mis or st.mis,
-            ndf=st.ndf,
-            fresnel=st.fresnel,
+            ndf=self.scene.materials.models("ndf", st.ndf),
+            fresnel=self.scene.materials.models("fresnel", st.fresnel),
             light_select=st.light_select,
         )
         self.frame = camera_frame(self.scene.camera, self.width, self.height)

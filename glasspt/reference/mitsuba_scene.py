@@ -9,8 +9,9 @@ than approximating.
   (glasspt jitters uniformly inside the pixel).
 - Opaque surfaces are two-sided in glasspt (the lobe frame is flipped to the viewer's side), so
   every opaque BSDF is wrapped in ``twosided``. ``Kd`` alone is ``diffuse`` (both are Kd / pi).
-  ``Ks = 1`` with ``Kd = 0`` is a ``roughconductor`` with ``material = "none"`` (F = 1): glasspt's
-  Schlick term with F0 = 1 is exactly 1 too. Other opaque mixes (Lambert plus a Schlick lobe of
+  ``Ks = 1`` with ``Kd = 0``, or any ``Ks`` with ``Kd = 0`` and ``fresnel = "none"``, is a
+  ``roughconductor`` with ``material = "none"`` and ``specular_reflectance = Ks`` (F = 1 times
+  Ks): glasspt's Schlick term with F0 = 1 is exactly 1 too. Other opaque mixes (Lambert plus a Schlick lobe of
   F0 < 1) have no Mitsuba equivalent and are refused (``aligned=False``: a ``roughplastic``
   whose coat reflects mean(Ks) at normal incidence, close enough to time, not to compare).
 - Dielectrics (any ``Kt > 0``) are ``roughdielectric`` (``dielectric`` with ``smooth=True``),
@@ -20,8 +21,9 @@ than approximating.
   law exp(-sigma_t t) is glasspt's exp(t log Kt). A dielectric must have ``Kd = 0``.
 - Roughness: glasspt's Beckmann / GGX width is ``a = sqrt(2 / (alpha + 2))`` (see
   :mod:`glasspt.bsdf.ndf`); Mitsuba's ``alpha`` is that width. Phong has no Mitsuba
-  counterpart, and Mitsuba's dielectric Fresnel is the exact one: a scene must say
-  ``ndf = "ggx" | "beckmann"`` and ``fresnel = "exact"``. ``aligned=False`` translates a
+  counterpart, and Mitsuba's dielectric Fresnel is the exact one: each material's model (its
+  own ``ndf`` / ``fresnel``, or the render's) must be ``ggx`` or ``beckmann`` and, for a
+  dielectric, ``exact``. ``aligned=False`` translates a
   Phong / Schlick scene anyway (as Beckmann of the same width, exact Fresnel), to measure what
   those modelling differences do.
 - Emitters: a material with ``emission > 0`` is an ``area`` emitter of that radiance on a
@@ -91,15 +93,16 @@ def _material(scene: Scene, i: int, aligned: bool, smooth: bool) -> tuple[dict, 
     alpha = float(m.alpha[i])
     width = mitsuba_width(alpha)
 
+    st = scene.settings
+    own_ndf = m.ndf[i] if m.ndf else st.ndf
+    own_fresnel = m.fresnel[i] if m.fresnel else st.fresnel
+
     def ndf() -> str:
         """Mitsuba's NDF; checked only for materials that have a microfacet lobe."""
-        st = scene.settings
-        if aligned and st.ndf not in MITSUBA_NDF:
-            raise ReferenceError_(file, "render.ndf", f"Mitsuba has no {st.ndf!r} NDF (use ggx or beckmann)")
-        if aligned and st.fresnel != "exact":
-            raise ReferenceError_(file, "render.fresnel",
-                                  f"Mitsuba's dielectrics use the exact Fresnel term, not {st.fresnel!r}")
-        return MITSUBA_NDF.get(st.ndf, "beckmann")  # Phong -> Beckmann of the same width
+        where = f"{field}.ndf" if m.ndf and own_ndf != st.ndf else "render.ndf"
+        if aligned and own_ndf not in MITSUBA_NDF:
+            raise ReferenceError_(file, where, f"Mitsuba has no {own_ndf!r} NDF (use ggx or beckmann)")
+        return MITSUBA_NDF.get(own_ndf, "beckmann")  # Phong -> Beckmann of the same width
 
     if np.max(em) > 0:
         if np.max(kd) > 0 or np.max(ks) > 0 or np.max(kt) > 0:
@@ -112,6 +115,9 @@ def _material(scene: Scene, i: int, aligned: bool, smooth: bool) -> tuple[dict, 
         if np.min(kt) <= 0:
             raise ReferenceError_(file, f"{field}.Kt", "a Kt channel of 0 would need an infinite sigma_t")
         ior = float(m.ior[i])
+        if aligned and own_fresnel != "exact":
+            where = f"{field}.fresnel" if m.fresnel and own_fresnel != st.fresnel else "render.fresnel"
+            raise ReferenceError_(file, where, f"Mitsuba's dielectrics use the exact Fresnel term, not {own_fresnel!r}")
         if smooth:
             bsdf = {"type": "dielectric", "int_ior": ior, "ext_ior": 1.0, "specular_reflectance": _rgb(ks)}
         else:
@@ -121,8 +127,10 @@ def _material(scene: Scene, i: int, aligned: bool, smooth: bool) -> tuple[dict, 
 
     if np.max(ks) == 0:
         return {"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": _rgb(kd)}}, None, None
-    if np.max(kd) == 0 and np.all(ks == 1.0):
-        cond = {"type": "roughconductor", "material": "none", "distribution": ndf(), "alpha": width}
+    if np.max(kd) == 0 and (np.all(ks == 1.0) or own_fresnel == "none"):
+        # F = 1 scaled by Ks: glasspt's Schlick with F0 = 1 is 1 at every angle, and "none" is Ks
+        cond = {"type": "roughconductor", "material": "none", "distribution": ndf(), "alpha": width,
+                "specular_reflectance": _rgb(ks)}
         return {"type": "twosided", "bsdf": cond}, None, None
     if not aligned:
         # Nearest Mitsuba model, for timings only: a diffuse base under a rough dielectric coat

@@ -26,8 +26,14 @@ class SpeedResult:
 
 
 def with_models(scene: Scene, ndf: str, fresnel: str) -> Scene:
-    """A copy of ``scene`` rendered with other NDF / Fresnel models."""
-    return dataclasses.replace(scene, settings=dataclasses.replace(scene.settings, ndf=ndf, fresnel=fresnel))
+    """A copy of ``scene`` rendered with other NDF / Fresnel models: every material takes
+    ``ndf``, and ``fresnel`` unless its own is ``none`` (an opaque lobe without Fresnel)."""
+    m = scene.materials
+    n = len(m.names)
+    own = list(m.fresnel) or [scene.settings.fresnel] * n
+    mats = dataclasses.replace(m, ndf=[ndf] * n, fresnel=[f if f == "none" else fresnel for f in own])
+    return dataclasses.replace(scene, settings=dataclasses.replace(scene.settings, ndf=ndf, fresnel=fresnel),
+                               materials=mats)
 
 
 def time_glasspt(scene: Scene, size: int, spp: int, max_depth: int, repeats: int = 2) -> SpeedResult:

@@ -151,6 +151,16 @@ def _bunny(normals: str) -> dict[str, Any]:
     return {"materials": mats, "shapes": shapes, "camera": BUNNY_CAMERA}
 
 
+CASES["mixed_models"] = ReferenceCase(
+    "mixed_models", "per-material models: a GGX conductor floor with no Fresnel (a = 0.1, F = 1 x 0.7) and "
+    "Beckmann rough glass (a = 0.15, ior 1.45, Kt (0.8, 0.6, 0.5)) among diffuse walls",
+    materials={"floor": {"Ks": 0.7, "alpha": phong_exponent(0.1), "ndf": "ggx", "fresnel": "none"},
+               "glass": {"Kd": 0.0, "Ks": 1.0, "alpha": phong_exponent(0.15), "ior": 1.45, "Kt": [0.8, 0.6, 0.5],
+                         "ndf": "beckmann"}},
+    shapes=[{"name": "glass sphere", "type": "sphere", "center": [0.0, 0.65, -0.3], "radius": 0.3,
+             "material": "glass"}],
+    camera={"eye": [0.0, 1.0, 1.9], "target": [0.0, 0.45, -0.3], "up": [0.0, 1.0, 0.0], "fov": 40.0},
+)
 CASES["bunny"] = ReferenceCase("bunny", "glass bunny mesh, flat shaded (a = 0.1, ior 1.4, Kt (0.9, 0.5, 0.6))",
                                **_bunny("face"))
 

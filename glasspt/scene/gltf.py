@@ -12,7 +12,8 @@ Mapping (glTF units are metres; a scene unit here is the glTF's metre):
   glTF specification asks);
 - the first node with a perspective camera (in the order the scene's nodes are walked): eye at
   the node's origin, looking down its -Z axis with +Y up, ``fov = yfov`` in degrees;
-- materials: roughness r gives the microfacet width ``a = r^2`` (GGX), stored as the Phong
+- materials (each with ``ndf = "ggx"``, glTF's distribution): roughness r gives the
+  microfacet width ``a = r^2``, stored as the Phong
   exponent ``alpha = 2 / a^2 - 2`` of the width mapping of :mod:`glasspt.bsdf.ndf` (capped at
   :data:`SMOOTH_ALPHA` for r = 0); an opaque material gets ``Kd = baseColor (1 - metallic)`` and
   ``Ks = 0.04 (1 - metallic) + baseColor metallic`` (Schlick's F0); a material with
@@ -134,7 +135,8 @@ def _material(mat, index: int, issues: _Issues, label: str) -> dict[str, Any]:
             issues.unmappable(f"{f}.extensions.{name}", "extension not supported", "ignored")
     emission = np.asarray(mat.emissiveFactor if mat.emissiveFactor is not None else [0.0] * 3, np.float64)
     strength = float(ext.get("KHR_materials_emissive_strength", {}).get("emissiveStrength", 1.0))
-    row: dict[str, Any] = {"alpha": alpha_of_roughness(roughness), "emission": (emission * strength).tolist()}
+    row: dict[str, Any] = {"alpha": alpha_of_roughness(roughness), "emission": (emission * strength).tolist(),
+                           "ndf": "ggx"}
     tr = ext.get("KHR_materials_transmission", {})
     t = float(tr.get("transmissionFactor", 0.0))
     if "transmissionTexture" in tr:
@@ -351,7 +353,7 @@ def read_gltf(path: str | Path, scene_file: str | None = None, field: str = "", 
                 if prim.material is None:
                     if default is None:
                         default = material_name("gltf_default", -1, taken)
-                        rows[default] = {"Kd": 0.0, "Ks": 1.0, "alpha": alpha_of_roughness(1.0)}
+                        rows[default] = {"Kd": 0.0, "Ks": 1.0, "alpha": alpha_of_roughness(1.0), "ndf": "ggx"}
                     mname = default
                 else:
                     if not 0 <= prim.material < len(names):

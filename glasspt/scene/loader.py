@@ -36,6 +36,9 @@ File format (every key listed; any other key, anywhere, is an error)::
     Kt = [r, g, b]               # transmittance per scene unit of path inside, [0, 1], default 0
     ior = 1.5                    # index of refraction, > 0, default 1
     emission = [r, g, b]         # emitted radiance, >= 0 (unbounded), default 0
+    ndf = "ggx"                  # this material's NDF, default [render] ndf
+    fresnel = "schlick"          # default [render] fresnel; "schlick" | "exact" for a dielectric
+                                 # (Kt > 0), "schlick" (F0 = Ks) | "none" (F = Ks) when opaque
     # a colour may also be one number, meaning grey: Kd = 0.5
 
     [[shapes]]                   # at least one; each may have name = "..." (informational)
@@ -85,6 +88,8 @@ from .types import (
     FRESNELS,
     LIGHT_SELECTIONS,
     MATERIAL_FIELDS,
+    MATERIAL_FRESNELS,
+    MATERIAL_MODELS,
     MESH_BACKENDS,
     MIS_MODES,
     NDFS,
@@ -331,7 +336,7 @@ def _parse_render(ck: _Checker, data: dict[str, Any]) -> RenderSettings:
     return RenderSettings(**kw)
 
 
-def _parse_materials(ck: _Checker, data: dict[str, Any]) -> Materials:
+def _parse_materials(ck: _Checker, data: dict[str, Any], settings: RenderSettings) -> Materials:
     raw = data.get("materials", {})
     if not isinstance(raw, dict):
         raise ck.fail("materials", f"must be a table of materials (got {_describe(raw)})")
@@ -340,7 +345,7 @@ def _parse_materials(ck: _Checker, data: dict[str, Any]) -> Materials:
         field = f"materials.{name}"
         if not name:
             raise ck.fail(field, "material name must not be empty")
-        t = ck.table(value, field, MATERIAL_FIELDS)
+        t = ck.table(value, field, MATERIAL_FIELDS + MATERIAL_MODELS)
         row: dict[str, Any] = {}
         for key in MATERIAL_FIELDS:
             v = t.get(key, _MATERIAL_DEFAULTS[key])
@@ -353,6 +358,17 @@ def _parse_materials(ck: _Checker, data: dict[str, Any]) -> Materials:
                 row[key] = ck.real(v, f, gt=0.0)
             else:  # pragma: no cover - MATERIAL_FIELDS and this function disagree
                 raise AssertionError(key)
+        dielectric = bool(np.max(row["Kt"]) > 0)
+        row["ndf"] = ck.choice(t["ndf"], f"{field}.ndf", NDFS) if "ndf" in t else settings.ndf
+        row["fresnel"] = settings.fresnel
+        if "fresnel" in t:
+            row["fresnel"] = ck.choice(t["fresnel"], f"{field}.fresnel", MATERIAL_FRESNELS)
+            if dielectric and row["fresnel"] == "none":
+                raise ck.fail(f"{field}.fresnel", "none is for opaque materials (this one has Kt > 0): "
+                              "a dielectric's Fresnel term is schlick or exact")
+            if not dielectric and row["fresnel"] == "exact":
+                raise ck.fail(f"{field}.fresnel", "exact needs a dielectric (Kt > 0); an opaque material's "
+                              "specular is schlick (F0 = Ks) or none (F = Ks)")
         rows[name] = row
     names = list(rows)
 
@@ -370,6 +386,8 @@ def _parse_materials(ck: _Checker, data: dict[str, Any]) -> Materials:
         Kt=col("Kt"),
         ior=scal("ior"),
         emission=col("emission"),
+        ndf=[rows[n]["ndf"] for n in names],
+        fresnel=[rows[n]["fresnel"] for n in names],
     )
 
 
@@ -396,7 +414,7 @@ def _read_environment_map(ck: _Checker, fname: str, base: Path) -> np.ndarray:
 
 
 def _parse_environment(ck: _Checker, data: dict[str, Any], materials: Materials,
-                       base: Path) -> tuple[Environment | None, Materials]:
+                       base: Path, settings: RenderSettings) -> tuple[Environment | None, Materials]:
     """The [environment] table, and the material table with its scale appended as the row
     named ENVIRONMENT_MATERIAL (the differentiable radiance scale)."""
     if "environment" not in data:
@@ -429,6 +447,7 @@ def _parse_environment(ck: _Checker, data: dict[str, Any], materials: Materials,
         names=m.names + [ENVIRONMENT_MATERIAL],
         Kd=grow(m.Kd, np.zeros(3)), Ks=grow(m.Ks, np.zeros(3)), alpha=grow(m.alpha, 1.0),
         Kt=grow(m.Kt, np.zeros(3)), ior=grow(m.ior, 1.0), emission=grow(m.emission, emission),
+        ndf=m.ndf + [settings.ndf], fresnel=m.fresnel + [settings.fresnel],
     )
     env = Environment(texture=texture, rotate=rotate.astype(np.float32), material=len(m.names),
                       file=str(t["file"]) if "file" in t else None)
@@ -656,8 +675,8 @@ def _read_gltfs(ck: _Checker, data: dict[str, Any], base: Path, direct: bool) ->
 
 
 def _with_gltf_defaults(ck: _Checker, data: dict[str, Any], gltfs: dict[int, GltfContent]) -> dict[str, Any]:
-    """``data`` with the glTF files' materials added, and their camera, film and GGX as the
-    defaults where the TOML gives none."""
+    """``data`` with the glTF files' materials added, and their camera, film and GGX (so that a
+    scene of glTF materials alone has one NDF) as the defaults where the TOML gives none."""
     if not gltfs:
         return data
     data = dict(data)
@@ -703,9 +722,9 @@ def parse_scene(data: dict[str, Any], path: str | Path | None = None, gltf_direc
     film = _parse_film(ck, data)
     camera = _parse_camera(ck, data)
     settings = _parse_render(ck, data)
-    materials = _parse_materials(ck, data)
+    materials = _parse_materials(ck, data, settings)
     spheres, quads, triangles, infos = _parse_shapes(ck, data, materials, base, gltfs)
-    environment, materials = _parse_environment(ck, data, materials, base)
+    environment, materials = _parse_environment(ck, data, materials, base, settings)
     return Scene(
         path=Path(path) if path is not None else None,
         film=film,

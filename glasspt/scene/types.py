@@ -26,7 +26,10 @@ SCALAR_FIELDS: tuple[str, ...] = ("alpha", "ior")
 
 MIS_MODES: tuple[str, ...] = ("power", "balance", "nee", "bsdf")
 NDFS: tuple[str, ...] = ("phong", "beckmann", "ggx")
-FRESNELS: tuple[str, ...] = ("schlick", "exact")
+FRESNELS: tuple[str, ...] = ("schlick", "exact")  # render-wide: the dielectrics' Fresnel
+MATERIAL_FRESNELS: tuple[str, ...] = ("schlick", "exact", "none")  # per material ("none": F = Ks, opaque only)
+MATERIAL_MODELS: tuple[str, ...] = ("ndf", "fresnel")
+"""A material's model choices (not parameters: strings, not differentiable)."""
 MESH_BACKENDS: tuple[str, ...] = ("auto", "brute", "embree", "bvh")
 LIGHT_SELECTIONS: tuple[str, ...] = ("power", "uniform")
 ENVIRONMENT_MATERIAL = "environment"
@@ -74,9 +77,19 @@ class Materials:
     Kt: np.ndarray  # (M, 3)
     ior: np.ndarray  # (M,)
     emission: np.ndarray  # (M, 3)
+    # per-material models (names from NDFS / FRESNELS); empty: every material has the scene's
+    ndf: list[str] = field(default_factory=list)
+    fresnel: list[str] = field(default_factory=list)
 
     def index(self, name: str) -> int:
         return self.names.index(name)
+
+    def models(self, kind: str, default: str) -> str | tuple[str, ...]:
+        """The ``kind`` ("ndf" or "fresnel") of every material: ``default`` when all have it,
+        else the tuple of each material's (what :class:`glasspt.integrator.path.TraceConfig`
+        takes)."""
+        per = list(getattr(self, kind)) or [default] * len(self.names)
+        return default if all(k == default for k in per) else tuple(per)
 
 
 @dataclass
