@@ -476,5 +476,5 @@ def test_a_model_chosen_per_material_is_that_model_exactly():
                 a = run(mat1, bsdf.BsdfConfig(nk, fk))
                 b = run(mat1._replace(ndf=jnp.int32(ni), fresnel=jnp.int32(fi)), bsdf.BsdfConfig(kinds, fresnels))
                 assert np.any(a[2] > 0)
-                for x, y in zip(a, b):
+                for x, y in zip(a, b, strict=True):
                     np.testing.assert_array_equal(x, y)
