@@ -145,6 +145,24 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_convert(args: argparse.Namespace) -> int:
+    from .api import load_scene
+    from .io.atomic import check_output
+    from .reference.mitsuba_xml import write_mitsuba_xml
+
+    out = Path(args.output)
+    if out.suffix.lower() != ".xml":
+        raise UsageError(f"output: expected a path ending in .xml, got {str(out)!r}")
+    scene = load_scene(args.scene, approximate=args.approximate)
+    print_notes(scene)
+    check_output("output", out)
+    written = write_mitsuba_xml(scene, out, width=args.width, height=args.height, max_depth=args.max_depth,
+                                spp=args.spp, aligned=not args.nearest)
+    print(f"wrote {written[0]}" + (f" and {len(written) - 1} mesh file(s) in {written[1].parent}/"
+                                   if len(written) > 1 else ""))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="glasspt", description="Differentiable path tracing of glass in JAX.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -191,6 +209,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help="--against mitsuba: Mitsuba's variant (default llvm_ad_rgb, which needs libLLVM 19)")
     b.add_argument("--json", metavar="PATH", help="--against: also write the numbers to this JSON file")
     b.set_defaults(func=cmd_bench)
+
+    c = sub.add_parser("convert", help="write a scene in another renderer's format (Mitsuba 3 XML)")
+    c.add_argument("scene", help="scene file (TOML, glTF 2.0 .gltf/.glb, or Mitsuba XML)")
+    c.add_argument("--to", required=True, choices=("mitsuba",), help="the format to write")
+    c.add_argument("output", help="output file (OUT.xml; meshes go to OUT_meshes/ beside it)")
+    c.add_argument("--width", type=_positive_int, help="film width (default: the scene's)")
+    c.add_argument("--height", type=_positive_int, help="film height (default: the scene's)")
+    c.add_argument("--max-depth", type=_positive_int, help="scattering events (Mitsuba gets one more segment)")
+    c.add_argument("--spp", type=_positive_int, help="the sampler's sample count (default: the scene's spp)")
+    c.add_argument("--nearest", action="store_true",
+                   help="write Mitsuba's nearest models where glasspt's have no equivalent (Phong, Schlick, "
+                        "Lambert under a Schlick lobe) instead of failing")
+    c.add_argument("--approximate", action="store_true",
+                   help="glTF / XML input: map what glasspt cannot express as closely as it can (listed)")
+    c.set_defaults(func=cmd_convert)
 
     from .gradcheck import add_gradcheck_parser
 

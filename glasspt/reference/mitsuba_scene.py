@@ -163,6 +163,29 @@ def _mesh(mi, name: str, vertices: np.ndarray, normals: np.ndarray | None, props
     return mesh
 
 
+def triangle_groups(scene: Scene) -> list[tuple[str, int, np.ndarray, np.ndarray | None]]:
+    """The scene's quads and mesh triangles as Mitsuba meshes: (name, material, (T, 3, 3)
+    world-space triangles, (T, 3, 3) per-corner normals or None for flat shading), one per
+    material and kind (quads, smooth triangles, flat triangles)."""
+    out: list[tuple[str, int, np.ndarray, np.ndarray | None]] = []
+    q = scene.quads
+    for mat in np.unique(q.material):
+        sel = q.material == mat
+        c, e1, e2 = q.corner[sel], q.edge1[sel], q.edge2[sel]
+        # Two triangles per quad, wound so that their normal is edge1 x edge2, like the quad's.
+        a = np.stack([c, c + e1, c + e1 + e2], axis=1)
+        b = np.stack([c, c + e1 + e2, c + e2], axis=1)
+        out.append((f"quads_{int(mat)}", int(mat), np.concatenate([a, b], axis=0), None))
+    tr = scene.triangles
+    for mat in np.unique(tr.material):
+        for smooth in (True, False):
+            sel = (tr.material == mat) & (tr.smooth == smooth)
+            if np.any(sel):
+                out.append((f"mesh_{int(mat)}_{'smooth' if smooth else 'flat'}", int(mat), tr.vertices[sel],
+                            tr.normals[sel] if smooth else None))
+    return out
+
+
 def mitsuba_scene_dict(
     scene: Scene,
     *,
@@ -222,23 +245,6 @@ def mitsuba_scene_dict(
         d[f"sphere_{k}"] = {"type": "sphere", "center": [float(x) for x in sp.center[k]],
                             "radius": float(sp.radius[k]), **shape_props(int(sp.material[k]))}
 
-    q = scene.quads
-    for mat in np.unique(q.material):
-        sel = q.material == mat
-        c, e1, e2 = q.corner[sel], q.edge1[sel], q.edge2[sel]
-        # Two triangles per quad, wound so that their normal is edge1 x edge2, like the quad's.
-        a = np.stack([c, c + e1, c + e1 + e2], axis=1)
-        b = np.stack([c, c + e1 + e2, c + e2], axis=1)
-        tris = np.concatenate([a, b], axis=0)
-        d[f"quads_{int(mat)}"] = _mesh(mi, f"quads_{int(mat)}", tris, None, loaded(shape_props(int(mat))))
-
-    tr = scene.triangles
-    for mat in np.unique(tr.material):
-        for smooth in (True, False):
-            sel = (tr.material == mat) & (tr.smooth == smooth)
-            if not np.any(sel):
-                continue
-            key = f"mesh_{int(mat)}_{'smooth' if smooth else 'flat'}"
-            d[key] = _mesh(mi, key, tr.vertices[sel], tr.normals[sel] if smooth else None,
-                           loaded(shape_props(int(mat))))
+    for key, mat, tris, normals in triangle_groups(scene):
+        d[key] = _mesh(mi, key, tris, normals, loaded(shape_props(mat)))
     return d

@@ -49,7 +49,9 @@ File format (every key listed; any other key, anywhere, is an error)::
     type = "mesh"                # file (relative to the scene file's folder), optional
                                  # scale = s or [sx, sy, sz] (non-zero), rotate = [rx, ry, rz]
                                  # degrees (X then Y then Z, about the origin, after scale),
-                                 # translate = [x, y, z], normals = "vertex" | "face"
+                                 # translate = [x, y, z], or instead matrix = 4 rows of 4
+                                 # (affine: p_world = M p), normals = "vertex" | "face",
+                                 # close_holes = true (default; false: an open opaque surface)
     type = "gltf"                # file (.gltf / .glb): its meshes with their own materials
                                  # (no material key), see glasspt.scene.gltf; its camera and
                                  # film aspect and ndf = "ggx" are the defaults where the TOML
@@ -81,6 +83,7 @@ from glasspt.io.exr import read_exr_rgb
 
 from .gltf import GLTF_SUFFIXES, GltfContent, read_gltf
 from .meshes import load_mesh, rotation_matrix
+from .mitsuba_xml import read_mitsuba_xml
 from .overlaps import Solid, find_overlap
 from .types import (
     COLOUR_FIELDS,
@@ -119,7 +122,7 @@ _SHAPE_KEYS = {
     "sphere": ("center", "radius"),
     "quad": ("corner", "edge1", "edge2"),
     "box": ("min", "max", "rotate"),
-    "mesh": ("file", "scale", "rotate", "translate", "normals"),
+    "mesh": ("file", "scale", "rotate", "translate", "matrix", "normals", "close_holes"),
     "gltf": ("file", "approximate"),
 }
 _SHAPE_COMMON = ("type", "material", "name")
@@ -571,11 +574,17 @@ def _parse_shapes(ck: _Checker, data: dict[str, Any], materials: Materials, base
             rot = ck.vec3(t["rotate"], f"{field}.rotate") if "rotate" in t else np.zeros(3)
             trans = ck.vec3(t["translate"], f"{field}.translate") if "translate" in t else np.zeros(3)
             normals = ck.choice(t["normals"], f"{field}.normals", ("vertex", "face")) if "normals" in t else "vertex"
+            matrix = _matrix(ck, t, field) if "matrix" in t else None
             path = Path(fname)
             if not path.is_absolute():
                 path = base / path
+            close = t.get("close_holes", True)
+            if not isinstance(close, bool):
+                raise ck.fail(f"{field}.close_holes", f"must be true or false (got {_describe(close)})")
+            if dielectric and not close:
+                raise ck.fail(f"{field}.close_holes", "a dielectric mesh must be closed (its holes are filled)")
             placed = load_mesh(path, ck.file, f"{field}.file", scale=scale, rotate=rot, translate=trans,
-                               normals=normals)
+                               normals=normals, matrix=matrix, close=close)
             if np.max(materials.emission[mat]) > 0:
                 v = placed.vertices
                 area = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1).sum()
@@ -648,6 +657,23 @@ def _check_overlaps(ck: _Checker, solids: list[Solid]) -> None:
         raise ck.fail(f"shapes[{second.index}]",
                       f"{second.what} {how} {first.label}: dielectric shapes must not "
                       "overlap, touch or nest (each is rendered as its own medium in air)")
+
+
+def _matrix(ck: _Checker, t: dict[str, Any], field: str) -> np.ndarray:
+    """A mesh's ``matrix``: 4 rows of 4 numbers, affine (last row 0 0 0 1), invertible; it
+    replaces scale, rotate and translate."""
+    for key in ("scale", "rotate", "translate"):
+        if key in t:
+            raise ck.fail(f"{field}.{key}", "give either matrix or scale/rotate/translate")
+    rows = t["matrix"]
+    if not (isinstance(rows, list) and len(rows) == 4 and all(isinstance(r, list) and len(r) == 4 for r in rows)):
+        raise ck.fail(f"{field}.matrix", "must be 4 rows of 4 numbers")
+    m = np.array([[ck.number(x, f"{field}.matrix") for x in r] for r in rows], np.float64)
+    if not np.allclose(m[3], [0, 0, 0, 1]):
+        raise ck.fail(f"{field}.matrix", "the last row must be [0, 0, 0, 1] (an affine transform)")
+    if not abs(np.linalg.det(m[:3, :3])) > 0:
+        raise ck.fail(f"{field}.matrix", "is singular")
+    return m
 
 
 def _read_gltfs(ck: _Checker, data: dict[str, Any], base: Path, direct: bool) -> dict[int, GltfContent]:
@@ -741,8 +767,9 @@ def parse_scene(data: dict[str, Any], path: str | Path | None = None, gltf_direc
 
 
 def load_scene(path: str | Path, approximate: bool = False) -> Scene:
-    """Read a TOML scene file (format in the module docstring) or a glTF 2.0 file (``.gltf``,
-    ``.glb``; see :mod:`glasspt.scene.gltf`) into a :class:`Scene`.
+    """Read a TOML scene file (format in the module docstring), a glTF 2.0 file (``.gltf``,
+    ``.glb``; see :mod:`glasspt.scene.gltf`) or a Mitsuba 3 XML file (``.xml``; see
+    :mod:`glasspt.scene.mitsuba_xml`) into a :class:`Scene`.
 
     A glTF file's lights (beyond its emissive meshes) and render settings come from the TOML
     file beside it named after it plus ``.toml`` (``object.glb.toml``), if there is one: any
@@ -754,6 +781,11 @@ def load_scene(path: str | Path, approximate: bool = False) -> Scene:
     field.
     """
     p = Path(path)
+    if p.suffix.lower() == ".xml":
+        data, notes = read_mitsuba_xml(p, approximate)
+        scene = parse_scene(data, p)
+        scene.notes.extend(notes)
+        return scene
     if p.suffix.lower() in GLTF_SUFFIXES:
         companion = p.with_name(p.name + ".toml")
         data = _read_toml(companion) if companion.is_file() else {}

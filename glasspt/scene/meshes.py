@@ -242,14 +242,16 @@ def _corner_permutation(before: np.ndarray, after: np.ndarray) -> np.ndarray:
     return np.argmax(match, axis=2)
 
 
-def read_and_repair(file: Path, scene_file: str = "<scene>", field: str = "file") -> RepairedMesh:
-    """Read ``file`` and repair it (steps 1-2 of the module docstring), in file coordinates."""
+def read_and_repair(file: Path, scene_file: str = "<scene>", field: str = "file", close: bool = True
+                    ) -> RepairedMesh:
+    """Read ``file`` and repair it (steps 1-2 of the module docstring), in file coordinates;
+    ``close=False`` leaves its holes open (an open opaque surface, as other renderers draw it)."""
     v, f, file_normals = _read(file, scene_file, field)
-    return repair(v, f, file_normals, file.name, scene_file, field)
+    return repair(v, f, file_normals, file.name, scene_file, field, close)
 
 
 def repair(v: np.ndarray, f: np.ndarray, file_normals: np.ndarray | None, name: str, scene_file: str = "<scene>",
-           field: str = "file") -> RepairedMesh:
+           field: str = "file", close: bool = True) -> RepairedMesh:
     """Repair a mesh given as arrays (step 2 of the module docstring): vertices (V, 3), faces
     (F, 3) and per-corner unit normals (F, 3, 3) or None; ``name`` names it in errors."""
     v = np.asarray(v, dtype=np.float64)
@@ -263,7 +265,7 @@ def repair(v: np.ndarray, f: np.ndarray, file_normals: np.ndarray | None, name: 
         raise SceneError(scene_file, field, f"mesh {name} has only degenerate faces")
     n_orig = len(f)
 
-    v, f, holes = close_holes(v, f)
+    v, f, holes = close_holes(v, f) if close else (v, f, 0)
 
     mesh = trimesh.Trimesh(vertices=v, faces=f, process=False)
     before = f.copy()
@@ -301,22 +303,22 @@ def repair(v: np.ndarray, f: np.ndarray, file_normals: np.ndarray | None, name: 
 
 
 # A few repaired meshes, keyed by (resolved path, mtime, size): scenes often share one mesh.
-_CACHE: OrderedDict[tuple[str, int, int], RepairedMesh] = OrderedDict()
+_CACHE: OrderedDict[tuple[str, int, int, bool], RepairedMesh] = OrderedDict()
 _CACHE_SIZE = 4
 _CACHE_MAX_FACES = 500_000
 
 
-def _read_and_repair_cached(file: Path, scene_file: str, field: str) -> RepairedMesh:
+def _read_and_repair_cached(file: Path, scene_file: str, field: str, close: bool = True) -> RepairedMesh:
     try:
         st = os.stat(file)
     except OSError:
-        return read_and_repair(file, scene_file, field)  # raises the proper SceneError
-    key = (str(file.resolve()), st.st_mtime_ns, st.st_size)
+        return read_and_repair(file, scene_file, field, close)  # raises the proper SceneError
+    key = (str(file.resolve()), st.st_mtime_ns, st.st_size, close)
     hit = _CACHE.get(key)
     if hit is not None:
         _CACHE.move_to_end(key)
         return hit
-    mesh = read_and_repair(file, scene_file, field)
+    mesh = read_and_repair(file, scene_file, field, close)
     if len(mesh.faces) > _CACHE_MAX_FACES:  # a float64 copy of a huge mesh is not worth keeping
         return mesh
     _CACHE[key] = mesh
@@ -398,17 +400,23 @@ def load_mesh(
     rotate: np.ndarray | Sequence[float] = (0.0, 0.0, 0.0),
     translate: np.ndarray | Sequence[float] = (0.0, 0.0, 0.0),
     normals: str = "vertex",
+    matrix: np.ndarray | None = None,
+    close: bool = True,
 ) -> PlacedMesh:
-    """Read, repair and place one mesh file (see the module docstring).
+    """Read, repair and place one mesh file (see the module docstring); ``matrix`` (4, 4), an
+    affine transform, replaces scale, rotate and translate.
 
     ``scene_file`` and ``field`` only name the place of an error, e.g. ``shapes[3].file``.
     Repaired meshes are cached per (path, mtime, size), so several scenes sharing a mesh repair
     it once per process.
     """
     path = Path(file)
-    mesh = _read_and_repair_cached(path, scene_file, field)
+    mesh = _read_and_repair_cached(path, scene_file, field, close)
     try:
-        placed = place_mesh(mesh, scale, rotate, translate, normals, file=str(path))
+        if matrix is not None:
+            placed = place_mesh_affine(mesh, matrix[:3, :3], matrix[:3, 3], normals, file=str(path))
+        else:
+            placed = place_mesh(mesh, scale, rotate, translate, normals, file=str(path))
     except ValueError as e:
         raise SceneError(scene_file, field, str(e)) from None
     if not np.all(np.isfinite(placed.vertices)):
