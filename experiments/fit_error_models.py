@@ -1,0 +1,85 @@
+"""Error models of the fit, compared on the coverage study's own fits (no refitting).
+
+    python experiments/fit_error_models.py [--scene scene1]
+
+Reads results/fit_coverage_SCENE.json and each fit's averaged renders
+(experiments/.cache/fit_coverage_SCENE_steps.npz, written by experiments/fit_coverage.py) and
+prints, per entry, the mean z^2 over the targets of three sandwich estimates of the estimate's
+covariance: the fit's own (glasspt.inverse.errors: scores from each pixel's mean Jacobian over
+the averaged steps), scores from each step's own Jacobian (it counts the Jacobian columns' noise
+times the residuals', heavy-tailed for ior's difference column), and the two mixed (per-step
+scores for the forward-mode columns only). Also the slope of each averaged step's target error
+on its point's error (0 when a Gauss-Newton step contracts fully; the targets are recovered from
+the running mean's points).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from glasspt.inverse.errors import _normal_matrix, sandwich_covariance
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def scores(steps: dict, value: np.ndarray, per_step: np.ndarray) -> np.ndarray:
+    """(K, P) per-pixel scores: each step's own Jacobian for the entries ``per_step``, the
+    pixel's mean Jacobian for the others (residuals moved to ``value`` along the other steps'
+    Jacobians, as in glasspt.inverse.errors)."""
+    count, r, jac = steps["count"], steps["r"], steps["jac"]
+    n = count.shape[0]
+    drawn = count.sum(axis=0)
+    others = np.maximum(drawn[None, :] - count, 1.0)
+    jac_others = (jac.sum(axis=0)[None] - jac) / others[..., None, None]
+    moved = r + np.einsum("ikcp,ip->ikc", jac_others, value[None] - steps["theta"]) * count[..., None]
+    jac_mean = jac.sum(axis=0) / np.maximum(drawn, 1.0)[:, None, None]
+    g_mean = np.einsum("kcp,kc->kp", jac_mean, moved.sum(axis=0)) / n
+    g_step = np.einsum("ikcp,ikc->kp", jac, moved) / n
+    return np.where(per_step[None, :], g_step, g_mean)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scene", default="scene1")
+    args = ap.parse_args()
+    res = json.loads((ROOT / "results" / f"fit_coverage_{args.scene}.json").read_text())
+    data = np.load(ROOT / "experiments" / ".cache" / f"fit_coverage_{args.scene}_steps.npz")
+    truth = np.array(res["truth"])
+    names = res["summary"]["names"]
+    fd = np.array([n.endswith(".ior") for n in names])
+    z = {"fit's (mean Jacobian)": [], "per-step Jacobian": [], "mixed": []}
+    x_err, t_err = [], []
+    for t, row in enumerate(res["rows"]):
+        steps = {k: data[f"target{t}_{k}"] for k in ("count", "r", "jac", "theta", "normal")}
+        value = np.array(row["value"])
+        err = value - truth
+        a_inv = np.linalg.pinv(_normal_matrix(steps, 1.0))
+        covs = {"fit's (mean Jacobian)": sandwich_covariance(steps, 10**9, value)}
+        for name, per_step in (("per-step Jacobian", np.ones_like(fd)), ("mixed", ~fd)):
+            g = scores(steps, value, per_step)
+            covs[name] = a_inv @ (g.T @ g) @ a_inv
+        for name, cov in covs.items():
+            z[name].append(err / np.sqrt(np.diag(cov)))
+        th = steps["theta"]
+        n = len(th)
+        targets = np.array([th[j] + (j + 1) * (th[j + 1] - th[j]) for j in range(n - 1)])
+        targets = np.vstack([targets, n * value - targets.sum(axis=0)])
+        x_err.append(th - truth)
+        t_err.append(targets - truth)
+    print(f"{len(res['rows'])} targets of {args.scene}; mean z^2 per entry (1 when calibrated, "
+          f"s.d. about {np.sqrt(2 / len(res['rows'])):.2f})")
+    print("| error model | " + " | ".join(names) + " |")
+    print("|---|" + "---|" * len(names))
+    for name, zs in z.items():
+        print(f"| {name} | " + " | ".join(f"{v:.2f}" for v in (np.array(zs) ** 2).mean(axis=0)) + " |")
+    x, y = np.concatenate(x_err), np.concatenate(t_err)
+    slopes = [np.polyfit(x[:, k], y[:, k], 1)[0] for k in range(len(names))]
+    print("slope of a target's error on its point's error: " + ", ".join(f"{s:.2f}" for s in slopes))
+
+
+if __name__ == "__main__":
+    main()
