@@ -68,8 +68,8 @@ def main() -> None:
         n = len(th)
         targets = np.array([th[j] + (j + 1) * (th[j + 1] - th[j]) for j in range(n - 1)])
         targets = np.vstack([targets, n * value - targets.sum(axis=0)])
-        x_err.append(th - truth)
-        t_err.append(targets - truth)
+        x_err.append(th - th.mean(axis=0))
+        t_err.append(targets - targets.mean(axis=0))
     print(f"{len(res['rows'])} targets of {args.scene}; mean z^2 per entry (1 when calibrated, "
           f"s.d. about {np.sqrt(2 / len(res['rows'])):.2f})")
     print("| error model | " + " | ".join(names) + " |")
@@ -78,7 +78,7 @@ def main() -> None:
         print(f"| {name} | " + " | ".join(f"{v:.2f}" for v in (np.array(zs) ** 2).mean(axis=0)) + " |")
     x, y = np.concatenate(x_err), np.concatenate(t_err)
     slopes = [np.polyfit(x[:, k], y[:, k], 1)[0] for k in range(len(names))]
-    print("slope of a target's error on its point's error: " + ", ".join(f"{s:.2f}" for s in slopes))
+    print("within-fit slope of a step's target on its point: " + ", ".join(f"{s:.2f}" for s in slopes))
 
 
 if __name__ == "__main__":
