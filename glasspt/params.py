@@ -14,8 +14,9 @@ import numpy as np
 from jax import Array
 
 from .core.arrays import DeviceMaterials
+from .core.fields import COLOUR_FIELDS, MATERIAL_FIELDS
 from .errors import UsageError
-from .scene.types import COLOUR_FIELDS, MATERIAL_FIELDS, Materials
+from .scene.types import Materials
 
 
 @dataclass(frozen=True)

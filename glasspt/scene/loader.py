@@ -81,16 +81,15 @@ import numpy as np
 from glasspt.errors import ImageError, SceneError
 from glasspt.io.exr import read_exr_rgb
 
+from ..core.fields import MATERIAL_FIELDS, MATERIAL_TABLE, MaterialField
 from .gltf import GLTF_SUFFIXES, GltfContent, read_gltf
 from .meshes import load_mesh, rotation_matrix
 from .mitsuba_xml import read_mitsuba_xml
 from .overlaps import Solid, find_overlap
 from .types import (
-    COLOUR_FIELDS,
     ENVIRONMENT_MATERIAL,
     FRESNELS,
     LIGHT_SELECTIONS,
-    MATERIAL_FIELDS,
     MATERIAL_FRESNELS,
     MATERIAL_MODELS,
     MESH_BACKENDS,
@@ -134,15 +133,6 @@ _REQUIRED = {
     "mesh": ("file",),
     "gltf": ("file",),
 }
-_MATERIAL_DEFAULTS = {
-    "Kd": 0.0,
-    "Ks": 0.0,
-    "alpha": 1.0,
-    "Kt": 0.0,
-    "ior": 1.0,
-    "emission": 0.0,
-}
-
 _FLOAT32_MAX = float(np.finfo(np.float32).max)
 _PARALLEL_EPS = 1e-6  # |a x b| <= eps |a| |b| counts as parallel / degenerate
 
@@ -251,17 +241,17 @@ class _Checker:
             raise self.fail(field, f"must have 3 components (got {len(value)})")
         return np.array([self.number(x, f"{field}[{i}]") for i, x in enumerate(value)], dtype=np.float64)
 
-    def colour(self, value: Any, field: str, *, upper: float | None) -> np.ndarray:
-        """A colour: 3 numbers, or one number meaning grey; each in [0, upper] (no upper if None)."""
+    def colour(self, value: Any, field: str, *, upper: float | None, lower: float = 0.0) -> np.ndarray:
+        """A colour: 3 numbers, or one number meaning grey; each in [lower, upper] (no upper if None)."""
         if isinstance(value, list):
             c = self.vec3(value, field)
         elif isinstance(value, (int, float)) and not isinstance(value, bool):
             c = np.full(3, self.number(value, field))
         else:
             raise self.fail(field, f"must be a colour: a number or an array of 3 numbers (got {_describe(value)})")
-        rng = f"[0, {upper:g}]" if upper is not None else ">= 0"
+        rng = f"[{lower:g}, {upper:g}]" if upper is not None else f">= {lower:g}"
         for i, x in enumerate(c):
-            if x < 0 or (upper is not None and x > upper):
+            if x < lower or (upper is not None and x > upper):
                 where = f"{field}[{i}]" if isinstance(value, list) else field
                 raise self.fail(where, f"must be in {rng} (got {x:g})")
         return c
@@ -339,6 +329,19 @@ def _parse_render(ck: _Checker, data: dict[str, Any]) -> RenderSettings:
     return RenderSettings(**kw)
 
 
+def _material_value(ck: _Checker, spec: MaterialField, value: Any, field: str) -> np.ndarray | float:
+    """One field of a material (``spec``, a row of MATERIAL_TABLE), checked against its
+    scene-file range: a colour is 3 numbers or one (grey), a scalar one number."""
+    r = spec.file_range
+    upper = None if math.isinf(r.hi) else r.hi
+    if not spec.colour:
+        gt, ge = (r.lo, None) if r.open_lo else (None, r.lo)
+        return ck.real(value, field, gt=gt, ge=ge, le=upper)
+    if r.open_lo:  # pragma: no cover - MATERIAL_TABLE has no colour with an open lower end
+        raise AssertionError(f"{spec.name}: Checker.colour checks a closed lower end")
+    return ck.colour(value, field, lower=r.lo, upper=upper)
+
+
 def _parse_materials(ck: _Checker, data: dict[str, Any], settings: RenderSettings) -> Materials:
     raw = data.get("materials", {})
     if not isinstance(raw, dict):
@@ -350,17 +353,8 @@ def _parse_materials(ck: _Checker, data: dict[str, Any], settings: RenderSetting
             raise ck.fail(field, "material name must not be empty")
         t = ck.table(value, field, MATERIAL_FIELDS + MATERIAL_MODELS)
         row: dict[str, Any] = {}
-        for key in MATERIAL_FIELDS:
-            v = t.get(key, _MATERIAL_DEFAULTS[key])
-            f = f"{field}.{key}"
-            if key in COLOUR_FIELDS:
-                row[key] = ck.colour(v, f, upper=None if key == "emission" else 1.0)
-            elif key == "alpha":
-                row[key] = ck.real(v, f, ge=0.0)
-            elif key == "ior":
-                row[key] = ck.real(v, f, gt=0.0)
-            else:  # pragma: no cover - MATERIAL_FIELDS and this function disagree
-                raise AssertionError(key)
+        for spec in MATERIAL_TABLE:
+            row[spec.name] = _material_value(ck, spec, t.get(spec.name, spec.default), f"{field}.{spec.name}")
         dielectric = bool(np.max(row["Kt"]) > 0)
         row["ndf"] = ck.choice(t["ndf"], f"{field}.ndf", NDFS) if "ndf" in t else settings.ndf
         row["fresnel"] = settings.fresnel
@@ -375,20 +369,12 @@ def _parse_materials(ck: _Checker, data: dict[str, Any], settings: RenderSetting
         rows[name] = row
     names = list(rows)
 
-    def col(key: str) -> np.ndarray:
-        return np.array([rows[n][key] for n in names], dtype=np.float32).reshape(len(names), 3)
-
-    def scal(key: str) -> np.ndarray:
-        return np.array([rows[n][key] for n in names], dtype=np.float32).reshape(len(names))
+    def array(spec: MaterialField) -> np.ndarray:
+        return np.array([rows[n][spec.name] for n in names], dtype=np.float32).reshape((len(names),) + spec.shape)
 
     return Materials(
         names=names,
-        Kd=col("Kd"),
-        Ks=col("Ks"),
-        alpha=scal("alpha"),
-        Kt=col("Kt"),
-        ior=scal("ior"),
-        emission=col("emission"),
+        **{spec.name: array(spec) for spec in MATERIAL_TABLE},
         ndf=[rows[n]["ndf"] for n in names],
         fresnel=[rows[n]["fresnel"] for n in names],
     )
@@ -444,12 +430,16 @@ def _parse_environment(ck: _Checker, data: dict[str, Any], materials: Materials,
         emission = radiance * scale
     if not np.all(np.isfinite(emission.astype(np.float32))):
         raise ck.fail("environment.scale", "radiance x scale overflows float32")
+    # the scale's row: every field its scene-file default but emission
     m = materials
-    grow = lambda a, row: np.concatenate([a, np.asarray(row, np.float32).reshape((1,) + a.shape[1:])])  # noqa: E731
+    values: dict[str, Any] = {spec.name: spec.default for spec in MATERIAL_TABLE} | {"emission": emission}
+
+    def grow(a: np.ndarray, row: Any) -> np.ndarray:
+        return np.concatenate([a, np.broadcast_to(np.asarray(row, np.float32), (1,) + a.shape[1:])])
+
     materials = Materials(
         names=m.names + [ENVIRONMENT_MATERIAL],
-        Kd=grow(m.Kd, np.zeros(3)), Ks=grow(m.Ks, np.zeros(3)), alpha=grow(m.alpha, 1.0),
-        Kt=grow(m.Kt, np.zeros(3)), ior=grow(m.ior, 1.0), emission=grow(m.emission, emission),
+        **{spec.name: grow(getattr(m, spec.name), values[spec.name]) for spec in MATERIAL_TABLE},
         ndf=m.ndf + [settings.ndf], fresnel=m.fresnel + [settings.fresnel],
     )
     env = Environment(texture=texture, rotate=rotate.astype(np.float32), material=len(m.names),

@@ -8,7 +8,8 @@ Units and conventions:
   winding, ``(v1 - v0) x (v2 - v0)``.
 
 These arrays are turned into device arrays (:mod:`glasspt.core.arrays`) by
-:mod:`glasspt.integrator.device_scene`.
+:mod:`glasspt.integrator.device_scene`. A material's fields, their shapes, defaults and ranges
+are the rows of :data:`glasspt.core.fields.MATERIAL_TABLE` (``MATERIAL_FIELDS`` is there too).
 """
 
 from __future__ import annotations
@@ -17,12 +18,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-
-MATERIAL_FIELDS: tuple[str, ...] = ("Kd", "Ks", "alpha", "Kt", "ior", "emission")
-"""The fields of a material, in the order of :class:`Materials`."""
-
-COLOUR_FIELDS: tuple[str, ...] = ("Kd", "Ks", "Kt", "emission")
-SCALAR_FIELDS: tuple[str, ...] = ("alpha", "ior")
 
 MIS_MODES: tuple[str, ...] = ("power", "balance", "nee", "bsdf")
 NDFS: tuple[str, ...] = ("phong", "beckmann", "ggx")
@@ -68,7 +63,8 @@ class RenderSettings:
 
 @dataclass
 class Materials:
-    """Material table; row ``i`` is the material named ``names[i]``. float32 arrays."""
+    """Material table; row ``i`` is the material named ``names[i]``. float32 arrays, one per row
+    of :data:`glasspt.core.fields.MATERIAL_TABLE`, in its order (``tests/test_fields.py``)."""
 
     names: list[str]
     Kd: np.ndarray  # (M, 3)
