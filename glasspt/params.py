@@ -2,7 +2,8 @@
 the map between a flat parameter vector and the device material table.
 
 A colour field (Kd, Ks, Kt, emission) contributes 3 entries (R, G, B), a scalar field (alpha,
-ior) one. Entry names: ``red_glass.ior``, ``red_glass.Kt[0]``, ``red_glass.Kt[1]``, ...
+ior) one (the fields and their shapes: :data:`glasspt.core.fields.MATERIAL_TABLE`). Entry
+names: ``red_glass.ior``, ``red_glass.Kt[0]``, ``red_glass.Kt[1]``, ...
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import numpy as np
 from jax import Array
 
 from .core.arrays import DeviceMaterials
-from .core.fields import COLOUR_FIELDS, MATERIAL_FIELDS
+from .core.fields import FIELD, MATERIAL_FIELDS
 from .errors import UsageError
 from .scene.types import Materials
 
@@ -31,7 +32,7 @@ class Param:
 
     @property
     def size(self) -> int:
-        return 3 if self.field in COLOUR_FIELDS else 1
+        return FIELD[self.field].size
 
     def entry_names(self) -> list[str]:
         return [self.name] if self.size == 1 else [f"{self.name}[{c}]" for c in range(3)]

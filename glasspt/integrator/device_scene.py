@@ -8,17 +8,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..core.arrays import DeviceEnvironment, DeviceGeometry, DeviceMaterials
+from ..core.fields import MATERIAL_FIELDS
 from ..lights.environment import build_environment
 from ..scene.meshes import rotation_matrix
 from ..scene.types import Materials, Scene
 
 
 def device_materials(materials: Materials) -> DeviceMaterials:
-    f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
-    return DeviceMaterials(
-        f(materials.Kd), f(materials.Ks), f(materials.alpha), f(materials.Kt), f(materials.ior),
-        f(materials.emission),
-    )
+    """The material table as float32 device arrays, field by field (MATERIAL_FIELDS)."""
+    return DeviceMaterials(**{name: jnp.asarray(getattr(materials, name), jnp.float32) for name in MATERIAL_FIELDS})
 
 
 def device_geometry(scene: Scene) -> DeviceGeometry:
