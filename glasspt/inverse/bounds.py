@@ -2,18 +2,12 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
-DEFAULT_RANGES: dict[str, tuple[float, float]] = {
-    "ior": (1.0, 3.0),
-    "Kt": (0.0, 1.0),
-    "Kd": (0.0, 1.0),
-    "Ks": (0.0, 1.0),
-    "alpha": (0.0, math.inf),
-    "emission": (0.0, math.inf),
-}
+from ..core.fields import MATERIAL_TABLE
+
+DEFAULT_RANGES: dict[str, tuple[float, float]] = {f.name: f.fit_range for f in MATERIAL_TABLE}
+"""Each field's fit range, from its row of :data:`glasspt.core.fields.MATERIAL_TABLE` (with the reason)."""
 
 
 def ranges_for(fields: list[str], overrides: dict[int, tuple[float, float]] | None = None
