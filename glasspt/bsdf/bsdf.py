@@ -79,7 +79,8 @@ class BsdfConfig(NamedTuple):
 
 
 class SurfaceMaterial(NamedTuple):
-    """The material at one hit. Colours (3,), scalars (). ``ndf`` and ``fresnel`` index the
+    """The material at one hit. Colours (3,), scalars (): the fields the BSDF reads
+    (:data:`glasspt.core.fields.BSDF_FIELDS`, in its order). ``ndf`` and ``fresnel`` index the
     model names of :class:`BsdfConfig` (0 where it names one model for every material)."""
 
     Kd: Array

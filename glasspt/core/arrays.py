@@ -21,7 +21,8 @@ __all__ = ["DeviceEnvironment", "DeviceGeometry", "DeviceMaterials"]
 
 
 class DeviceMaterials(NamedTuple):
-    """Material table on the device; row i is material i. Units as in :mod:`glasspt.scene.types`."""
+    """Material table on the device; row i is material i. Units as in :mod:`glasspt.scene.types`;
+    one array per field of :data:`glasspt.core.fields.MATERIAL_TABLE`, in its order."""
 
     Kd: Array  # (M, 3)
     Ks: Array  # (M, 3)

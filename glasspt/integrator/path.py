@@ -36,6 +36,7 @@ from jax import Array
 
 from .. import bsdf
 from ..core.arrays import DeviceGeometry, DeviceMaterials
+from ..core.fields import BSDF_FIELDS
 from ..lights.table import LightTable, emitter_pdf, environment_radiance, light_table, light_visible, sample_light
 from ..mathutil import dot, max3, safe_div
 from .intersect import closest_hit
@@ -137,8 +138,10 @@ def _bsdf_hit_weight(is_light: Array, prev_pdf: Array, p_light: Array, mode: str
 
 
 def _material(mats: DeviceMaterials, i: Array, cfg: TraceConfig) -> bsdf.SurfaceMaterial:
-    return bsdf.SurfaceMaterial(mats.Kd[i], mats.Ks[i], mats.alpha[i], mats.Kt[i], mats.ior[i],
-                                model_ids(cfg.ndf, i), model_ids(cfg.fresnel, i))
+    """Material ``i`` as the BSDF reads it: its row of every field in BSDF_FIELDS (all but
+    emission) and its model ids."""
+    return bsdf.SurfaceMaterial(**{name: getattr(mats, name)[i] for name in BSDF_FIELDS},
+                                ndf=model_ids(cfg.ndf, i), fresnel=model_ids(cfg.fresnel, i))
 
 
 def _albedo_survival(mats: DeviceMaterials, i: Array) -> Array:
