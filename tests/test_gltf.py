@@ -12,6 +12,7 @@ import trimesh
 from gltf_builder import GLASS_EXTENSIONS, glass_material, write_gltf
 
 import glasspt
+from glasspt.core.fields import MATERIAL_FIELDS
 from glasspt.errors import SceneError
 from glasspt.scene.gltf import SMOOTH_ALPHA, alpha_of_roughness
 
@@ -85,7 +86,7 @@ material = "glass"
     a = glasspt.load_scene(glass_glb)
     b = glasspt.load_scene(tmp_path / "ball.toml")
     assert a.materials.names == ["floor", "lamp", "glass"] == b.materials.names
-    for key in ("Kd", "Ks", "alpha", "Kt", "ior", "emission"):
+    for key in MATERIAL_FIELDS:
         np.testing.assert_array_equal(getattr(a.materials, key), getattr(b.materials, key), err_msg=key)
     for key in ("eye", "target", "up"):
         np.testing.assert_array_equal(getattr(a.camera, key), getattr(b.camera, key), err_msg=key)
@@ -250,7 +251,7 @@ def test_write_scene_puts_the_fitted_values_into_a_toml_scene(tmp_path):
     assert b.materials.ior[k] == np.float32(1.512)
     np.testing.assert_array_equal(b.materials.Kt[k], np.float32([0.85, 0.12, 0.88]))
     b.materials.ior[k], b.materials.Kt[k] = a.materials.ior[k], a.materials.Kt[k]
-    for key in ("Kd", "Ks", "alpha", "Kt", "ior", "emission"):
+    for key in MATERIAL_FIELDS:
         np.testing.assert_array_equal(getattr(a.materials, key), getattr(b.materials, key))
     np.testing.assert_array_equal(a.triangles.vertices, b.triangles.vertices)
 
@@ -262,7 +263,7 @@ def test_gltf_export_round_trip_and_fitted_values(glass_glb, tmp_path, suffix):
     (tmp_path / f"same{suffix}.toml").write_text(COMPANION)
     same = write_gltf_values(glass_glb, tmp_path / f"same{suffix}", {})
     a, b = glasspt.load_scene(glass_glb), glasspt.load_scene(same)
-    for key in ("Kd", "Ks", "alpha", "Kt", "ior", "emission"):
+    for key in MATERIAL_FIELDS:
         np.testing.assert_array_equal(getattr(a.materials, key), getattr(b.materials, key), err_msg=key)
     np.testing.assert_array_equal(a.triangles.vertices, b.triangles.vertices)
     np.testing.assert_array_equal(a.camera.eye, b.camera.eye)
