@@ -8,9 +8,9 @@ glasspt fit chooses them) and at the scene's max_depth, alternating in one proce
 integrator (lane refill, the scene's Russian roulette: eta-aware from its rr_depth) and the
 fit's (lane refill, albedo roulette from vertex 5, lobe choices from a frozen table:
 glasspt.inverse.problem.PixelModel), both with the fit's lane count (4096 on CPU), each a
-plain render; and the fit's forward-mode render (the Kt tangents of a loop step). Reports the median samples/s of each over the rounds,
-the ratio fit / forward with its min and max over the rounds, and writes
-results/fit_integrator_speed.json.
+plain render; and the fit's forward-mode render (the Kt tangents of a loop step). Reports the
+median samples/s of each over the rounds, the ratio fit / forward with its min and max over the
+rounds, and writes results/fit_integrator_speed.json.
 """
 
 from __future__ import annotations
