@@ -104,7 +104,7 @@ def test_no_nan_in_derivatives_at_hard_cases(alpha, ior):
             s = bsdf.sample(v, n, n, SurfaceMaterial(*m), jnp.asarray(u, jnp.float32), BsdfConfig())
             return jnp.sum(s.f) * jnp.abs(s.direction[0]) / jnp.maximum(s.pdf, 1e-30)
 
-        g = jax.grad(weight)(tuple(mat))
+        g = jax.grad(weight)(tuple(mat)[:5])  # the parameters, not the model ids
         assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(g))
 
 
