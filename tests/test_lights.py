@@ -466,3 +466,29 @@ def test_environment_loads_and_scales(tmp_path):
     np.testing.assert_array_equal(e.rotate, [0, 90, 0])
     assert s.materials.names[e.material] == "environment"
     np.testing.assert_array_equal(s.materials.emission[e.material], [1, 2, 3])
+
+
+def test_samplers_have_finite_tangents_at_the_ends_of_their_uniforms(env):
+    """A uniform of exactly 0 (the RNG can draw it) must not put a sqrt(0) in forward mode: the
+    environment sampler at the pole (row 0, cos-theta position 0), a triangle point at u = 0 and
+    the BSDF's diffuse direction at u = 0 all have finite tangents (zero tangents in, zero out)."""
+    import jax.numpy as jnp
+
+    from glasspt.bsdf import bsdf
+    from glasspt.lights.triangle_light import sample_triangle_point
+
+    u = jnp.array([0.0, 0.5, 0.0, 0.5], jnp.float32)
+    _, t = jax.jvp(lambda x: sample_environment(env, x), (u,), (jnp.zeros(4),))
+    assert np.all(np.isfinite(np.asarray(t)))
+    tri = jnp.eye(3, dtype=jnp.float32)
+    _, t = jax.jvp(lambda v: sample_triangle_point(v, jnp.zeros(2)), (tri,), (jnp.ones((3, 3)),))
+    assert np.all(np.isfinite(np.asarray(t)))
+    n = jnp.array([0.0, 0.0, 1.0])
+    v = jnp.array([0.0, 0.6, 0.8])
+
+    def diffuse(kd):
+        mat = bsdf.SurfaceMaterial(kd, jnp.zeros(3), jnp.float32(1.0), jnp.zeros(3), jnp.float32(1.0))
+        s = bsdf.sample(v, n, n, mat, jnp.array([0.1, 0.0, 0.3]), bsdf.BsdfConfig())
+        return s.direction, s.f
+    _, t = jax.jvp(diffuse, (jnp.full(3, 0.5),), (jnp.ones(3),))
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in t)

@@ -320,7 +320,7 @@ def sample(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial, u: Array, cfg: 
     fm = _frame(v, ng, ns, mat)
     phi = 2.0 * math.pi * u[2]
 
-    r = jnp.sqrt(u[1])
+    r = safe_sqrt(u[1])  # u = 0 can be drawn: no sqrt(0) in forward mode
     l_diffuse = to_world(jnp.stack([r * jnp.cos(phi), r * jnp.sin(phi), safe_sqrt(1.0 - u[1])]), fm.n)
 
     cos_m, sin_m = ndf.sample_cos_theta(u[1], mat.alpha, cfg.ndf, mat.ndf)

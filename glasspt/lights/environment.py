@@ -30,7 +30,7 @@ from jax import Array
 from jaxtyping import Float
 
 from ..core.arrays import DeviceEnvironment
-from ..mathutil import luminance
+from ..mathutil import luminance, safe_sqrt
 
 __all__ = ["DeviceEnvironment", "build_environment", "env_lookup", "environment_power",
            "sample_environment", "texel_solid_angles"]
@@ -98,7 +98,7 @@ def sample_environment(env: DeviceEnvironment, u: Float[Array, " 4"]) -> Array:
     z_bottom = jnp.cos((row + 1) * (math.pi / h))
     y = z_top + u[2] * (z_bottom - z_top)
     phi = -math.pi + (col + u[3]) * (2.0 * math.pi / w)
-    s = jnp.sqrt(jnp.maximum(0.0, 1.0 - y * y))
+    s = safe_sqrt(1.0 - y * y)  # y = 1 exactly at the pole: no sqrt(0) in forward mode
     d_map = jnp.stack([s * jnp.sin(phi), y, -s * jnp.cos(phi)])
     return env.rotation @ d_map
 

@@ -25,7 +25,7 @@ def triangle_area(vertices: Float[Array, "... 3 3"]) -> Float[Array, " ..."]:
 
 def sample_triangle_point(vertices: Float[Array, "3 3"], u: Float[Array, " 2"]) -> Array:
     """A point uniform on the triangle (the square-root map of two uniforms to barycentrics)."""
-    s = jnp.sqrt(u[0])
+    s = safe_sqrt(u[0])  # u = 0 can be drawn: no sqrt(0) in forward mode
     b0, b1 = 1.0 - s, u[1] * s
     return b0 * vertices[0] + b1 * vertices[1] + (1.0 - b0 - b1) * vertices[2]
 
