@@ -54,15 +54,18 @@ def test_import_of_a_mitsuba_scene(tmp_path):
     assert s.settings.max_depth == 8 and s.settings.spp == 8 and (s.film.width, s.film.height) == (40, 20)
     # fov_axis x (the default) of 50 degrees on a 40 x 20 film: the vertical fov
     assert s.camera.fov == pytest.approx(math.degrees(2 * math.atan(math.tan(math.radians(25)) * 0.5)))
-    np.testing.assert_allclose(s.camera.eye, [0, 1, 3]) and np.testing.assert_allclose(s.camera.target, [0, 1, 2])
+    np.testing.assert_allclose(s.camera.eye, [0, 1, 3])
+    np.testing.assert_allclose(s.camera.target, [0, 1, 2])
     f = m.index("floor")
-    np.testing.assert_allclose(m.Ks[f], 0.7) and np.testing.assert_array_equal(m.Kd[f], 0.0)
+    np.testing.assert_allclose(m.Ks[f], 0.7)
+    np.testing.assert_array_equal(m.Kd[f], 0.0)
     assert (m.ndf[f], m.fresnel[f]) == ("ggx", "none")
     assert m.alpha[f] == pytest.approx(2 / 0.1**2 - 2, rel=1e-6)
     g = int(np.flatnonzero(m.Kt.max(axis=1) > 0)[0])
     assert m.ior[g] == pytest.approx(1.5046) and (m.ndf[g], m.fresnel[g]) == ("beckmann", "exact")
     np.testing.assert_allclose(m.Kt[g], np.exp(-np.array([0.2, 0.5, 1.0])), rtol=1e-6)
-    np.testing.assert_allclose(s.spheres.center[1], [1, 2, 0]) and np.testing.assert_allclose(s.spheres.radius[1], 0.25)
+    np.testing.assert_allclose(s.spheres.center[1], [1, 2, 0])
+    np.testing.assert_allclose(s.spheres.radius[1], 0.25)
     np.testing.assert_allclose(m.emission[s.spheres.material[1]], [10, 9, 8])
     # rectangle: the [-1, 1]^2 square of z = 0, scaled by 2 and turned to face +y
     q = s.quads

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 import tomllib
 from pathlib import Path
@@ -19,7 +20,7 @@ import numpy as np
 from glasspt.errors import SceneError, UsageError
 from glasspt.io.atomic import atomic_path
 
-from .gltf import SMOOTH_ALPHA, material_name
+from .gltf import SMOOTH_ALPHA, material_names
 
 __all__ = ["GLTF_WRITABLE_FIELDS", "gltf_material_indices", "to_toml", "write_gltf_values", "write_toml_values"]
 
@@ -99,8 +100,6 @@ def write_toml_values(source: str | Path, dest: str | Path, values: dict[str, di
 
 
 def _relative(path: Path, folder: Path) -> str:
-    import os
-
     return Path(os.path.relpath(path.resolve(), folder.resolve())).as_posix()
 
 
@@ -108,9 +107,7 @@ def gltf_material_indices(path: str | Path) -> dict[str, int]:
     """glasspt material name -> glTF material index, as :func:`glasspt.scene.gltf.read_gltf` names them."""
     import pygltflib
 
-    gltf = pygltflib.GLTF2().load(str(path))
-    taken: set[str] = set()
-    return {material_name(m.name, i, taken): i for i, m in enumerate(gltf.materials or [])}
+    return {name: i for i, name in enumerate(material_names(pygltflib.GLTF2().load(str(path))))}
 
 
 def _roughness(alpha: float) -> float:
@@ -130,7 +127,7 @@ def write_gltf_values(source: str | Path, dest: str | Path, values: dict[str, di
 
     source, dest = Path(source), Path(dest)
     gltf = pygltflib.GLTF2().load(str(source))
-    index = gltf_material_indices(source)
+    index = {name: i for i, name in enumerate(material_names(gltf))}  # one parse of the file
     used = set(gltf.extensionsUsed or [])
     for name, fields in values.items():
         if name not in index:

@@ -103,6 +103,13 @@ def material_name(raw: str | None, index: int, taken: set[str]) -> str:
     return name
 
 
+def material_names(gltf, taken: set[str] | None = None) -> list[str]:
+    """The glasspt name of each of a loaded glTF document's materials, in its order (see
+    :func:`material_name`); ``taken`` collects them."""
+    taken = set() if taken is None else taken
+    return [material_name(m.name, i, taken) for i, m in enumerate(gltf.materials or [])]
+
+
 def alpha_of_roughness(roughness: float) -> float:
     """Phong exponent whose microfacet width is ``roughness^2`` (glTF's GGX alpha)."""
     width = roughness * roughness
@@ -321,7 +328,7 @@ def read_gltf(path: str | Path, scene_file: str | None = None, field: str = "", 
             if name not in _KNOWN_MATERIAL_EXTENSIONS:
                 raise SceneError(file, f"extensionsRequired.{name}", "required extension not supported")
     taken: set[str] = set()
-    names = [material_name(m.name, i, taken) for i, m in enumerate(gltf.materials or [])]
+    names = material_names(gltf, taken)
     rows: dict[str, dict[str, Any]] = {}
     default = None
     meshes: list[GltfMesh] = []
