@@ -37,6 +37,7 @@ from glasspt.inverse.config import FitConfig  # noqa: E402
 from glasspt.inverse.loop import step_spp  # noqa: E402
 from glasspt.inverse.problem import PixelModel  # noqa: E402
 from glasspt.inverse.stages import prepare  # noqa: E402
+from glasspt.inverse.views import View  # noqa: E402
 
 MATERIALS = {"scene1": ["glass_red"], "scene2": ["glass_pink"], "scene3": ["glass_pink", "glass_clear"]}
 
@@ -63,7 +64,8 @@ def main() -> None:
     fit = [f"{m}.{f}" for m in MATERIALS[args.scene] for f in ("ior", "Kt")]
     config = FitConfig()
     blank = np.zeros((args.size, args.size, 3), np.float32)
-    setup = prepare(scene, blank, fit, None, None, None, config, args.size, args.size, None, None, None, print)
+    setup = prepare(scene, [View(None, blank)], fit, None, None, config, args.size, args.size, None, None, None,
+                    print)
     base = setup.model
     ids = setup.data.ids[:base.pixels]
     theta = setup.theta0

@@ -29,6 +29,7 @@ from glasspt.integrator.render import Renderer, enable_compilation_cache
 from glasspt.inverse.config import FitConfig
 from glasspt.inverse.loop import step_spp
 from glasspt.inverse.stages import prepare
+from glasspt.inverse.views import View
 from glasspt.inverse.weighting import noise_weights
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -48,7 +49,7 @@ def main() -> None:
     target = make_target(scene, mats, args.size, args.target_spp, args.roi_target_spp)
     cfg = FitConfig()
     fit = [f"{m}.{f}" for m in mats for f in ("ior", "Kt")]
-    st = prepare(scene, target, fit, None, None, None, cfg, args.size, args.size, None, None, None, print)
+    st = prepare(scene, [View(None, target)], fit, None, None, cfg, args.size, args.size, None, None, None, print)
     model, theta, ids = st.model, st.theta0, st.data.ids
     sel = model.select_table(theta)
     plain = Renderer(scene, width=args.size, height=args.size)

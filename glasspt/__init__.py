@@ -18,12 +18,13 @@ apply_xla_flags()
 from .api import load_scene, render  # noqa: E402 - after the XLA flags
 from .errors import GlassptError, ImageError, SceneError, UsageError  # noqa: E402
 from .integrator.render import Renderer, RenderStats  # noqa: E402
-from .inverse import FitConfig, FitResult, fit  # noqa: E402
+from .inverse import FitConfig, FitResult, View, fit  # noqa: E402
 from .io import read_exr, read_exr_rgb, write_exr, write_png  # noqa: E402
 
 __version__ = "0.1.0"
 
 __all__ = [
     "FitConfig", "FitResult", "GlassptError", "ImageError", "Renderer", "RenderStats", "SceneError", "UsageError",
+    "View",
     "fit", "load_scene", "read_exr", "read_exr_rgb", "render", "write_exr", "write_png",
 ]

@@ -23,7 +23,7 @@ from glasspt.core.fields import (
     SCALAR_FIELDS,
 )
 from glasspt.errors import SceneError
-from glasspt.inverse.bounds import DEFAULT_RANGES
+from glasspt.inverse.bounds import DEFAULT_RANGES, GAIN_RANGE
 from glasspt.inverse.coords import STEP_SCALE
 from glasspt.params import parse_params
 from glasspt.scene import parse_scene
@@ -86,8 +86,9 @@ def test_surface_material_has_the_bsdf_fields_then_the_model_ids():
 
 
 def test_the_fit_knows_every_field():
-    assert DEFAULT_RANGES == {f.name: f.fit_range for f in MATERIAL_TABLE}
-    assert set(STEP_SCALE) == set(MATERIAL_FIELDS)  # coords.py's step sizes, in internal coordinates
+    # every material field, and the views' gains (not a material field)
+    assert DEFAULT_RANGES == {f.name: f.fit_range for f in MATERIAL_TABLE} | {"gain": GAIN_RANGE}
+    assert set(STEP_SCALE) == set(MATERIAL_FIELDS) | {"gain"}  # coords.py's step sizes, in internal coordinates
 
 
 # --------------------------------------------------------------------------------------------

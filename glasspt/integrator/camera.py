@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
@@ -41,3 +42,17 @@ def primary_ray(frame: CameraFrame, px: Array, py: Array, jitter: Array, width: 
     sy = 1.0 - 2.0 * (py.astype(jnp.float32) + jitter[1]) / height
     d = normalize(frame.forward + sx * frame.right + sy * frame.up)
     return frame.eye, d
+
+
+def view_ray(frame: CameraFrame, pixel: Array, jitter: Array, width: int, height: int):
+    """Ray of the flat pixel id ``pixel`` at sub-pixel offset ``jitter``.
+
+    ``frame`` is one camera's frame (``pixel = y * width + x``) or the frames of V views
+    stacked along a leading axis (:meth:`glasspt.integrator.render.Renderer.with_cameras`):
+    then ``pixel = v * width * height + y * width + x`` is pixel (x, y) of view v."""
+    if frame.eye.ndim == 1:
+        return primary_ray(frame, pixel % width, pixel // width, jitter, width, height)
+    npix = width * height
+    view = jax.tree_util.tree_map(lambda a: a[pixel // npix], frame)
+    local = pixel % npix
+    return primary_ray(view, local % width, local // width, jitter, width, height)

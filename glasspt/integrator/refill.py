@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from ..core.arrays import DeviceGeometry, DeviceMaterials
-from .camera import CameraFrame, primary_ray
+from .camera import CameraFrame, view_ray
 from .path import LightTable, PathState, TraceConfig, bounce, start_state
 from .rng import path_key, uniforms
 
@@ -70,7 +70,7 @@ def render_paths(
     def camera(path_id):
         pixel = pixel_of(path_id)
         key = path_key(seed, pixel, first_sample + path_id // rows)
-        o, d = primary_ray(frame, pixel % width, pixel // width, uniforms(key, 0, 2), width, height)
+        o, d = view_ray(frame, pixel, uniforms(key, 0, 2), width, height)
         return key, start_state(o, d)
 
     def keys_of(path_ids):

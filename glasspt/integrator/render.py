@@ -12,7 +12,7 @@ import copy
 import hashlib
 import os
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
 import jax
@@ -22,10 +22,10 @@ from jax import Array
 
 from ..core.arrays import DeviceGeometry, DeviceMaterials
 from ..geometry.backend import make_backend
-from ..scene.types import Scene
+from ..scene.types import Camera, Scene
 from .accumulator import Accumulator, to_fixed
 from .caches import LRUCache, by_identity
-from .camera import CameraFrame, camera_frame, primary_ray
+from .camera import CameraFrame, camera_frame, view_ray
 from .device_scene import device_geometry, device_materials
 from .devices import DevicePlan, DeviceSpec, select_devices
 from .path import TraceConfig, light_table, trace
@@ -140,7 +140,7 @@ def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backe
         sample = first_sample + flat // npix
         key = path_key(seed, pixel, sample)
         jitter = uniforms(key, 0, 2)
-        o, d = primary_ray(frame, pixel % width, pixel // width, jitter, width, height)
+        o, d = view_ray(frame, pixel, jitter, width, height)
         end, w = trace(mats, geo, lights, mesh, cfg, key, o, d, sel, frozen_w, output == "weights",
                        touch_mask if output == "touch" else None)
         if output == "weights":
@@ -322,6 +322,21 @@ class Renderer:
         other.devices = devices
         devs = devices if isinstance(devices, (list, tuple)) else select_devices(devices)
         other.device_plan = DevicePlan.for_devices(devs)
+        return other
+
+    def with_cameras(self, cameras: Sequence[Camera]) -> Renderer:
+        """This renderer (same film size, mesh backend and compiled functions) seeing through
+        ``cameras``: one camera replaces the scene's; several are views, their frames stacked,
+        and pixel renders (:meth:`render_pixels_refill_jax`, :meth:`render_pixels_chunks_jax`)
+        take ids ``v * npix + y * W + x`` for pixel (x, y) of view v. Whole-film renders of
+        such a renderer see view 0: render each view through its own ``with_cameras([c])``."""
+        if not cameras:
+            raise ValueError("with_cameras needs at least one camera")
+        other = copy.copy(self)
+        frames = [camera_frame(c, self.width, self.height) for c in cameras]
+        other.frame = frames[0] if len(frames) == 1 else jax.tree_util.tree_map(lambda *a: jnp.stack(a), *frames)
+        other._replicas = {}
+        other.__dict__.pop("_scene_digest", None)  # the frame is part of it
         return other
 
     @property

@@ -19,21 +19,25 @@ import time
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
+import numpy as np
+
 from ..errors import UsageError
 from ..scene.types import Scene
 from .config import FitConfig
 from .inputs import Target
 from .pixels import fitted_pixels
 from .result import FitResult
+from .views import View
 
-__all__ = ["fit", "fitted_pixels", "FitConfig", "FitResult", "Target"]
+__all__ = ["fit", "fitted_pixels", "FitConfig", "FitResult", "Target", "View"]
 
 
-def fit(scene: Scene | str | Path, target: str | Path, fit: list[str], *,
+def fit(scene: Scene | str | Path, target: str | Path | np.ndarray | None, fit: list[str], *,
         init: Mapping[str, float | Sequence[float]] | None = None, ranges: Mapping[str, Sequence[float]] | None = None,
-        mask: str | Path | None = None, config: FitConfig | None = None, width: int | None = None,
-        height: int | None = None, max_depth: int | None = None, backend: str | None = None,
-        devices: str | int | None = None, out_dir: str | Path | None = None,
+        mask: str | Path | np.ndarray | None = None, views: Sequence[View] = (), fit_gain: bool = False,
+        target_noise: tuple[float, float] | None = None, config: FitConfig | None = None,
+        width: int | None = None, height: int | None = None, max_depth: int | None = None,
+        backend: str | None = None, devices: str | int | None = None, out_dir: str | Path | None = None,
         progress: Callable[[str], None] | None = None, **settings) -> FitResult:
     """Fit the material parameters ``fit`` (``MATERIAL.FIELD`` names) so that the render matches
     ``target`` (an EXR path, or an (H, W, 3) / (H, W, 1) linear array) in weighted least squares.
@@ -41,7 +45,13 @@ def fit(scene: Scene | str | Path, target: str | Path, fit: list[str], *,
     ``init`` and ``ranges`` are by parameter name (a colour takes 1 or 3 numbers); by default a
     parameter starts at the scene's value and ior ranges over (1, 3). ``mask`` (EXR, PNG or an
     (H, W) array in [0, 1]) weights the pixels; without one, the fitted pixels are those whose
-    paths reach a fitted material often enough. ``config`` (or its fields as keywords, e.g.
+    paths reach a fitted material often enough. ``views`` (:class:`View`: a camera, its target
+    and mask) are more images of the same scene from other cameras, fitted together with
+    ``target`` (which may then be None). ``fit_gain`` fits each view's per-channel gain
+    (exposure times white balance: the model image is gain times the render) with the
+    materials. ``target_noise`` = (a, b) is the targets' own noise, variance a * value + b in
+    the target's linear units (a camera's Poisson-Gaussian model), added to each residual's
+    render variance in its weight. ``config`` (or its fields as keywords, e.g.
     ``seed=1``) holds every setting of the method (:class:`FitConfig`). ``devices`` (``"all"``,
     a count, or None) are the local devices each render is split over. With ``out_dir`` the
     report of :mod:`glasspt.inverse.report` is written there; ``progress(line)`` receives a line
@@ -58,8 +68,11 @@ def fit(scene: Scene | str | Path, target: str | Path, fit: list[str], *,
         raise UsageError(f"fit: {e}") from None
     if not isinstance(scene, Scene):
         scene = load_scene(scene)
-    setup = stages.prepare(scene, target, fit, init, ranges, mask, config, width, height, max_depth, backend,
-                           devices, progress)
+    all_views = ([View(None, target, mask)] if target is not None else []) + list(views)
+    if target is None and mask is not None:
+        raise UsageError("fit: a mask without a target; give each view's mask in its View")
+    setup = stages.prepare(scene, all_views, fit, init, ranges, config, width, height, max_depth, backend,
+                           devices, progress, fit_gain=fit_gain, target_noise=target_noise)
     out = prepare_folder(Path(out_dir)) if out_dir is not None else None
     history = HistoryWriter(out, setup.names) if out is not None else None
     t_scan = time.perf_counter()
@@ -72,7 +85,8 @@ def fit(scene: Scene | str | Path, target: str | Path, fit: list[str], *,
                                "summary": time.perf_counter() - t_end}
     if out is not None:
         settings_out = {"scene": str(scene.path) if getattr(scene, "path", None) else None,
-                        "target": setup.target.path, "fit": list(fit), "width": setup.renderer.width,
+                        "targets": [t.path for t in setup.targets], "views": setup.view_names,
+                        "fit_gain": fit_gain, "target_noise": target_noise, "fit": list(fit), "width": setup.renderer.width,
                         "height": setup.renderer.height, "max_depth": setup.renderer.max_depth,
                         "pixels_fitted": result.pixels_fitted, "config": dataclasses.asdict(config),
                         "ranges": {n: [float(setup.coords.lo[i]), float(setup.coords.hi[i])]

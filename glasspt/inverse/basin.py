@@ -130,11 +130,17 @@ class Scan:
     """The scans of one fit's free iors (see the module docstring)."""
 
     def __init__(self, model: PixelModel, data: PixelData, coords: Coordinates, width: int, config: FitConfig,
-                 progress: Callable[[str], None] | None = None, names: list[str] | None = None) -> None:
+                 progress: Callable[[str], None] | None = None, names: list[str] | None = None,
+                 npix: int | None = None) -> None:
+        """``width`` and ``npix`` are a view's film width and pixel count (default: one view
+        holding every id)."""
         self.model, self.data, self.coords, self.config, self.progress = model, data, coords, config, progress
         self.names = names or [f"entry {k}" for k in range(len(coords.fields))]
-        self.xy = np.stack([data.ids % width, data.ids // width], axis=1)
-        self.width = width
+        npix = npix or (int(data.ids.max()) // width + 1) * width
+        local = data.ids % npix
+        self.xy = np.stack([local % width, local // width], axis=1)
+        self.view = data.ids // npix  # a block never spans two views
+        self.width, self.height = width, npix // width
         self.paths = 0
 
     def find(self, theta: np.ndarray, k: int, others: list[int], positions: np.ndarray
@@ -180,8 +186,8 @@ class Scan:
         c = data.target.shape[-1]
         ids, target, w = data.ids[pos], data.target[pos], data.w[pos] * valid[:, None]
         bx = self.xy[pos] // block
-        nbx = self.width // block + 1
-        unit = bx[:, 1] * nbx + bx[:, 0]
+        nbx, nby = self.width // block + 1, self.height // block + 1
+        unit = (self.view[pos] * nby + bx[:, 1]) * nbx + bx[:, 0]
         uniq, unit = np.unique(unit, return_inverse=True)
         n, f = grid.size, len(others)
         sum_a, sum_b = np.zeros((n, uniq.size, c)), np.zeros((n, uniq.size, c))

@@ -6,8 +6,13 @@ import numpy as np
 
 from ..core.fields import MATERIAL_TABLE
 
-DEFAULT_RANGES: dict[str, tuple[float, float]] = {f.name: f.fit_range for f in MATERIAL_TABLE}
-"""Each field's fit range, from its row of :data:`glasspt.core.fields.MATERIAL_TABLE` (with the reason)."""
+GAIN_RANGE = (1e-3, 1e3)
+"""A view's gain (exposure times white balance): ten stops either way of the render's scale
+cover every exposure a photograph of a lit scene takes (the loop solves in log gain)."""
+
+DEFAULT_RANGES: dict[str, tuple[float, float]] = {f.name: f.fit_range for f in MATERIAL_TABLE} | {"gain": GAIN_RANGE}
+"""Each field's fit range, from its row of :data:`glasspt.core.fields.MATERIAL_TABLE` (with the
+reason), and the views' gains."""
 
 
 def ranges_for(fields: list[str], overrides: dict[int, tuple[float, float]] | None = None

@@ -17,7 +17,16 @@ def add_fit_parser(sub) -> None:
                                  "the starting point")
     f.add_argument("--approximate", action="store_true",
                    help="glTF: map what glasspt cannot express as closely as it can (listed) instead of failing")
-    f.add_argument("--target", required=True, help="target image (EXR: RGB, RGBA or Y) of the scene's film size")
+    f.add_argument("--target", help="target image (EXR: RGB, RGBA or Y) of the scene's film size, seen through "
+                                    "the scene's camera (required unless --view is given)")
+    f.add_argument("--view", action="append", default=[], metavar="CAMERA.toml:TARGET[:MASK]",
+                   help="another view of the scene: a camera file (a [camera] table as in a scene file), its "
+                        "target image and optional mask (repeat for several; fitted together with --target)")
+    f.add_argument("--fit-gain", action="store_true",
+                   help="fit each view's gain per channel (exposure times white balance) with the materials")
+    f.add_argument("--target-noise", metavar="A,B",
+                   help="the targets' own noise: variance A * value + B in linear target units (a camera's "
+                        "Poisson-Gaussian model), added to each pixel's render variance in its weight")
     f.add_argument("--fit", action="append", required=True, metavar="MATERIAL.FIELD",
                    help="a parameter to fit (repeat for several), e.g. red_glass.ior")
     f.add_argument("--init", action="append", default=[], metavar="MATERIAL.FIELD=VALUE",
@@ -76,7 +85,20 @@ def cmd_fit(args: argparse.Namespace) -> int:
     from ..scene.gltf import GLTF_SUFFIXES
     from . import fit
     from .inputs import parse_assignments, parse_inits, parse_ranges
+    from .views import parse_view
 
+    if args.target is None and not args.view:
+        raise UsageError("fit: give --target or at least one --view")
+    if args.target is None and args.mask is not None:
+        raise UsageError("--mask: belongs to --target; give a view's mask as CAMERA.toml:TARGET:MASK")
+    views = [parse_view(v) for v in args.view]
+    noise: tuple[float, float] | None = None
+    if args.target_noise is not None:
+        try:
+            a, b = (float(x) for x in args.target_noise.replace(",", " ").split())
+        except ValueError:
+            raise UsageError(f"--target-noise {args.target_noise!r}: expected A,B (two numbers)") from None
+        noise = (a, b)
     for flag, v in (("--width", args.width), ("--height", args.height), ("--max-depth", args.max_depth)):
         if v is not None and v <= 0:
             raise UsageError(f"{flag}: expected a positive integer, got {v}")
@@ -114,7 +136,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
     def progress(line: str) -> None:
         print(line, file=sys.stderr, flush=True)
 
-    res = fit(scene, args.target, args.fit, init=inits, ranges=ranges, mask=args.mask, config=config,
+    res = fit(scene, args.target, args.fit, init=inits, ranges=ranges, mask=args.mask, views=views,
+              fit_gain=args.fit_gain, target_noise=noise, config=config,
               width=args.width, height=args.height, max_depth=args.max_depth, backend=args.backend,
               devices=args.devices, out_dir=out, progress=progress)
     print(res.table())

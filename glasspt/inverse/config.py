@@ -50,6 +50,11 @@ class FitConfig:
     - ``global_step`` (``--no-global-step`` turns it off): an ior given with ``--init`` is
       where the search starts, not a reason to skip it.
 
+    Gains (``--fit-gain``): ``gain_context`` (256): without a mask, each view's fitted pixels
+    gain up to this many that no fitted material reaches (drawn evenly over the rest of the
+    film): their residuals depend on the view's gain alone and tie it to the known scene, so
+    that it is not traded against the absorption.
+
     Pixels and weights: ``roi_threshold`` (``--roi-threshold``, 0.5) and ``pilot_spp`` (32):
     without a mask, the fitted pixels are those where at least that share of the pilot paths
     reach a fitted material. ``weighted`` (``--unweighted`` turns it off): each residual is
@@ -75,6 +80,7 @@ class FitConfig:
     scan_max_spp: int = 256
     scan_z: float = 3.0
     global_step: bool = True
+    gain_context: int = 256
     roi_threshold: float = 0.5
     pilot_spp: int = 32
     weighted: bool = True
@@ -95,7 +101,7 @@ class FitConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise UsageError(f"{flag(name)}: expected a positive number, got {getattr(self, name)}")
-        for name in ("burn_in", "settle", "ramp", "seed"):
+        for name in ("burn_in", "settle", "ramp", "seed", "gain_context"):
             if getattr(self, name) < 0:
                 raise UsageError(f"{flag(name)}: expected a non-negative integer, got {getattr(self, name)}")
         if not 0.0 < self.jacobian_fraction <= 1.0:

@@ -7,6 +7,9 @@ Each entry is mapped to an internal coordinate in which the render is close to l
   a fit moves, and as steep at Kt = 1 (sigma = 0) as anywhere. (A sigmoid of Kt, the earlier
   map, has slope Kt (1 - Kt): it flattens the loss exactly where clear glass lives.)
 - ``alpha`` (a lobe's sharpness, positive, over decades) to ``log alpha``;
+- ``gain`` (a view's per-channel radiometric gain, exposure times white balance: the model
+  image is gain times the render) to ``log gain``: a relative change, the same step at any
+  exposure;
 - ``ior``, ``Kd``, ``Ks`` and ``emission`` stay as they are.
 
 A solver step may leave an entry's range; the map reflects it back in (``u`` beyond an end
@@ -25,15 +28,16 @@ import numpy as np
 from jax import Array
 
 SIGMA_MAX = 30.0  # internal upper end for Kt = 0 (exp(-30) per scene unit: opaque)
-LOG_ALPHA_MIN = math.log(1e-4)  # internal lower end for alpha = 0
-STEP_SCALE = {"ior": 0.05, "Kt": 0.5, "Kd": 0.1, "Ks": 0.1, "alpha": 0.5, "emission": 0.5}
+LOG_MIN = math.log(1e-4)  # internal lower end of a log field at 0 (alpha = 0)
+STEP_SCALE = {"ior": 0.05, "Kt": 0.5, "Kd": 0.1, "Ks": 0.1, "alpha": 0.5, "emission": 0.5, "gain": 0.2}
+LOG_FIELDS = ("alpha", "gain")  # fields solved in log: positive, over decades
 
 
 def _to_internal(field: str, x: np.ndarray) -> np.ndarray:
     if field == "Kt":
         return -np.log(np.maximum(x, math.exp(-SIGMA_MAX)))
-    if field == "alpha":
-        return np.log(np.maximum(x, math.exp(LOG_ALPHA_MIN)))
+    if field in LOG_FIELDS:
+        return np.log(np.maximum(x, math.exp(LOG_MIN)))
     return np.asarray(x, np.float64)
 
 
@@ -86,7 +90,7 @@ class Coordinates:
     def dtheta_du(self, u: Array) -> Array:
         """d theta / d u per entry (the map is elementwise)."""
         v, sign = self.fold(u)
-        d = [(-jnp.exp(-v[i]) if f == "Kt" else jnp.exp(v[i]) if f == "alpha" else jnp.float32(1.0))
+        d = [(-jnp.exp(-v[i]) if f == "Kt" else jnp.exp(v[i]) if f in LOG_FIELDS else jnp.float32(1.0))
              for i, f in enumerate(self.fields)]
         return jnp.stack(d) * sign
 
@@ -94,6 +98,6 @@ class Coordinates:
     def _physical(field: str, v: Array) -> Array:
         if field == "Kt":
             return jnp.exp(-v)
-        if field == "alpha":
+        if field in LOG_FIELDS:
             return jnp.exp(v)
         return v

@@ -18,12 +18,15 @@ def fitted_pixels(renderer, params: list, roi_threshold: float = 0.5, pilot_spp:
 
 @dataclass
 class PixelData:
-    """The K fitted pixels of a fit: ``ids`` (K,) flat ids in raster order, ``target`` (K, C)
-    and ``w`` (K, C) the square roots of the residual weights (mask times inverse variance)."""
+    """The K fitted pixels of a fit: ``ids`` (K,) flat ids in raster order (``v * npix + y * W
+    + x`` for pixel (x, y) of view v), ``target`` (K, C), ``w`` (K, C) the square roots of the
+    residual weights (mask times inverse variance) and ``target_var`` (K, C) the target's own
+    noise variance where it is known (a noise model of the camera), else None."""
 
     ids: np.ndarray
     target: np.ndarray
     w: np.ndarray
+    target_var: np.ndarray | None = None
 
     @property
     def count(self) -> int:
@@ -31,7 +34,7 @@ class PixelData:
 
     def with_weights(self, noise_weights: np.ndarray) -> "PixelData":
         """A copy whose weights are multiplied by ``noise_weights`` (K, C) (the squared weights)."""
-        return PixelData(self.ids, self.target, self.w * np.sqrt(noise_weights).astype(np.float32))
+        return PixelData(self.ids, self.target, self.w * np.sqrt(noise_weights).astype(np.float32), self.target_var)
 
 
 def draw(positions: np.ndarray, size: int, rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray]:

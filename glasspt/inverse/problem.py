@@ -1,8 +1,11 @@
 """The fit's residuals and Jacobians: renders of a fixed number of fitted pixels, compiled once.
 
-Residuals ``r = w * (render(theta) - target)`` per pixel and channel (against the render's
+Residuals ``r = w * (g * render(theta) - target)`` per pixel and channel (against the render's
 luminance for a Y-only target), flattened pixel-major to (M * C,), where ``w`` is the square
-root of the mask times the inverse-variance weight (:mod:`glasspt.inverse.weighting`). Every
+root of the mask times the inverse-variance weight (:mod:`glasspt.inverse.weighting`) and ``g``
+the pixel's view's gain per channel (exposure times white balance; 1 unless the fit has gain
+entries, which follow the material entries in theta, three per view). A pixel id is
+``v * npix + y * W + x`` for pixel (x, y) of view v (one view: the film's flat index). Every
 render of a fit draws the same number M of pixels (all the fitted ones, or a fresh subset per
 step when the object covers more; see :mod:`glasspt.inverse.loop`), so one compiled function
 serves the global step, the weights, every loop step and the final film.
@@ -74,7 +77,7 @@ class PixelModel:
 
     def __init__(self, renderer, params: list[Param], fd_steps: dict[int, float], luminance_only: bool,
                  pixels: int, refill: bool | None = None, rr_depth: int = FIT_RR_DEPTH,
-                 lanes: int | None = None) -> None:
+                 lanes: int | None = None, gain_views: int = 0) -> None:
         self.renderer = renderer
         # Lane refill runs on the default device; with several, the fixed loop shards its passes.
         self.refill = len(renderer.device_plan.devices) == 1 if refill is None else bool(refill)
@@ -87,7 +90,9 @@ class PixelModel:
         self.pixels = int(pixels)
         cap = max(1, CHUNK_PATHS // self.pixels)
         self.chunk = min(MAX_CHUNK_SPP, 1 << (cap.bit_length() - 1))
-        self.n_entries = int(sum(p.size for p in params))
+        self.n_materials = int(sum(p.size for p in params))
+        self.gain_views = int(gain_views)
+        self.n_entries = self.n_materials + 3 * self.gain_views
         self._image = jax.jit(self._image_fn)
         self._rj: dict[tuple[int, ...], jax.stages.Wrapped] = {}
 
@@ -104,11 +109,18 @@ class PixelModel:
                                                           cfg=self.refill_cfg, lanes=self.lanes)
         return self.renderer.render_pixels_chunks_jax(mats, ids, self.chunk, n_chunks, seed, select=select)
 
+    def _gain_rows(self, theta, ids):
+        """(M, 3) each pixel's view's gain (ones without gain entries)."""
+        if not self.gain_views:
+            return jnp.ones((ids.shape[0], 3), theta.dtype)
+        return jnp.reshape(theta[self.n_materials:], (self.gain_views, 3))[ids // self.renderer.npix]
+
     def _image_fn(self, theta, select, ids, seed, n_chunks):
-        return self._render(set_vector(self.renderer.materials, self.params, theta), select, ids, seed, n_chunks)
+        img = self._render(set_vector(self.renderer.materials, self.params, theta), select, ids, seed, n_chunks)
+        return self._gain_rows(theta, ids) * img
 
     def image(self, theta: np.ndarray, select, ids: np.ndarray, seed: int, spp: int) -> np.ndarray:
-        """(M, 3) render of the pixels ``ids`` (M,) at physical ``theta``."""
+        """(M, 3) model image (gain times render) of the pixels ``ids`` (M,) at physical ``theta``."""
         return np.asarray(self._image(jnp.asarray(theta, jnp.float32), select, jnp.asarray(ids, jnp.int32),
                                       jnp.uint32(seed), jnp.int32(self.chunks_of(spp))))
 
@@ -140,9 +152,10 @@ class PixelModel:
     def _rj_fn(self, wanted, theta, select, ids, target, w, seed, jac_seed, jac_seed_2, n_chunks, jac_chunks):
         lum = self.luminance_only
         mats = set_vector(self.renderer.materials, self.params, theta)
+        gains = self._gain_rows(theta, ids)
 
         def res(m, sd, n):
-            return residual_of(self._render(m, select, ids, sd, n), target, w, lum)
+            return residual_of(gains * self._render(m, select, ids, sd, n), target, w, lum)
 
         r = res(mats, seed, n_chunks)
         p = theta.shape[0]
@@ -170,6 +183,18 @@ class PixelModel:
                 prim, tang = jax.vmap(lambda t, of_x=of_x, x0=x0: jax.jvp(of_x, (x0,), (t,)))(eye)
                 r_jac = prim[0]
                 jac = jac.at[:, jnp.asarray(cols, jnp.int32)].set(tang.T)
+        gain_cols = [k for k in range(self.n_materials, self.n_entries) if k in wanted]
+        if gain_cols:
+            if r_jac is None:
+                r_jac = res(mats, jac_seed, jac_chunks)
+            # r = w (g m - t) is linear in the gain: d r / d g = w m = (r + w t) / g, in the
+            # pixel's view and the gain's channel only.
+            view = jnp.repeat(ids // self.renderer.npix, target.shape[-1])
+            flat_g = jnp.reshape(gains, (-1,))
+            wm = (r_jac + jnp.reshape(w * target, (-1,))) / flat_g
+            for k in gain_cols:
+                v, c = divmod(k - self.n_materials, 3)
+                jac = jac.at[:, k].set(jnp.where((view == v) & (channel == c), wm, 0.0))
         cross = jnp.sum(jac * jac, axis=0)
         for k, h in self.fd_steps.items():
             if k not in wanted:

@@ -87,7 +87,8 @@ def write_report(out: Path, result: FitResult, settings: dict) -> list[Path]:
         "loss": result.loss, "check_loss": result.check_loss, "check_spp": result.check_spp,
         "steps": len(result.iterations), "paths": result.paths, "spp": result.extra["spp"],
         "jacobian_spp": result.extra["jacobian_spp"], "pixels_per_step": result.extra["pixels_per_step"],
-        "wall_s": result.wall_s, "stop_reason": result.stop_reason, "settings": settings,
+        "wall_s": result.wall_s, "stop_reason": result.stop_reason, "views": result.view_names,
+        "gain_entries": result.gain_entries, "settings": settings,
     }
     write_json(out / "summary.json", summary)
     written.append(out / "summary.json")
@@ -125,14 +126,14 @@ def write_report(out: Path, result: FitResult, settings: dict) -> list[Path]:
     plt.close(fig)
     written.append(out / "convergence.png")
 
-    if result.fitted_image is not None:
-        write_exr(out / "fitted.exr", result.fitted_image)
-        write_png(out / "fitted.png", result.fitted_image)
-        written += [out / "fitted.exr", out / "fitted.png"]
-    if result.residual_image is not None:
-        res = result.residual_image
+    several = len(result.fitted_images) > 1
+    for v, (film, res) in enumerate(zip(result.fitted_images, result.residual_images)):
+        tag = f"_{result.view_names[v]}" if several else ""
+        write_exr(out / f"fitted{tag}.exr", film)
+        write_png(out / f"fitted{tag}.png", film)
         rgb = res if res.shape[-1] == 3 else np.repeat(res, 3, axis=-1)
-        write_exr(out / "residual.exr", rgb)
-        write_png(out / "residual.png", residual_false_colour(res))
-        written += [out / "residual.exr", out / "residual.png"]
+        write_exr(out / f"residual{tag}.exr", rgb)
+        write_png(out / f"residual{tag}.png", residual_false_colour(res))
+        written += [out / f"fitted{tag}.exr", out / f"fitted{tag}.png", out / f"residual{tag}.exr",
+                    out / f"residual{tag}.png"]
     return written

@@ -32,16 +32,34 @@ class FitResult:
     wall_s: float
     stop_reason: str
     pixels_fitted: int = 0
-    fitted_image: np.ndarray | None = None  # (H, W, 3) whole film at the estimate, fresh seed
-    residual_image: np.ndarray | None = None  # fitted - target (H, W, C)
+    fitted_images: list[np.ndarray] = field(default_factory=list)  # per view: (H, W, 3) film at the estimate
+    residual_images: list[np.ndarray] = field(default_factory=list)  # per view: fitted - target (H, W, C)
+    view_names: list[str] = field(default_factory=list)
+    gain_entries: int = 0  # the last entries of names are the views' gains (3 per view)
     averaged_steps: dict | None = None  # the averaged steps' renders the errors come from (glasspt.inverse.errors)
     extra: dict = field(default_factory=dict)
+
+    @property
+    def fitted_image(self) -> np.ndarray | None:
+        """(H, W, 3) the first view's whole film at the estimate (gain applied), a fresh seed."""
+        return self.fitted_images[0] if self.fitted_images else None
+
+    @property
+    def residual_image(self) -> np.ndarray | None:
+        """(H, W, C) the first view's fitted film minus its target."""
+        return self.residual_images[0] if self.residual_images else None
+
+    @property
+    def gains(self) -> np.ndarray | None:
+        """(V, 3) each view's fitted gain per channel (None when the gains were not fitted)."""
+        return self.value[self.value.size - self.gain_entries:].reshape(-1, 3) if self.gain_entries else None
 
     def material_values(self) -> dict[str, dict[str, float | list[float]]]:
         """The fitted values by material and field, ``{"glass": {"ior": 1.5, "Kt": [r, g, b]}}``
         (what :mod:`glasspt.scene.export` writes into a scene file)."""
         out: dict[str, dict[str, list[float]]] = {}
-        for name, v in zip(self.names, self.value):
+        material_entries = len(self.names) - self.gain_entries
+        for name, v in zip(self.names[:material_entries], self.value[:material_entries]):
             material, field = name.rsplit(".", 1)
             out.setdefault(material, {}).setdefault(field.split("[")[0], []).append(float(v))
         return {m: {f: (v[0] if len(v) == 1 else v) for f, v in fs.items()} for m, fs in out.items()}

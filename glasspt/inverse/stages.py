@@ -16,16 +16,17 @@ from ..mathutil import luminance
 from ..params import Param, entry_names, get_vector, parse_params, set_vector
 from ..scene.types import Scene
 from .basin import Scan
-from .bounds import ranges_for
+from .bounds import GAIN_RANGE, ranges_for
 from .config import FitConfig
 from .coords import Coordinates
 from .errors import sandwich_covariance
 from .inputs import Target, load_mask, load_target, parse_inits, parse_ranges
-from .loop import LoopResult, run_loop
-from .pixels import PixelData, fitted_pixels
+from .loop import LoopResult, run_loop, step_spp
+from .pixels import PixelData, draw
 from .problem import PixelModel
 from .result import FitResult
-from .seeds import Stream, seed_of
+from .seeds import Stream, rng_of, seed_of
+from .views import View, gain_names, resolve_cameras
 from .weighting import noise_weights, render_all
 
 if TYPE_CHECKING:
@@ -38,15 +39,23 @@ FILM_SPP = 16  # samples per pixel of the fitted film (a picture of the fit, not
 class Setup:
     """A fit's checked inputs and the objects every stage shares."""
 
-    renderer: Renderer
+    renderer: Renderer  # the model's renderer (the views' cameras stacked when there are several)
     params: list[Param]
-    names: list[str]
+    names: list[str]  # entry names: the materials' entries, then the gains' (3 per view) if fitted
     coords: Coordinates
     theta0: np.ndarray  # (P,) physical start
-    target: Target
-    data: PixelData  # the fitted pixels (mask weights only)
+    targets: list[Target]  # one per view
+    view_names: list[str]
+    view_renderers: list[Renderer]  # each view's camera alone (its whole-film renders)
+    data: PixelData  # the fitted pixels of every view (ids v * npix + pixel), mask weights only
     model: PixelModel
     scan_positions: dict[int, np.ndarray]  # ior entry -> data rows of the pixels its material reaches
+    gain_entries: int = 0  # the last entries of theta are the views' gains (3 per view)
+
+    @property
+    def target(self) -> Target:
+        """The first view's target."""
+        return self.targets[0]
 
 
 def _as_items(d: Mapping | None) -> list[str]:
@@ -100,51 +109,129 @@ def _start(params: list[Param], renderer, inits: dict, lo: np.ndarray, hi: np.nd
     return theta
 
 
-def prepare(scene: Scene, target, fit: list[str], init: Mapping | None, ranges: Mapping | None, mask,
+def _view_pixels(renderer: Renderer, params: list[Param], target: Target, weights: np.ndarray | None,
+                 config: FitConfig, view: int, context: int) -> tuple[np.ndarray, np.ndarray, str]:
+    """One view's fitted pixels: flat ids (K,), their mask weights (K,), and how they were
+    chosen; without a mask, up to ``context`` pixels that no fitted material reaches are added
+    (drawn evenly over them: a gain's context)."""
+    if weights is None:
+        pilot = seed_of(config.seed, Stream.PILOT, view)
+        frac = renderer.touch_fraction(sorted({p.index for p in params}), config.pilot_spp, seed=pilot).reshape(-1)
+        ids = np.flatnonzero(frac >= config.roi_threshold)
+        how = f">= {config.roi_threshold:g} of {config.pilot_spp} pilot paths reach the material"
+        if context > 0:
+            untouched = np.flatnonzero(frac == 0.0)
+            extra, valid = draw(untouched, min(context, untouched.size), rng_of(config.seed, Stream.GAIN_CONTEXT, view))
+            ids = np.union1d(ids, extra[valid])
+            how += f", and {int(valid.sum())} it never reaches for the gain"
+        mask_w = np.ones(ids.size, np.float32)
+    else:
+        ids = np.flatnonzero(weights.reshape(-1) > 0)
+        how = "mask > 0"
+        mask_w = weights.reshape(-1)[ids]
+    return ids, mask_w, how
+
+
+def _initial_gains(model: PixelModel, data: PixelData, theta: np.ndarray, views: int, npix: int,
+                   seed: int, spp: int) -> np.ndarray:
+    """(V * 3,) each view's least-squares gain per channel at ``theta`` (gains of 1), from one
+    render of its fitted pixels: sum(w^2 m t) / sum(w^2 m^2), inside the gain range."""
+    m = render_all(model, data.ids, theta, seed, spp).astype(np.float64)
+    w2 = data.w.astype(np.float64) ** 2
+    t = data.target.astype(np.float64)
+    view = data.ids // npix
+    out = np.ones((views, 3))
+    for v in range(views):
+        sel = view == v
+        num = np.sum(w2[sel] * m[sel] * t[sel], axis=0)
+        den = np.sum(w2[sel] * m[sel] ** 2, axis=0)
+        out[v] = np.where(den > 0, num / np.maximum(den, 1e-30), 1.0)
+    return np.clip(out, GAIN_RANGE[0], GAIN_RANGE[1]).reshape(-1)
+
+
+def prepare(scene: Scene, views: list[View], fit: list[str], init: Mapping | None, ranges: Mapping | None,
             config: FitConfig, width: int | None, height: int | None, max_depth: int | None,
-            backend: str | None, devices, progress: Callable[[str], None] | None) -> Setup:
-    """Check every input (one-line errors) and choose the fitted pixels."""
+            backend: str | None, devices, progress: Callable[[str], None] | None, fit_gain: bool = False,
+            target_noise: tuple[float, float] | None = None) -> Setup:
+    """Check every input (one-line errors) and choose the fitted pixels of every view."""
     from ..integrator.render import Renderer
 
+    if not views:
+        raise UsageError("fit: give a target (or at least one --view)")
     params = parse_params(list(fit), scene.materials, flag="--fit")
     if not params:
         raise UsageError("--fit: name at least one MATERIAL.FIELD to fit")
     depth = scene.settings.max_depth if max_depth is None else max_depth
-    r = Renderer(scene, width=width, height=height, max_depth=depth, backend=backend, rr_depth=depth + 1,
-                 devices=devices)
-    tgt = _target_of(target, r.width, r.height)
-    weights = _mask_of(mask, r.width, r.height)
+    base = Renderer(scene, width=width, height=height, max_depth=depth, backend=backend, rr_depth=depth + 1,
+                    devices=devices)
+    cameras, view_names = resolve_cameras(views, scene)
+    view_renderers = [base if v.camera is None else base.with_cameras([c]) for v, c in zip(views, cameras)]
+    targets = [_target_of(v.target, base.width, base.height) for v in views]
+    channels = {t.pixels.shape[-1] for t in targets}
+    if len(channels) > 1:
+        raise UsageError("--view: every view's target must be RGB, or every one luminance (Y) only")
+    c = channels.pop()
+    if fit_gain and c == 1:
+        raise UsageError(f"--fit-gain: the target {targets[0].path} is luminance (Y) only; a gain per channel "
+                         "needs an RGB target")
+    if target_noise is not None and not (all(np.isfinite(target_noise)) and min(target_noise) >= 0
+                                         and max(target_noise) > 0):
+        raise UsageError(f"--target-noise: expected GAIN,READ with both >= 0 and not both 0, got {target_noise}")
     fields = [p.field for p in params for _ in range(p.size)]
     names = entry_names(params)
     lo, hi = ranges_for(fields, parse_ranges(_as_items({k: list(v) for k, v in (ranges or {}).items()}), params))
     inits = parse_inits(_as_items(init), params)
-    theta0 = _start(params, r, inits, lo, hi, names, fields)
-    pilot = seed_of(config.seed, Stream.PILOT)
-    if weights is None:
-        ids = fitted_pixels(r, params, config.roi_threshold, config.pilot_spp, pilot)
+    theta0 = _start(params, base, inits, lo, hi, names, fields)
+    npix = base.npix
+    ids_all, target_rows, w_rows = [], [], []
+    for v, (rv, tgt, view) in enumerate(zip(view_renderers, targets, views)):
+        ids, mask_w, how = _view_pixels(rv, params, tgt, _mask_of(view.mask, base.width, base.height), config, v,
+                                        config.gain_context if fit_gain else 0)
         if ids.size == 0:
-            raise UsageError(f"no pixel sees the fitted material(s) {', '.join(p.material for p in params)} "
-                             f"(in >= {config.roi_threshold:g} of its paths); check the camera or give --mask")
-        how = f">= {config.roi_threshold:g} of {config.pilot_spp} pilot paths reach the material"
-    else:
-        ids = np.flatnonzero(weights.reshape(-1) > 0)
-        how = "mask > 0"
-    c = tgt.pixels.shape[-1]
-    mask_w = np.ones(r.npix, np.float32) if weights is None else weights.reshape(-1)
-    data = PixelData(ids, tgt.pixels.reshape(-1, c)[ids].astype(np.float32),
-                     np.repeat(np.sqrt(mask_w[ids])[:, None], c, axis=1).astype(np.float32))
-    if progress is not None:
-        progress(f"fitting {ids.size} of {r.npix} pixels ({how})")
+            raise UsageError(f"no pixel of view {view_names[v]} sees the fitted material(s) "
+                             f"{', '.join(p.material for p in params)} (in >= {config.roi_threshold:g} of its "
+                             "paths); check the camera or give a mask")
+        if progress is not None:
+            where = f" of view {view_names[v]}" if len(views) > 1 else ""
+            progress(f"fitting {ids.size} of {npix} pixels{where} ({how})")
+        ids_all.append(ids + v * npix)
+        target_rows.append(tgt.pixels.reshape(-1, c)[ids])
+        w_rows.append(np.repeat(np.sqrt(mask_w)[:, None], c, axis=1))
+    ids = np.concatenate(ids_all)
+    target = np.concatenate(target_rows).astype(np.float32)
+    target_var = None if target_noise is None else \
+        (target_noise[0] * np.maximum(target, 0.0) + target_noise[1]).astype(np.float32)
+    data = PixelData(ids, target, np.concatenate(w_rows).astype(np.float32), target_var)
+    renderer = base if len(views) == 1 and views[0].camera is None else base.with_cameras(cameras)
     offsets = np.cumsum([0] + [p.size for p in params])
     iors = {int(offsets[i]): p for i, p in enumerate(params) if p.field == "ior"}
     fd = {k: config.ior_step for k in iors}
-    model = PixelModel(r, params, fd, tgt.luminance_only, min(ids.size, config.max_pixels))
+    gain_views = len(views) if fit_gain else 0
+    model = PixelModel(renderer, params, fd, c == 1, min(ids.size, config.max_pixels), gain_views=gain_views)
+    if fit_gain:
+        names = names + gain_names(view_names)
+        fields = fields + ["gain"] * (3 * gain_views)
+        lo = np.concatenate([lo, np.full(3 * gain_views, GAIN_RANGE[0])])
+        hi = np.concatenate([hi, np.full(3 * gain_views, GAIN_RANGE[1])])
+        ones = np.concatenate([theta0, np.ones(3 * gain_views)])
+        gains = _initial_gains(model, data, ones, gain_views, npix, seed_of(config.seed, Stream.GAIN_START),
+                               config.weight_spp)
+        theta0 = np.concatenate([theta0, gains])
+        if progress is not None:
+            progress("initial gains (least squares at the start): "
+                     + "  ".join(f"{n} {g:.4f}" for n, g in zip(names[-gains.size:], gains)))
     scan_positions = {}
     for k, p in iors.items():
-        frac = r.touch_fraction([p.index], config.pilot_spp, seed=pilot).reshape(-1)
-        rows = np.flatnonzero(frac[ids] >= config.roi_threshold)
-        scan_positions[k] = rows if rows.size else np.arange(ids.size)
-    return Setup(r, params, names, Coordinates(tuple(fields), lo, hi), theta0, tgt, data, model, scan_positions)
+        rows = []
+        for v, rv in enumerate(view_renderers):
+            frac = rv.touch_fraction([p.index], config.pilot_spp, seed=seed_of(config.seed, Stream.PILOT, v))
+            frac = frac.reshape(-1)
+            in_view = np.flatnonzero(ids // npix == v)
+            rows.append(in_view[frac[ids[in_view] - v * npix] >= config.roi_threshold])
+        found = np.concatenate(rows)
+        scan_positions[k] = found if found.size else np.arange(ids.size)
+    return Setup(renderer, params, names, Coordinates(tuple(fields), lo, hi), theta0, targets, view_names,
+                 view_renderers, data, model, scan_positions, 3 * gain_views)
 
 
 def global_step(setup: Setup, config: FitConfig, progress) -> tuple[np.ndarray, dict, int]:
@@ -152,7 +239,8 @@ def global_step(setup: Setup, config: FitConfig, progress) -> tuple[np.ndarray, 
     theta = setup.theta0.copy()
     if not config.global_step or not setup.scan_positions:
         return theta, {}, 0
-    scan = Scan(setup.model, setup.data, setup.coords, setup.renderer.width, config, progress, setup.names)
+    scan = Scan(setup.model, setup.data, setup.coords, setup.renderer.width, config, progress, setup.names,
+                setup.renderer.npix)
     levels = {}
     for k, positions in setup.scan_positions.items():
         others = [i for i, f in enumerate(setup.coords.fields) if f != "ior"]
@@ -167,11 +255,29 @@ def weighted_loop(setup: Setup, theta: np.ndarray, config: FitConfig, progress, 
     returns the weighted pixels and the loop's result."""
     data = setup.data
     if config.weighted:
+        loop_spp = step_spp(setup.model, config, config.ramp)[0]
         data = data.with_weights(noise_weights(setup.model, data, theta, config.seed, config.weight_renders,
-                                               config.weight_spp))
+                                               config.weight_spp, loop_spp))
         if progress is not None:
             progress(f"weights: inverse variance from {config.weight_renders} renders of {config.weight_spp} spp")
     return data, run_loop(setup.model, data, setup.coords, theta, config, progress, on_iteration)
+
+
+def _view_films(setup: Setup, value: np.ndarray, seed: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Each view's whole film at ``value`` (gain times render, FILM_SPP, the CHECK stream) and
+    its residual image against the view's target (H, W, C)."""
+    r = setup.renderer
+    mats = set_vector(r.materials, setup.params, jnp.asarray(value, jnp.float32))
+    gains = value[value.size - setup.gain_entries:].reshape(-1, 3) if setup.gain_entries else None
+    films, residuals = [], []
+    for v, (rv, tgt) in enumerate(zip(setup.view_renderers, setup.targets)):
+        film, _ = rv.render(FILM_SPP, seed=seed_of(seed, Stream.CHECK, v), materials=mats)
+        if gains is not None:
+            film = (film * gains[v]).astype(np.float32)
+        fitted = np.asarray(luminance(jnp.asarray(film)))[..., None] if tgt.luminance_only else film
+        films.append(film)
+        residuals.append((fitted - tgt.pixels).astype(np.float32))
+    return films, residuals
 
 
 def summarise(setup: Setup, data: PixelData, start: np.ndarray, loop: LoopResult, scan: dict, scan_paths: int,
@@ -190,12 +296,10 @@ def summarise(setup: Setup, data: PixelData, start: np.ndarray, loop: LoopResult
     c = data.target.shape[-1]
     model_rows = np.asarray(luminance(jnp.asarray(check)))[..., None] if c == 1 else check
     check_loss = 0.5 * float(np.mean(((model_rows - data.target) * data.w) ** 2))
-    film, _ = r.render(FILM_SPP, seed=check_seed, materials=set_vector(r.materials, setup.params,
-                                                                      jnp.asarray(value, jnp.float32)))
-    fitted = np.asarray(luminance(jnp.asarray(film)))[..., None] if c == 1 else film
+    films, residuals = _view_films(setup, value, config.seed)
     averaged = [it for it in loop.iterations if it.averaged]
     paths = (scan_paths + loop.paths + data.count * (config.weight_renders * config.weight_spp * config.weighted
-                                                     + loop.jacobian_spp) + FILM_SPP * r.npix)
+                                                     + loop.jacobian_spp) + FILM_SPP * r.npix * len(films))
     if loop.late_steps >= config.average:
         stop = f"mean of {loop.late_steps} averaged steps' targets after {len(loop.iterations)} steps"
     elif loop.late_steps > 0:
@@ -209,8 +313,8 @@ def summarise(setup: Setup, data: PixelData, start: np.ndarray, loop: LoopResult
         sigma=sigma, sigma_stderr=sigma_se,
         loss=float(np.mean([it.loss for it in averaged])) if averaged else float("nan"),
         check_loss=check_loss, check_spp=loop.jacobian_spp, iterations=loop.iterations, scan=scan, paths=paths,
-        wall_s=time.perf_counter() - t_start, stop_reason=stop, pixels_fitted=data.count, fitted_image=film,
-        residual_image=(fitted - setup.target.pixels).astype(np.float32),
+        wall_s=time.perf_counter() - t_start, stop_reason=stop, pixels_fitted=data.count, fitted_images=films,
+        residual_images=residuals, view_names=setup.view_names, gain_entries=setup.gain_entries,
         averaged_steps=loop.steps,
         extra={"stderr_iterates": np.sqrt(np.maximum(np.diag(loop.iterate_cov), 0.0) / max(loop.late_steps, 1)
                                           ).tolist(),

@@ -5,9 +5,12 @@ seen through the glass) than in others; weighting each residual by the inverse o
 (generalised least squares) is the efficient choice. The variance of each fitted pixel and
 channel is the sample variance of ``renders`` independent renders (the WEIGHTS stream) at the
 loop's start, so the weights do not depend on the noise of the residuals they weight and the
-sandwich errors stay valid for them. The target's own noise is not seen: for a target rendered
-by the same tracer its variance is proportional to the model's and the weights are still the
-efficient ones; for any other target they remain valid, only less efficient.
+sandwich errors stay valid for them. The target's own noise is added where the fit is given a
+model of it (``PixelData.target_var``, e.g. a camera's Poisson-Gaussian noise): a residual's
+variance is then the render's at the loop's spp plus the target's. Without one it is not seen:
+for a target rendered by the same tracer its variance is proportional to the model's and the
+weights are still the efficient ones; for any other target they remain valid, only less
+efficient.
 """
 
 from __future__ import annotations
@@ -36,9 +39,10 @@ def render_all(model: PixelModel, ids: np.ndarray, theta: np.ndarray, seed: int,
 
 
 def noise_weights(model: PixelModel, data: PixelData, theta: np.ndarray, fit_seed: int, renders: int,
-                  spp: int) -> np.ndarray:
-    """(K, C) weights proportional to 1 / variance of each fitted pixel's render at ``theta``,
-    normalised to mean 1. Each entry's variance has a relative error of about
+                  spp: int, loop_spp: int | None = None) -> np.ndarray:
+    """(K, C) weights proportional to 1 / variance of each fitted pixel's residual at ``theta``
+    (its render's variance at ``loop_spp``, from renders at ``spp``, plus the target's
+    ``data.target_var`` when given), normalised to mean 1. Each entry's variance has a relative error of about
     sqrt(2 / (renders - 1)) (37% at 16), which costs little efficiency; a floor of
     ``FLOOR_FRACTION`` of the mean variance keeps a pixel whose paths happened to agree (or
     that is black) from taking all the weight."""
@@ -47,6 +51,8 @@ def noise_weights(model: PixelModel, data: PixelData, theta: np.ndarray, fit_see
     if data.target.shape[-1] == 1:
         stack = np.asarray(luminance(jnp.asarray(stack)))[..., None]
     var = stack.astype(np.float64).var(axis=0, ddof=1)
+    if data.target_var is not None:
+        var = var * spp / (loop_spp or spp) + data.target_var
     floor = FLOOR_FRACTION * float(var.mean()) if var.mean() > 0 else 1.0
     w = 1.0 / (var + floor)
     return (w / w.mean()).astype(np.float32)

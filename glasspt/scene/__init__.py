@@ -2,7 +2,7 @@
 loading / repair (:mod:`.meshes`)."""
 
 from ..core.fields import COLOUR_FIELDS, MATERIAL_FIELDS, SCALAR_FIELDS
-from .loader import load_scene, parse_scene
+from .loader import load_camera, load_scene, parse_scene
 from .meshes import load_mesh, rotation_matrix
 from .types import (
     FRESNELS,
@@ -37,6 +37,7 @@ __all__ = [
     "Scene",
     "Spheres",
     "Triangles",
+    "load_camera",
     "load_mesh",
     "load_scene",
     "parse_scene",

@@ -756,6 +756,16 @@ def parse_scene(data: dict[str, Any], path: str | Path | None = None, gltf_direc
     )
 
 
+def load_camera(path: str | Path) -> Camera:
+    """Read a camera file: a TOML file with one ``[camera]`` table, as in a scene file (a view
+    of a multi-view fit, :class:`glasspt.inverse.View`). Raises :class:`SceneError`."""
+    p = Path(path)
+    data = _read_toml(p, "camera file")
+    ck = _Checker(str(p))
+    ck.table(data, "", ("camera",))
+    return _parse_camera(ck, data)
+
+
 def load_scene(path: str | Path, approximate: bool = False) -> Scene:
     """Read a TOML scene file (format in the module docstring), a glTF 2.0 file (``.gltf``,
     ``.glb``; see :mod:`glasspt.scene.gltf`) or a Mitsuba 3 XML file (``.xml``; see
@@ -787,15 +797,15 @@ def load_scene(path: str | Path, approximate: bool = False) -> Scene:
     return parse_scene(_read_toml(p), p)
 
 
-def _read_toml(p: Path) -> dict[str, Any]:
+def _read_toml(p: Path, kind: str = "scene file") -> dict[str, Any]:
     try:
         raw = p.read_bytes()
     except FileNotFoundError:
-        raise SceneError(str(p), "", "scene file not found") from None
+        raise SceneError(str(p), "", f"{kind} not found") from None
     except IsADirectoryError:
-        raise SceneError(str(p), "", "is a directory, not a scene file") from None
+        raise SceneError(str(p), "", f"is a directory, not a {kind}") from None
     except OSError as e:
-        raise SceneError(str(p), "", f"cannot read scene file: {e.strerror or e}") from None
+        raise SceneError(str(p), "", f"cannot read {kind}: {e.strerror or e}") from None
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as e:
