@@ -22,7 +22,8 @@ class SceneError(GlassptError):
 
 
 class ImageError(GlassptError):
-    """An image file (EXR target, mask) is unreadable, corrupt or does not match the scene."""
+    """An image file (a render, a fit's target or mask) is unreadable, corrupt, of an unsupported
+    format, or does not match the scene."""
 
     def __init__(self, file: str, message: str):
         self.file = str(file)

@@ -20,7 +20,7 @@ import OpenEXR
 from glasspt.errors import ImageError
 from glasspt.io.atomic import atomic_path
 
-__all__ = ["read_exr", "read_exr_channels", "read_exr_rgb", "write_exr"]
+__all__ = ["read_exr", "read_exr_channels", "read_exr_channels_typed", "read_exr_rgb", "write_exr"]
 
 _MAGIC = b"\x76\x2f\x31\x01"  # first 4 bytes of every OpenEXR file
 
@@ -131,6 +131,12 @@ def read_exr_channels(path: str | Path) -> dict[str, np.ndarray]:
     Half and uint channels are converted to float32. Raises :class:`ImageError` for a missing,
     non-EXR or corrupt file, subsampled channels, or NaN/Inf pixel values.
     """
+    return read_exr_channels_typed(path)[0]
+
+
+def read_exr_channels_typed(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """:func:`read_exr_channels`, and each channel's sample format as stored in the file
+    (``"float16"`` for half, ``"float32"``, ``"uint32"``), by name."""
     p = Path(path)
     f = _open(p)
     try:
@@ -140,6 +146,7 @@ def read_exr_channels(path: str | Path) -> dict[str, np.ndarray]:
     if not raw:
         raise ImageError(str(p), "EXR file has no channels")
     out: dict[str, np.ndarray] = {}
+    formats: dict[str, str] = {}
     shape = None
     for name, pixels in raw.items():
         a = np.asarray(pixels)
@@ -149,12 +156,13 @@ def read_exr_channels(path: str | Path) -> dict[str, np.ndarray]:
             shape = a.shape
         elif a.shape != shape:
             raise ImageError(str(p), f"channel {name!r} is subsampled ({a.shape} vs {shape}); not supported")
+        formats[name] = a.dtype.name
         a = a.astype(np.float32, copy=False)
         bad = ~np.isfinite(a)
         if np.any(bad):
             raise ImageError(str(p), f"channel {name!r} has {int(np.count_nonzero(bad))} NaN/Inf values")
         out[name] = a
-    return out
+    return out, formats
 
 
 def read_exr(path: str | Path) -> np.ndarray:

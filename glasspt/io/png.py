@@ -1,9 +1,10 @@
-"""8-bit sRGB PNG previews of linear renders, with a tiny numpy + zlib encoder (no Pillow), and
-matplotlib figures saved as PNG (:func:`write_figure_png`).
+"""8-bit sRGB PNG previews of linear renders, with a tiny numpy + zlib encoder (no Pillow),
+16-bit sRGB PNGs of linear images (:func:`write_png16`, encoded by imagecodecs, the library
+:mod:`.image` reads PNGs with), and matplotlib figures saved as PNG (:func:`write_figure_png`).
 
-Tonemapping: ``x * 2**exposure``, clipped to [0, 1], sRGB OETF (IEC 61966-2-1), rounded to
-8 bits. NaN pixels become black, +Inf white. Writes are atomic (temporary file in the target
-folder, then ``os.replace``).
+Tonemapping: ``x * 2**exposure``, clipped to [0, 1], sRGB OETF (IEC 61966-2-1, :mod:`.srgb`),
+rounded to 8 bits. NaN pixels become black, +Inf white. Writes are atomic (temporary file in
+the target folder, then ``os.replace``).
 """
 
 from __future__ import annotations
@@ -17,8 +18,9 @@ import numpy as np
 
 from glasspt.errors import ImageError
 from glasspt.io.atomic import atomic_path
+from glasspt.io.srgb import srgb_encode
 
-__all__ = ["encode_png", "linear_to_srgb8", "write_figure_png", "write_png"]
+__all__ = ["encode_png", "linear_to_srgb8", "write_figure_png", "write_png", "write_png16"]
 
 _SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -28,8 +30,7 @@ def linear_to_srgb8(rgb_linear: np.ndarray, exposure: float = 0.0) -> np.ndarray
     apply the sRGB OETF, round. Same shape as the input."""
     x = np.asarray(rgb_linear, dtype=np.float64) * (2.0 ** float(exposure))
     x = np.nan_to_num(x, nan=0.0, posinf=1.0, neginf=0.0)
-    x = np.clip(x, 0.0, 1.0)
-    s = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
+    s = srgb_encode(np.clip(x, 0.0, 1.0))
     return np.clip(np.round(s * 255.0), 0, 255).astype(np.uint8)
 
 
@@ -66,6 +67,35 @@ def write_png(path: str | Path, rgb_linear: np.ndarray, exposure: float = 0.0) -
     if isinstance(exposure, bool) or not math.isfinite(float(exposure)):
         raise ImageError(str(p), f"exposure must be a finite number (got {exposure!r})")
     data = encode_png(linear_to_srgb8(a, exposure))
+
+    folder = p.parent if str(p.parent) else Path(".")
+    if not folder.is_dir():
+        raise ImageError(str(p), f"cannot write: folder {folder} does not exist")
+    try:
+        with atomic_path(p, ".tmp.png") as tmp, open(tmp, "wb") as f:
+            f.write(data)
+    except OSError as e:
+        raise ImageError(str(p), f"cannot write PNG: {e.strerror or e}") from None
+
+
+def write_png16(path: str | Path, rgb_linear: np.ndarray) -> None:
+    """Write a linear ``(H, W, 3)`` image as a 16-bit sRGB PNG: clipped to [0, 1], sRGB OETF,
+    rounded to 16 bits (no exposure, no tonemapping beyond the clip), atomically. Read back by
+    :func:`glasspt.io.image.read_image` and decoded with :func:`glasspt.io.srgb.srgb_decode`, a
+    value comes back within half a code (0.5 / 65535 in encoded units). Raises
+    :class:`ImageError` for a bad shape, NaN/Inf values or an unwritable file."""
+    import imagecodecs
+
+    p = Path(path)
+    a = np.asarray(rgb_linear)
+    if a.ndim != 3 or a.shape[2] != 3 or a.shape[0] < 1 or a.shape[1] < 1:
+        raise ImageError(str(p), f"image to write must have shape (H, W, 3) (got {a.shape})")
+    if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+        raise ImageError(str(p), f"image to write must be numeric (got dtype {a.dtype})")
+    if not np.all(np.isfinite(a)):
+        raise ImageError(str(p), f"image to write has {int(np.count_nonzero(~np.isfinite(a)))} NaN/Inf values")
+    codes = np.round(srgb_encode(np.clip(a.astype(np.float64), 0.0, 1.0)) * 65535.0).astype(np.uint16)
+    data = bytes(imagecodecs.png_encode(np.ascontiguousarray(codes)))
 
     folder = p.parent if str(p.parent) else Path(".")
     if not folder.is_dir():
