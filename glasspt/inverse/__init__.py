@@ -36,11 +36,17 @@ def fit(scene: Scene | str | Path, target: str | Path, fit: list[str], *,
         devices: str | int | None = None, out_dir: str | Path | None = None,
         progress: Callable[[str], None] | None = None, **settings) -> FitResult:
     """Fit the material parameters ``fit`` (``MATERIAL.FIELD`` names) so that the render matches
-    ``target`` (an EXR path, or an (H, W, 3) / (H, W, 1) linear array) in weighted least squares.
+    ``target`` (an image file, EXR, PNG or TIFF, read by :func:`glasspt.io.image.read_image`, or
+    an (H, W, 3) / (H, W, 1) linear array) in weighted least squares. The keywords
+    ``target_encoding`` (``"auto"``: sRGB for integer files, linear for float ones; ``"linear"``;
+    ``"srgb"``) and ``saturation`` (pixels with a stored value at least this are left out;
+    default 1.0 for integer files, none for float ones; ``"none"``) are :class:`FitConfig`
+    fields.
 
     ``init`` and ``ranges`` are by parameter name (a colour takes 1 or 3 numbers); by default a
-    parameter starts at the scene's value and ior ranges over (1, 3). ``mask`` (EXR, PNG or an
-    (H, W) array in [0, 1]) weights the pixels; without one, the fitted pixels are those whose
+    parameter starts at the scene's value and ior ranges over (1, 3). ``mask`` (an image file as
+    above, an (H, W) array in [0, 1], or ``"alpha"``: the target's alpha channel) weights the
+    pixels; without one, the fitted pixels are those whose
     paths reach a fitted material often enough. ``config`` (or its fields as keywords, e.g.
     ``seed=1``) holds every setting of the method (:class:`FitConfig`). ``devices`` (``"all"``,
     a count, or None) are the local devices each render is split over. With ``out_dir`` the

@@ -12,12 +12,22 @@ _DEFAULT = FitConfig()
 
 
 def add_fit_parser(sub) -> None:
-    f = sub.add_parser("fit", help="recover material parameters (ior, Kt, ...) from a target EXR")
+    f = sub.add_parser("fit", help="recover material parameters (ior, Kt, ...) from a target image")
     f.add_argument("scene", help="scene file (TOML, or glTF 2.0 .gltf/.glb): the known scene, its materials "
                                  "the starting point")
     f.add_argument("--approximate", action="store_true",
                    help="glTF: map what glasspt cannot express as closely as it can (listed) instead of failing")
-    f.add_argument("--target", required=True, help="target image (EXR: RGB, RGBA or Y) of the scene's film size")
+    f.add_argument("--target", required=True,
+                   help="target image of the scene's film size: EXR (RGB, RGBA, Y; half or float), PNG (8/16-bit "
+                        "grey, grey+alpha, RGB, RGBA) or TIFF (8/16-bit or float); read at full depth")
+    f.add_argument("--target-encoding", choices=("auto", "linear", "srgb"), default=_DEFAULT.target_encoding,
+                   help="how the target's values map to linear light: srgb decodes the sRGB curve (IEC 61966-2-1); "
+                        "auto (default): srgb for integer files (PNG, 8/16-bit TIFF), linear for float ones "
+                        "(EXR, float TIFF). Alpha is never decoded")
+    f.add_argument("--saturation", metavar="X|none",
+                   help="leave out pixels where some channel's stored value (integer codes / top code, float "
+                        "values as stored) is >= X, as clipped (default: 1.0, the top code, for integer files; "
+                        "none for float files); 'none' leaves none out")
     f.add_argument("--fit", action="append", required=True, metavar="MATERIAL.FIELD",
                    help="a parameter to fit (repeat for several), e.g. red_glass.ior")
     f.add_argument("--init", action="append", default=[], metavar="MATERIAL.FIELD=VALUE",
@@ -25,8 +35,9 @@ def add_fit_parser(sub) -> None:
                         "where its global search starts")
     f.add_argument("--range", action="append", default=[], metavar="MATERIAL.FIELD=LO,HI",
                    help="search range (default: ior (1, 3), colours (0, 1))")
-    f.add_argument("--mask", help="per-pixel weights in [0, 1] (EXR or PNG); default: the pixels "
-                                  "whose paths reach the fitted materials")
+    f.add_argument("--mask", help="per-pixel weights in [0, 1]: an image file as --target (its alpha if it has a "
+                                  "non-opaque one, else its first channel; not decoded), or 'alpha': the target's "
+                                  "alpha channel; default: the pixels whose paths reach the fitted materials")
     f.add_argument("--seed", type=int, default=_DEFAULT.seed, help="seed of every render of the fit (default 0)")
     f.add_argument("--width", type=int, help="film width (default: the scene's)")
     f.add_argument("--height", type=int, help="film height (default: the scene's)")
@@ -84,7 +95,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
                        jacobian_fraction=args.jacobian_fraction, average=args.average, max_steps=args.max_steps,
                        scan_points=args.scan_points, scan_spp=args.scan_spp, scan_max_spp=args.scan_max_spp,
                        global_step=not args.no_global_step, roi_threshold=args.roi_threshold,
-                       weighted=not args.unweighted, seed=args.seed)
+                       weighted=not args.unweighted, seed=args.seed, target_encoding=args.target_encoding,
+                       saturation=args.saturation)
     scene = load_scene(args.scene, approximate=args.approximate)
     for note in scene.notes:
         print(f"glasspt: approximated: {note}", file=sys.stderr)

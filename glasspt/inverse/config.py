@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 
 from ..errors import UsageError
+from .inputs import ENCODINGS, normal_saturation
 
 
 @dataclass(frozen=True)
@@ -57,6 +58,16 @@ class FitConfig:
     ``weight_spp`` (64) at the loop's start (on scene1 it divides Kt's least standard error
     by 1.8 at equal spp). ``seed`` (``--seed``, 0): every render's seed is a named stream of it
     (:mod:`glasspt.inverse.seeds`).
+
+    The target (:mod:`glasspt.inverse.inputs`): ``target_encoding`` (``--target-encoding``,
+    ``"auto"``): how a target file's values map to linear light, ``"linear"``, ``"srgb"`` (the
+    IEC 61966-2-1 curve), or ``"auto"``: sRGB for integer files (PNG, 8/16-bit TIFF), linear
+    for float ones (EXR, float TIFF), the usual convention (a linear integer export, e.g. a
+    raw converter's linear 16-bit TIFF, needs ``"linear"``). ``saturation``
+    (``--saturation``, None): pixels where some channel's stored value (integer codes divided
+    by the top code, float values as stored) is at least this are left out of the fit, since a
+    clipped pixel's true value is unknown; None means 1.0 (the top code) for integer files and
+    no threshold for float ones, ``"none"`` no threshold at all.
     """
 
     step_paths: int = 600_000
@@ -81,12 +92,19 @@ class FitConfig:
     weight_renders: int = 16
     weight_spp: int = 64
     seed: int = 0
+    target_encoding: str = "auto"
+    saturation: float | str | None = None
 
     def __post_init__(self) -> None:
         flag = lambda name: "--" + name.replace("_", "-")  # noqa: E731
+        if self.target_encoding not in ENCODINGS:
+            raise UsageError(f"--target-encoding: expected one of {', '.join(ENCODINGS)}, "
+                             f"got {self.target_encoding!r}")
+        object.__setattr__(self, "saturation", normal_saturation(self.saturation))  # "0.9" -> 0.9
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.type in ("bool", "str") or isinstance(v, (bool, str)):
+            if f.name in ("target_encoding", "saturation") or f.type in ("bool", "str") \
+                    or isinstance(v, (bool, str)):
                 continue
             if not isinstance(v, (int, float)) or v != v:
                 raise UsageError(f"{flag(f.name)}: expected a number, got {v!r}")

@@ -20,7 +20,7 @@ from .bounds import ranges_for
 from .config import FitConfig
 from .coords import Coordinates
 from .errors import sandwich_covariance
-from .inputs import Target, load_mask, load_target, parse_inits, parse_ranges
+from .inputs import ALPHA_MASK, Target, alpha_mask, drop_saturated, load_mask, parse_inits, parse_ranges, target_of
 from .loop import LoopResult, run_loop
 from .pixels import PixelData, fitted_pixels
 from .problem import PixelModel
@@ -57,22 +57,15 @@ def _as_items(d: Mapping | None) -> list[str]:
     return out
 
 
-def _target_of(target, width: int, height: int) -> Target:
-    if isinstance(target, (str, Path)):
-        return load_target(target, width, height)
-    a = np.asarray(target, np.float32)
-    a = a[..., None] if a.ndim == 2 else a
-    if a.ndim != 3 or a.shape[-1] not in (1, 3) or a.shape[:2] != (height, width):
-        raise UsageError(f"target: expected a ({height}, {width}, 3) or ({height}, {width}, 1) array, "
-                         f"got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise UsageError(f"target: {int(np.count_nonzero(~np.isfinite(a)))} NaN/Inf values")
-    return Target("<array>", a)
+def _target_of(target, width: int, height: int, config: FitConfig) -> Target:
+    return target_of(target, width, height, config.target_encoding, config.saturation)
 
 
-def _mask_of(mask, width: int, height: int) -> np.ndarray | None:
+def _mask_of(mask, width: int, height: int, target: Target) -> np.ndarray | None:
     if mask is None:
         return None
+    if isinstance(mask, str) and mask == ALPHA_MASK:
+        return alpha_mask(target, width, height)
     if isinstance(mask, (str, Path)):
         return load_mask(mask, width, height)
     w = np.asarray(mask, np.float32)
@@ -112,8 +105,8 @@ def prepare(scene: Scene, target, fit: list[str], init: Mapping | None, ranges: 
     depth = scene.settings.max_depth if max_depth is None else max_depth
     r = Renderer(scene, width=width, height=height, max_depth=depth, backend=backend, rr_depth=depth + 1,
                  devices=devices)
-    tgt = _target_of(target, r.width, r.height)
-    weights = _mask_of(mask, r.width, r.height)
+    tgt = _target_of(target, r.width, r.height, config)
+    weights = _mask_of(mask, r.width, r.height, tgt)
     fields = [p.field for p in params for _ in range(p.size)]
     names = entry_names(params)
     lo, hi = ranges_for(fields, parse_ranges(_as_items({k: list(v) for k, v in (ranges or {}).items()}), params))
@@ -129,6 +122,9 @@ def prepare(scene: Scene, target, fit: list[str], init: Mapping | None, ranges: 
     else:
         ids = np.flatnonzero(weights.reshape(-1) > 0)
         how = "mask > 0"
+    ids, saturated = drop_saturated(tgt, ids)  # a clipped pixel's value is unknown: it never enters a residual
+    if tgt.saturation is not None:
+        how += f"; {saturated} left out as saturated, a stored value >= {tgt.saturation:g}"
     c = tgt.pixels.shape[-1]
     mask_w = np.ones(r.npix, np.float32) if weights is None else weights.reshape(-1)
     data = PixelData(ids, tgt.pixels.reshape(-1, c)[ids].astype(np.float32),
