@@ -20,7 +20,7 @@ from .bounds import GAIN_RANGE, ranges_for
 from .config import FitConfig
 from .coords import Coordinates
 from .errors import sandwich_covariance
-from .inputs import Target, load_mask, load_target, parse_inits, parse_ranges
+from .inputs import ALPHA_MASK, Target, alpha_mask, drop_saturated, load_mask, parse_inits, parse_ranges, target_of
 from .loop import LoopResult, run_loop, step_spp
 from .pixels import PixelData, draw
 from .problem import PixelModel
@@ -66,22 +66,15 @@ def _as_items(d: Mapping | None) -> list[str]:
     return out
 
 
-def _target_of(target, width: int, height: int) -> Target:
-    if isinstance(target, (str, Path)):
-        return load_target(target, width, height)
-    a = np.asarray(target, np.float32)
-    a = a[..., None] if a.ndim == 2 else a
-    if a.ndim != 3 or a.shape[-1] not in (1, 3) or a.shape[:2] != (height, width):
-        raise UsageError(f"target: expected a ({height}, {width}, 3) or ({height}, {width}, 1) array, "
-                         f"got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise UsageError(f"target: {int(np.count_nonzero(~np.isfinite(a)))} NaN/Inf values")
-    return Target("<array>", a)
+def _target_of(target, width: int, height: int, config: FitConfig) -> Target:
+    return target_of(target, width, height, config.target_encoding, config.saturation)
 
 
-def _mask_of(mask, width: int, height: int) -> np.ndarray | None:
+def _mask_of(mask, width: int, height: int, target: Target) -> np.ndarray | None:
     if mask is None:
         return None
+    if isinstance(mask, str) and mask == ALPHA_MASK:
+        return alpha_mask(target, width, height)
     if isinstance(mask, (str, Path)):
         return load_mask(mask, width, height)
     w = np.asarray(mask, np.float32)
@@ -110,25 +103,31 @@ def _start(params: list[Param], renderer, inits: dict, lo: np.ndarray, hi: np.nd
 
 
 def _view_pixels(renderer: Renderer, params: list[Param], target: Target, weights: np.ndarray | None,
-                 config: FitConfig, view: int, context: int) -> tuple[np.ndarray, np.ndarray, str]:
+                 config: FitConfig, view: int, context: int, label: str) -> tuple[np.ndarray, np.ndarray, str]:
     """One view's fitted pixels: flat ids (K,), their mask weights (K,), and how they were
     chosen; without a mask, up to ``context`` pixels that no fitted material reaches are added
-    (drawn evenly over them: a gain's context)."""
+    (drawn evenly over them: a gain's context). Pixels the target has saturated are left out
+    (a clipped value is unknown). ``label`` names the view in errors."""
     if weights is None:
         pilot = seed_of(config.seed, Stream.PILOT, view)
         frac = renderer.touch_fraction(sorted({p.index for p in params}), config.pilot_spp, seed=pilot).reshape(-1)
         ids = np.flatnonzero(frac >= config.roi_threshold)
+        if ids.size == 0:
+            raise UsageError(f"no pixel{label} sees the fitted material(s) {', '.join(p.material for p in params)} "
+                             f"(in >= {config.roi_threshold:g} of its paths); check the camera or give a mask")
         how = f">= {config.roi_threshold:g} of {config.pilot_spp} pilot paths reach the material"
         if context > 0:
             untouched = np.flatnonzero(frac == 0.0)
             extra, valid = draw(untouched, min(context, untouched.size), rng_of(config.seed, Stream.GAIN_CONTEXT, view))
             ids = np.union1d(ids, extra[valid])
             how += f", and {int(valid.sum())} it never reaches for the gain"
-        mask_w = np.ones(ids.size, np.float32)
     else:
         ids = np.flatnonzero(weights.reshape(-1) > 0)
         how = "mask > 0"
-        mask_w = weights.reshape(-1)[ids]
+    ids, saturated = drop_saturated(target, ids)
+    if target.saturation is not None:
+        how += f"; {saturated} left out as saturated, a stored value >= {target.saturation:g}"
+    mask_w = np.ones(ids.size, np.float32) if weights is None else weights.reshape(-1)[ids]
     return ids, mask_w, how
 
 
@@ -166,7 +165,7 @@ def prepare(scene: Scene, views: list[View], fit: list[str], init: Mapping | Non
                     devices=devices)
     cameras, view_names = resolve_cameras(views, scene)
     view_renderers = [base if v.camera is None else base.with_cameras([c]) for v, c in zip(views, cameras)]
-    targets = [_target_of(v.target, base.width, base.height) for v in views]
+    targets = [_target_of(v.target, base.width, base.height, config) for v in views]
     channels = {t.pixels.shape[-1] for t in targets}
     if len(channels) > 1:
         raise UsageError("--view: every view's target must be RGB, or every one luminance (Y) only")
@@ -185,14 +184,10 @@ def prepare(scene: Scene, views: list[View], fit: list[str], init: Mapping | Non
     npix = base.npix
     ids_all, target_rows, w_rows = [], [], []
     for v, (rv, tgt, view) in enumerate(zip(view_renderers, targets, views)):
-        ids, mask_w, how = _view_pixels(rv, params, tgt, _mask_of(view.mask, base.width, base.height), config, v,
-                                        config.gain_context if fit_gain else 0)
-        if ids.size == 0:
-            raise UsageError(f"no pixel of view {view_names[v]} sees the fitted material(s) "
-                             f"{', '.join(p.material for p in params)} (in >= {config.roi_threshold:g} of its "
-                             "paths); check the camera or give a mask")
+        where = f" of view {view_names[v]}" if len(views) > 1 else ""
+        ids, mask_w, how = _view_pixels(rv, params, tgt, _mask_of(view.mask, base.width, base.height, tgt), config,
+                                        v, config.gain_context if fit_gain else 0, where)
         if progress is not None:
-            where = f" of view {view_names[v]}" if len(views) > 1 else ""
             progress(f"fitting {ids.size} of {npix} pixels{where} ({how})")
         ids_all.append(ids + v * npix)
         target_rows.append(tgt.pixels.reshape(-1, c)[ids])
