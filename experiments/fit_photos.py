@@ -19,7 +19,7 @@ camera's noise model (``target_noise = (1 / photons, read_noise^2)``):
 - ``nogain``: every view, no gain (the gain is taken as 1): what ignoring exposure costs;
 - ``oneview``: the scene's camera alone, the gains fitted.
 
-Writes results/fit_photos_SCENE.json and prints a table.
+Writes results/fit_photos_SCENE_VARIANTS.json and prints a table.
 """
 
 from __future__ import annotations
@@ -142,7 +142,7 @@ def main() -> None:
             rows.append(row)
             print(json.dumps(row), flush=True)
     out = {**vars(args), "gains": GAINS, "truth": truth.tolist(), "material": material, "rows": rows}
-    dest = ROOT / "results" / f"fit_photos_{args.scene}.json"
+    dest = ROOT / "results" / f"fit_photos_{args.scene}_{args.variants.replace(',', '+')}.json"
     dest.parent.mkdir(parents=True, exist_ok=True)
     dest.write_text(json.dumps(out, indent=1))
     print("| variant | start (ior, Kt) | ior err | max Kt err | max gain err | max abs z | wall |")
