@@ -6,7 +6,13 @@ than approximating.
 
 - Camera: ``perspective`` with ``fov_axis = "y"`` (glasspt's ``fov`` is the full vertical
   angle), ``look_at(eye, target, up)``; ``hdrfilm`` of the render's size with a ``box`` filter
-  (glasspt jitters uniformly inside the pixel).
+  (glasspt jitters uniformly inside the pixel). A calibrated camera (intrinsics at the render's
+  size) needs ``fx = fy`` and no distortion: ``fov = 2 atan((H / 2) / fy)``, Mitsuba's
+  ``principal_point_offset_x = 0.5 - (cx + 0.5) / W`` and ``_y = 0.5 - (cy + 0.5) / H`` (film
+  fractions: Mitsuba traces the centred camera's ray at film position ``s + offset``), and
+  ``to_world`` the pose with the camera's x and y negated (Mitsuba's camera looks along +z with
+  x left and y up; OpenCV's has x right, y down). ``aligned=False`` drops distortion and takes
+  ``fy`` for both focal lengths.
 - Opaque surfaces are two-sided in glasspt (the lobe frame is flipped to the viewer's side), so
   every opaque BSDF is wrapped in ``twosided``. ``Kd`` alone is ``diffuse`` (both are Kd / pi).
   ``Ks = 1`` with ``Kd = 0``, or any ``Ks`` with ``Kd = 0`` and ``fresnel = "none"``, is a
@@ -44,11 +50,12 @@ mitsuba_render.use_variant`, in the same variant it is rendered with.
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from ..errors import GlassptError
+from ..scene.camera import camera_to_world, distortion, intrinsics
 from ..scene.types import Scene
 
 #: Mitsuba's name of each glasspt NDF that it offers.
@@ -61,6 +68,44 @@ class ReferenceError_(GlassptError):
     def __init__(self, file: str, field: str, message: str):
         self.file, self.field, self.message = str(file), field, message
         super().__init__(f"{self.file}: {field}: {message}")
+
+
+class MitsubaSensor(NamedTuple):
+    """A glasspt camera as Mitsuba's ``perspective`` sensor (``fov_axis = "y"``)."""
+
+    fov: float  # full vertical field of view, degrees
+    offset_x: float  # principal_point_offset_x (film fraction; 0 for a centred camera)
+    offset_y: float
+    look_at: tuple[list[float], list[float], list[float]] | None  # (origin, target, up), look-at cameras
+    to_world: np.ndarray  # (4, 4) Mitsuba's camera-to-world (x left, y up, z forward)
+
+    def offsets(self) -> dict[str, float]:
+        """The principal point offsets as sensor properties, none when both are 0."""
+        if self.offset_x == 0 and self.offset_y == 0:
+            return {}
+        return {"principal_point_offset_x": self.offset_x, "principal_point_offset_y": self.offset_y}
+
+
+def mitsuba_sensor(scene: Scene, width: int, height: int, aligned: bool = True) -> MitsubaSensor:
+    """The perspective sensor of ``scene``'s camera on a ``width`` x ``height`` film (module
+    doc). Raises :class:`ReferenceError_` for a camera Mitsuba's sensor cannot express: focal
+    lengths that differ, or lens distortion (``aligned=False``: fy for both, no distortion)."""
+    cam = scene.camera
+    file = str(scene.path) if scene.path is not None else "<scene>"
+    flip = np.diag([-1.0, -1.0, 1.0, 1.0])  # OpenCV's camera axes -> Mitsuba's
+    if not cam.calibrated:
+        assert cam.fov is not None and cam.eye is not None and cam.target is not None and cam.up is not None
+        look = ([float(x) for x in cam.eye], [float(x) for x in cam.target], [float(x) for x in cam.up])
+        return MitsubaSensor(float(cam.fov), 0.0, 0.0, look, camera_to_world(cam) @ flip)
+    fx, fy, cx, cy = intrinsics(cam, width, height)
+    if aligned and np.any(distortion(cam) != 0):
+        raise ReferenceError_(file, "camera.dist", "Mitsuba's perspective sensor has no lens distortion")
+    if aligned and abs(fx - fy) > 1e-9 * max(fx, fy):
+        raise ReferenceError_(file, "camera.fy", f"Mitsuba's perspective sensor has square pixels "
+                              f"(fx = {fx:g}, fy = {fy:g} on a {width}x{height} film)")
+    fov = math.degrees(2.0 * math.atan((height / 2.0) / fy))
+    return MitsubaSensor(fov, 0.5 - (cx + 0.5) / width, 0.5 - (cy + 0.5) / height, None,
+                         camera_to_world(cam) @ flip)
 
 
 def mitsuba_width(alpha: float) -> float:
@@ -208,18 +253,22 @@ def mitsuba_scene_dict(
     w = int(width or scene.film.width)
     h = int(height or scene.film.height)
     depth = int(scene.settings.max_depth if max_depth is None else max_depth)
-    cam = scene.camera
+    sensor = mitsuba_sensor(scene, w, h, aligned)
+    if sensor.look_at is not None:
+        origin, target, up = sensor.look_at
+        to_world = mi.ScalarTransform4f().look_at(origin=origin, target=target, up=up)
+    else:
+        to_world = mi.ScalarTransform4f(sensor.to_world.tolist())
     d: dict[str, Any] = {
         "type": "scene",
         "integrator": {"type": "volpath", "max_depth": depth + 1, "rr_depth": scene.settings.rr_depth + 1,
                        "hide_emitters": False},
         "sensor": {
             "type": "perspective",
-            "fov": float(cam.fov),
+            "fov": sensor.fov,
             "fov_axis": "y",
-            "to_world": mi.ScalarTransform4f().look_at(
-                origin=[float(x) for x in cam.eye], target=[float(x) for x in cam.target],
-                up=[float(x) for x in cam.up]),
+            **sensor.offsets(),
+            "to_world": to_world,
             "film": {"type": "hdrfilm", "width": w, "height": h, "pixel_format": "rgb",
                      "component_format": "float32", "rfilter": {"type": "box"}},
             "sampler": {"type": "independent"},

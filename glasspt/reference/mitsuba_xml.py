@@ -16,7 +16,7 @@ import numpy as np
 
 from ..io.atomic import atomic_path
 from ..scene.types import Scene
-from .mitsuba_scene import _material, triangle_groups
+from .mitsuba_scene import _material, mitsuba_sensor, triangle_groups
 
 __all__ = ["write_mitsuba_xml", "write_ply"]
 
@@ -88,12 +88,18 @@ def write_mitsuba_xml(scene: Scene, dest: str | Path, *, width: int | None = Non
     _add(integ, "max_depth", depth + 1)
     _add(integ, "rr_depth", scene.settings.rr_depth + 1)
     _add(integ, "hide_emitters", False)
-    cam = scene.camera
+    cam = mitsuba_sensor(scene, w, h, aligned)
     sensor = ET.SubElement(root, "sensor", type="perspective")
-    _add(sensor, "fov", float(cam.fov))
+    _add(sensor, "fov", cam.fov)
     _add(sensor, "fov_axis", "y")
+    for key, value in cam.offsets().items():
+        _add(sensor, key, value)
     tr = ET.SubElement(sensor, "transform", name="to_world")
-    ET.SubElement(tr, "lookat", origin=_numbers(cam.eye), target=_numbers(cam.target), up=_numbers(cam.up))
+    if cam.look_at is not None:
+        origin, target, up = cam.look_at
+        ET.SubElement(tr, "lookat", origin=_numbers(origin), target=_numbers(target), up=_numbers(up))
+    else:
+        ET.SubElement(tr, "matrix", value=" ".join(repr(float(x)) for x in cam.to_world.ravel()))
     _add(sensor, "sampler", {"type": "independent", "sample_count": int(spp or scene.settings.spp)})
     _add(sensor, "film", {"type": "hdrfilm", "width": w, "height": h, "pixel_format": "rgb",
                           "component_format": "float32", "rfilter": {"type": "box"}})

@@ -82,6 +82,7 @@ from glasspt.errors import ImageError, SceneError
 from glasspt.io.exr import read_exr_rgb
 
 from ..core.fields import MATERIAL_FIELDS, MATERIAL_TABLE, MaterialField
+from .camera import undistortion_failure
 from .gltf import GLTF_SUFFIXES, GltfContent, read_gltf
 from .meshes import load_mesh, rotation_matrix
 from .mitsuba_xml import read_mitsuba_xml
@@ -111,7 +112,9 @@ __all__ = ["load_scene", "parse_scene"]
 
 _TOP_KEYS = ("film", "camera", "render", "environment", "materials", "shapes")
 _FILM_KEYS = ("width", "height")
-_CAMERA_KEYS = ("eye", "target", "up", "fov")
+_LOOKAT_KEYS = ("eye", "target", "up", "fov")
+_CALIBRATED_KEYS = ("fx", "fy", "cx", "cy", "matrix", "R", "t", "dist", "width", "height")
+_ROTATION_TOL = 1e-4  # max |R R^T - I| of a calibrated camera's rotation (then made exact by SVD)
 _RENDER_KEYS = ("spp", "max_depth", "seed", "mis", "rr_depth", "ndf", "fresnel", "mesh_backend",
                 "light_select")
 _ENVIRONMENT_KEYS = ("file", "radiance", "scale", "rotate")
@@ -276,6 +279,9 @@ def _parallel(a: np.ndarray, b: np.ndarray) -> bool:
 
 def _parse_film(ck: _Checker, data: dict[str, Any]) -> Film:
     if "film" not in data:
+        size = _calibration_size(ck, data)
+        if size is not None:  # a calibrated camera's image size is the film's
+            return Film(width=size[0], height=size[1])
         raise ck.fail("film", "missing (required table with width and height)")
     t = ck.table(data["film"], "film", _FILM_KEYS)
     ck.require(t, "film", _FILM_KEYS)
@@ -285,10 +291,27 @@ def _parse_film(ck: _Checker, data: dict[str, Any]) -> Film:
     )
 
 
-def _parse_camera(ck: _Checker, data: dict[str, Any]) -> Camera:
+def _calibration_size(ck: _Checker, data: dict[str, Any]) -> tuple[int, int] | None:
+    """The ``[camera]`` table's ``width`` and ``height`` (both or neither), or None."""
+    t = data.get("camera")
+    if not isinstance(t, dict) or ("width" not in t and "height" not in t):
+        return None
+    ck.require(t, "camera", ("width", "height"))
+    return ck.integer(t["width"], "camera.width", ge=1), ck.integer(t["height"], "camera.height", ge=1)
+
+
+def _parse_camera(ck: _Checker, data: dict[str, Any], film: Film) -> Camera:
     if "camera" not in data:
-        raise ck.fail("camera", "missing (required table with eye, target, fov)")
-    t = ck.table(data["camera"], "camera", _CAMERA_KEYS)
+        raise ck.fail("camera", "missing (required table with eye, target, fov, or fx, fy, cx, cy and a pose)")
+    t = ck.table(data["camera"], "camera", _LOOKAT_KEYS + _CALIBRATED_KEYS)
+    calibrated = [k for k in _CALIBRATED_KEYS if k in t]
+    look_at = [k for k in _LOOKAT_KEYS if k in t]
+    if calibrated and look_at:
+        keys = ", ".join(look_at)
+        raise ck.fail(f"camera.{calibrated[0]}", f"a calibrated camera's key, mixed with the look-at key(s) {keys}: "
+                      "give either eye, target, up, fov or fx, fy, cx, cy and a pose")
+    if calibrated:
+        return _parse_calibrated_camera(ck, t, film)
     ck.require(t, "camera", ("eye", "target", "fov"))
     eye = ck.vec3(t["eye"], "camera.eye")
     target = ck.vec3(t["target"], "camera.target")
@@ -307,6 +330,75 @@ def _parse_camera(ck: _Checker, data: dict[str, Any]) -> Camera:
         up=up.astype(np.float32),
         fov=float(fov),
     )
+
+
+def _rows(ck: _Checker, value: Any, field: str, n: int) -> np.ndarray:
+    """``n`` rows of ``n`` numbers, float64."""
+    if not (isinstance(value, list) and len(value) == n and all(isinstance(r, list) and len(r) == n for r in value)):
+        raise ck.fail(field, f"must be {n} rows of {n} numbers (got {_describe(value)})")
+    return np.array([[ck.number(x, f"{field}[{i}][{j}]") for j, x in enumerate(r)] for i, r in enumerate(value)])
+
+
+def _rotation(ck: _Checker, r: np.ndarray, field: str, what: str) -> np.ndarray:
+    """``r`` checked to be a rotation within :data:`_ROTATION_TOL`, returned as the nearest one."""
+    off = float(np.max(np.abs(r @ r.T - np.eye(3))))
+    if not off <= _ROTATION_TOL:
+        raise ck.fail(field, f"{what}not a rotation (R R^T differs from I by {off:.1g})")
+    if not np.linalg.det(r) > 0:
+        raise ck.fail(field, f"{what}not a rotation (det R = {np.linalg.det(r):.3g}: a reflection)")
+    u, _, vt = np.linalg.svd(r)
+    return u @ vt
+
+
+def _parse_calibrated_camera(ck: _Checker, t: dict[str, Any], film: Film) -> Camera:
+    """A ``[camera]`` of intrinsics, pose and distortion (OpenCV's conventions; module doc)."""
+    ck.require(t, "camera", ("fx", "fy", "cx", "cy"))
+    fx = ck.real(t["fx"], "camera.fx", gt=0.0)
+    fy = ck.real(t["fy"], "camera.fy", gt=0.0)
+    cx = ck.number(t["cx"], "camera.cx")
+    cy = ck.number(t["cy"], "camera.cy")
+    if "matrix" in t:
+        for key in ("R", "t"):
+            if key in t:
+                raise ck.fail(f"camera.{key}", "give either matrix (camera-to-world) or R and t (world-to-camera)")
+        m = _rows(ck, t["matrix"], "camera.matrix", 4)
+        if not np.array_equal(m[3], [0.0, 0.0, 0.0, 1.0]):
+            got = ", ".join(f"{x:g}" for x in m[3])
+            raise ck.fail("camera.matrix", f"the last row must be [0, 0, 0, 1] (got [{got}])")
+        rot = _rotation(ck, m[:3, :3], "camera.matrix", "its upper-left 3x3 is ")
+        centre = m[:3, 3]
+    elif "R" in t or "t" in t:
+        ck.require(t, "camera", ("R", "t"))
+        rot_w2c = _rotation(ck, _rows(ck, t["R"], "camera.R", 3), "camera.R", "")
+        tvec = ck.vec3(t["t"], "camera.t")
+        rot, centre = rot_w2c.T, -rot_w2c.T @ tvec
+    else:
+        raise ck.fail("camera.matrix", "missing: a calibrated camera needs a pose, matrix (camera-to-world) "
+                      "or R and t (world-to-camera)")
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = rot, centre
+    if not np.all(np.isfinite(pose)):
+        raise ck.fail("camera.t" if "t" in t else "camera.matrix", "the camera's centre overflows")
+    dist = np.zeros(5)
+    if "dist" in t:
+        value = t["dist"]
+        if not isinstance(value, list):
+            raise ck.fail("camera.dist", "must be an array [k1, k2, p1, p2] or [k1, k2, p1, p2, k3] "
+                          f"(got {_describe(value)})")
+        if len(value) not in (4, 5):
+            raise ck.fail("camera.dist", f"must have 4 or 5 components, [k1, k2, p1, p2(, k3)] (got {len(value)})")
+        dist[: len(value)] = [ck.number(x, f"camera.dist[{i}]") for i, x in enumerate(value)]
+    size = _calibration_size(ck, {"camera": t})
+    if size is not None:
+        for key, own, theirs in (("width", size[0], film.width), ("height", size[1], film.height)):
+            if own != theirs:
+                raise ck.fail(f"camera.{key}", f"the calibration's image {key} must equal film.{key} "
+                              f"(got {own}, film {theirs}); leave [film] out to render at the camera's size")
+    width, height = size if size is not None else (film.width, film.height)
+    failure = undistortion_failure(fx, fy, cx, cy, dist, width, height)
+    if failure is not None:
+        raise ck.fail("camera.dist", failure)
+    return Camera(fx=fx, fy=fy, cx=cx, cy=cy, pose=pose, dist=dist, width=width, height=height)
 
 
 def _parse_render(ck: _Checker, data: dict[str, Any]) -> RenderSettings:
@@ -709,7 +801,8 @@ def _with_gltf_defaults(ck: _Checker, data: dict[str, Any], gltfs: dict[int, Glt
         if cam is None:
             raise ck.fail("camera", "missing: the glTF has no perspective camera and the TOML gives no [camera]")
         data["camera"] = cam
-    if "film" not in data:
+    cam_table = data["camera"]
+    if "film" not in data and not (isinstance(cam_table, dict) and ("width" in cam_table or "height" in cam_table)):
         aspect = first.aspect or 1.0
         data["film"] = {"width": max(1, round(_GLTF_FILM_HEIGHT * aspect)), "height": _GLTF_FILM_HEIGHT}
     render = dict(data.get("render", {})) if isinstance(data.get("render", {}), dict) else data.get("render")
@@ -736,7 +829,7 @@ def parse_scene(data: dict[str, Any], path: str | Path | None = None, gltf_direc
     gltfs = _read_gltfs(ck, data, base, direct=gltf_direct)
     data = _with_gltf_defaults(ck, data, gltfs)
     film = _parse_film(ck, data)
-    camera = _parse_camera(ck, data)
+    camera = _parse_camera(ck, data, film)
     settings = _parse_render(ck, data)
     materials = _parse_materials(ck, data, settings)
     spheres, quads, triangles, infos = _parse_shapes(ck, data, materials, base, gltfs)

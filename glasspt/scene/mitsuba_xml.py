@@ -8,7 +8,9 @@ the field, unless ``approximate``, which drops or rounds it and lists it in ``Sc
   scattering events: one less) and ``rr_depth`` likewise;
 - ``<sensor type="perspective">``: ``fov`` with ``fov_axis`` (x, the default, or y), a
   ``to_world`` transform (eye at its origin, looking down its +Z with +Y up), the ``hdrfilm``'s
-  width and height and the sampler's ``sample_count`` (spp);
+  width and height and the sampler's ``sample_count`` (spp); ``principal_point_offset_x`` /
+  ``_y`` other than 0 give a calibrated camera (``fx = fy``, ``cx = (0.5 - offset_x) W - 0.5``,
+  ``cy`` likewise, ``matrix`` the ``to_world`` with x and y negated), a look-at one otherwise;
 - BSDFs (top level with an ``id`` and ``<ref>``, or inside a shape; ``twosided`` around an
   opaque one is dropped, glasspt's opaque surfaces being two-sided): ``diffuse``
   (``reflectance``), ``roughconductor`` / ``conductor`` with ``material = "none"`` (F = 1 times
@@ -290,10 +292,17 @@ def _sensor(rd: _Reader, el: ET.Element, where: str, data: dict) -> None:
     elif axis != "y":
         raise rd.fail(f"{where}.fov_axis", f"{axis!r} is not supported (x or y)")
     m = p.get("to_world", np.eye(4))
-    eye = m[:3, 3]
-    forward = m[:3, :3] @ np.array([0.0, 0.0, 1.0])
-    data["camera"] = {"eye": eye.tolist(), "target": (eye + forward / np.linalg.norm(forward)).tolist(),
-                      "up": (m[:3, :3] @ np.array([0.0, 1.0, 0.0])).tolist(), "fov": fov}
+    ox, oy = float(p.get("principal_point_offset_x", 0.0)), float(p.get("principal_point_offset_y", 0.0))
+    if ox != 0 or oy != 0:  # an off-centre camera: glasspt's calibrated form
+        f = (h / 2.0) / math.tan(math.radians(fov) / 2.0)
+        pose = m @ np.diag([-1.0, -1.0, 1.0, 1.0])  # Mitsuba's camera axes (x left, y up) -> OpenCV's
+        data["camera"] = {"fx": f, "fy": f, "cx": (0.5 - ox) * w - 0.5, "cy": (0.5 - oy) * h - 0.5,
+                          "matrix": pose.tolist()}
+    else:
+        eye = m[:3, 3]
+        forward = m[:3, :3] @ np.array([0.0, 0.0, 1.0])
+        data["camera"] = {"eye": eye.tolist(), "target": (eye + forward / np.linalg.norm(forward)).tolist(),
+                          "up": (m[:3, :3] @ np.array([0.0, 1.0, 0.0])).tolist(), "fov": fov}
     data["film"] = {"width": w, "height": h}
     sampler = next((v[1] for v in p.values() if isinstance(v, tuple) and v[0] == "sampler"), None)
     if sampler is not None:

@@ -40,12 +40,42 @@ class Film:
 
 @dataclass(frozen=True)
 class Camera:
-    """Pinhole camera. ``fov`` is the full vertical field of view in degrees, in (0, 180)."""
+    """Pinhole camera, in one of two forms (the scene file's ``[camera]``, see
+    :mod:`glasspt.scene.loader` and ``docs/camera.md``).
 
-    eye: np.ndarray  # (3,)
-    target: np.ndarray  # (3,)
-    up: np.ndarray  # (3,)
-    fov: float
+    Look-at (``calibrated`` False): ``eye``, ``target``, ``up`` (float32 (3,)) and ``fov``, the
+    full vertical field of view in degrees, in (0, 180); square pixels, principal point at the
+    film's centre, at any film size.
+
+    Calibrated (``calibrated`` True, OpenCV's conventions): intrinsics ``fx``, ``fy``, ``cx``,
+    ``cy`` in pixels of a ``width`` x ``height`` image (pixel centres at integer coordinates,
+    (0, 0) the centre of the top-left pixel, x right, y down); ``pose`` the (4, 4) float64
+    camera-to-world matrix whose columns are the camera's x (right), y (down), z (forward, the
+    viewing direction) in world coordinates and its centre; ``dist`` Brown-Conrady ``[k1, k2,
+    p1, p2, k3]`` (float64 (5,), zeros when the file gives none). ``width``/``height`` are always
+    set for a calibrated camera (the file's, or the film's when it gives none); rendering at
+    another size rescales the intrinsics (:func:`glasspt.scene.camera.intrinsics`).
+
+    Both forms reduce to the same model (:mod:`glasspt.scene.camera`): intrinsics at a film
+    size, a camera-to-world pose and distortion coefficients.
+    """
+
+    eye: np.ndarray | None = None  # (3,)
+    target: np.ndarray | None = None  # (3,)
+    up: np.ndarray | None = None  # (3,)
+    fov: float | None = None
+    fx: float | None = None
+    fy: float | None = None
+    cx: float | None = None
+    cy: float | None = None
+    pose: np.ndarray | None = None  # (4, 4) camera-to-world, OpenCV camera axes
+    dist: np.ndarray | None = None  # (5,) k1, k2, p1, p2, k3
+    width: int | None = None  # the calibration's image size (calibrated cameras)
+    height: int | None = None
+
+    @property
+    def calibrated(self) -> bool:
+        return self.fx is not None
 
 
 @dataclass(frozen=True)
