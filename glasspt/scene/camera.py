@@ -216,7 +216,8 @@ def undistortion_failure(fx: float, fy: float, cx: float, cy: float, dist: Any, 
     i = int(np.argmax(bad))
     where = f"at pixel ({u[i]:g}, {v[i]:g}) of the {width}x{height} image"
     if np.isfinite(err[i]) and err[i] <= _UNDISTORT_TOLERANCE_PX:
-        return f"the lens model folds over {where} (its Jacobian's determinant is {det[i]:.2g}): not invertible there"
+        return (f"the distortion is not invertible over the image: the lens model folds over {where} "
+                f"(its Jacobian's determinant is {det[i]:.2g})")
     shown = f"{err[i]:.3g} px" if np.isfinite(err[i]) else "not finite"
-    return (f"its inverse does not converge {where} (reprojection error {shown} after {iterations} "
-            "Newton steps): the lens model is not invertible there")
+    return (f"the distortion is not invertible over the image: its inverse does not converge {where} "
+            f"(reprojection error {shown} after {iterations} Newton steps)")

@@ -21,8 +21,10 @@ from glasspt.errors import SceneError, UsageError
 from glasspt.io.atomic import atomic_path
 
 from .gltf import SMOOTH_ALPHA, material_names
+from .types import Camera
 
-__all__ = ["GLTF_WRITABLE_FIELDS", "gltf_material_indices", "to_toml", "write_gltf_values", "write_toml_values"]
+__all__ = ["GLTF_WRITABLE_FIELDS", "camera_table", "gltf_material_indices", "to_toml", "write_gltf_values",
+           "write_toml_values"]
 
 GLTF_WRITABLE_FIELDS = ("ior", "Kt", "alpha", "Kd", "emission")
 _BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
@@ -73,6 +75,25 @@ def to_toml(data: dict[str, Any]) -> str:
 
 def _is_table_array(v: Any) -> bool:
     return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
+
+
+def camera_table(camera: Camera) -> dict[str, Any]:
+    """The scene file's ``[camera]`` table of ``camera``, which loads back into the same camera:
+    eye, target, up, fov for a look-at camera; fx, fy, cx, cy, matrix (camera-to-world, 4 rows of
+    4), dist (when not zero), width and height for a calibrated one (numbers written exactly)."""
+    if not camera.calibrated:
+        assert camera.eye is not None and camera.target is not None and camera.up is not None
+        return {"eye": [float(x) for x in camera.eye], "target": [float(x) for x in camera.target],
+                "up": [float(x) for x in camera.up], "fov": float(camera.fov or 0.0)}
+    assert camera.pose is not None
+    t: dict[str, Any] = {"fx": float(camera.fx or 0.0), "fy": float(camera.fy or 0.0), "cx": float(camera.cx or 0.0),
+                         "cy": float(camera.cy or 0.0),
+                         "matrix": np.asarray(camera.pose, np.float64).tolist()}
+    if camera.dist is not None and np.any(np.asarray(camera.dist) != 0):
+        t["dist"] = np.asarray(camera.dist, np.float64).tolist()
+    if camera.width is not None and camera.height is not None:
+        t["width"], t["height"] = int(camera.width), int(camera.height)
+    return t
 
 
 def write_toml_values(source: str | Path, dest: str | Path, values: dict[str, dict[str, Any]]) -> Path:

@@ -339,13 +339,20 @@ def _rows(ck: _Checker, value: Any, field: str, n: int) -> np.ndarray:
     return np.array([[ck.number(x, f"{field}[{i}][{j}]") for j, x in enumerate(r)] for i, r in enumerate(value)])
 
 
+def _short(x: float) -> str:
+    """``x`` to one significant digit, exponent unpadded: 3e-2."""
+    return f"{x:.0e}".replace("e-0", "e-").replace("e+0", "e+")
+
+
 def _rotation(ck: _Checker, r: np.ndarray, field: str, what: str) -> np.ndarray:
     """``r`` checked to be a rotation within :data:`_ROTATION_TOL`, returned as the nearest one."""
     off = float(np.max(np.abs(r @ r.T - np.eye(3))))
     if not off <= _ROTATION_TOL:
-        raise ck.fail(field, f"{what}not a rotation (R R^T differs from I by {off:.1g})")
+        raise ck.fail(field, f"{what}not a rotation (R R^T differs from I by {_short(off)})")
     if not np.linalg.det(r) > 0:
         raise ck.fail(field, f"{what}not a rotation (det R = {np.linalg.det(r):.3g}: a reflection)")
+    if off <= 1e-12:  # a rotation to float64 rounding: kept as given (a written pose reads back exactly)
+        return r
     u, _, vt = np.linalg.svd(r)
     return u @ vt
 
