@@ -48,17 +48,17 @@ UNDISTORT_ITERATIONS = 6
 """Newton steps of the undistortion (the inverse of :func:`distort`), a fixed number so that the
 jitted primary ray has no data-dependent loop. Measured over a 640x480 image (161 x 121 points
 from corner to corner, principal point 7 px off centre) with k1 = -0.3, k2 = 0.1, p1 = p2 =
-1e-3 (and k3 = -0.02, and k1 = 0.2, k2 = -0.05), for f = 500 px (the corners at a normalised
-radius of 0.82), 350 px (1.17) and 300 px (1.36), the reprojection error in float64 after 3, 4
-and 5 steps is at most 1e-1, 3e-5 and 3e-12 px, and in float32 every case is at its rounding
-floor (~1e-4 px) after 5 (k3 = -0.02 at 350 and 300 px is not invertible over the image: the
-lens model folds over before the corners). Six steps leave a margin of one for stronger lenses; the loader
-refuses a distortion that is not inverted to 1e-3 px over the image in this many steps (see
-:func:`undistortion_failure`). OpenCV's fixed-point iteration (x = (x_d - tangential) / radial)
-needs 20 or more steps for the same cases and does not converge at all for the widest one,
-hence Newton's method. Starting at the distorted point, Newton's iterates for a barrel
-distortion (k1 < 0: the radial map concave) approach the root from inside and so stay on the
-branch before the map folds over."""
+1e-3 (and with k3 = -0.02, and k1 = 0.2, k2 = -0.05 instead), for f = 500 px (the corners at a
+normalised radius of 0.82), 350 px (1.17) and 300 px (1.36): the reprojection error in float64
+after 3, 4 and 5 steps is at most 1e-1, 3e-5 and 3e-12 px, and in float32 every case is at its
+rounding floor (~1e-4 px) after 5 (k3 = -0.02 at 350 and 300 px is not invertible over the
+image: the lens model folds over before the corners). The sixth step is a margin for stronger
+lenses; the loader refuses a distortion that six steps do not invert to 1e-3 px over the image
+(:func:`undistortion_failure`). OpenCV's fixed-point iteration (``cv2.undistortPoints``: x =
+(x_d - tangential) / radial) leaves 0.1 px (500 px) and 3.7 px (350 px) after its default 5
+steps, needs 20 to 50, and does not converge at 300 px: hence Newton's method. Started at the
+distorted point, Newton's iterates for a barrel distortion (k1 < 0: the radial map concave)
+approach the root from inside and so stay on the branch before the map folds over."""
 
 _UNDISTORT_TOLERANCE_PX = 1e-3  # reprojection error a distortion must be inverted to (loader check)
 _DET_EPS = 1e-12  # a Newton step with a Jacobian determinant below this is not taken

@@ -2,15 +2,36 @@
 
 File format (every key listed; any other key, anywhere, is an error)::
 
-    [film]                       # required
+    [film]                       # required (unless [camera] gives width and height)
     width = 256                  # positive integers (pixels)
     height = 256
 
-    [camera]                     # required
+    [camera]                     # required: a look-at camera ...
     eye = [0, 1, 3.4]            # position, scene units
     target = [0, 1, 0]           # a point looked at (not equal to eye)
     up = [0, 1, 0]               # optional, default [0, 1, 0]; not parallel to target - eye
     fov = 40.0                   # full vertical field of view, degrees, in (0, 180)
+
+    [camera]                     # ... or a calibrated one (OpenCV's conventions; no look-at key)
+    fx = 500.0                   # focal lengths in pixels, > 0
+    fy = 500.0
+    cx = 319.5                   # principal point in pixels: (0, 0) is the centre of the
+    cy = 239.5                   # top-left pixel, x right, y down
+    matrix = [[1, 0, 0, 0], [0, -1, 0, 1], [0, 0, -1, 3.4], [0, 0, 0, 1]]
+                                 # camera-to-world, 4 rows of 4: columns the camera's x (right),
+                                 # y (down), z (forward) in world coordinates and its centre;
+                                 # the 3x3 a rotation (within 1e-4, then made exact), last row
+                                 # 0 0 0 1; or instead OpenCV's world-to-camera pose:
+    # R = [[1, 0, 0], [0, -1, 0], [0, 0, -1]]   # 3 rows of 3, a rotation: X_cam = R X_world + t
+    # t = [0, 1, 3.4]
+    dist = [-0.3, 0.1, 0.001, 0.001]  # optional Brown-Conrady [k1, k2, p1, p2] or [k1, k2, p1,
+                                 # p2, k3] (OpenCV's order); it must be invertible over the image
+    width = 640                  # optional: the calibration's image size (both or neither); the
+    height = 480                 # film's size when [film] is absent, else it must equal it
+
+A calibrated camera's intrinsics are in pixels of its image (``width`` x ``height``, or the
+film's when not given); rendering at another size (``--width``/``--height``) rescales them (see
+:mod:`glasspt.scene.camera` and ``docs/camera.md``).
 
     [render]                     # optional, as is every key in it (defaults: RenderSettings)
     spp = 16                     # samples per pixel, >= 1
