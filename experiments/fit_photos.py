@@ -111,7 +111,7 @@ def main() -> None:
     cams = [None] + [camera_file(args.scene, k, c) for k, c in enumerate(CAMERAS[args.scene][:args.views - 1])]
     photos = []
     for k, cam in enumerate(cams):
-        r = base if cam is None else base.with_cameras([glasspt.scene.load_camera(cam)])
+        r = base if cam is None else base.with_cameras([glasspt.scene.load_camera(cam, scene.film)])
         clean = clean_view(r, m.index(material), args.target_spp, args.roi_target_spp,
                            f"{args.scene}_{args.size}_view{k}", 1000 + 17 * k)
         path = CACHE / f"photos_{args.scene}_{args.size}_view{k}_{args.photons:g}_{args.read_noise:g}.png"

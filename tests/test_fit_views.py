@@ -21,6 +21,9 @@ from glasspt.inverse.weighting import noise_weights
 from glasspt.params import parse_params
 
 SIDE_CAMERA = "[camera]\neye = [0.8, 1.3, 2.9]\ntarget = [0.0, 1.0, 0.0]\nfov = 30.0\n"
+# OpenCV-calibrated, looking down -z from (0, 1, 3): R = diag(1, -1, -1), t = -R C
+WIDE_CAMERA = ("[camera]\nfx = 30.0\nfy = 30.0\ncx = 15.5\ncy = 7.5\nwidth = 32\nheight = 16\n"
+               "R = [[1, 0, 0], [0, -1, 0], [0, 0, -1]]\nt = [0, 1, 3]\n")
 
 
 @pytest.fixture()
@@ -37,12 +40,17 @@ def small(scene_file):
     return scene, side, Renderer(scene, rr_depth=scene.settings.max_depth + 1)
 
 
-def test_a_stacked_frame_gives_each_view_its_own_camera_ray(small):
-    """Pixel id v * npix + p of the stacked views is pixel p of view v, exactly."""
+def test_a_stacked_frame_gives_each_view_its_own_camera_ray(small, tmp_path):
+    """Pixel id v * npix + p of the stacked views is pixel p of view v, exactly (look-at and
+    calibrated cameras alike)."""
     scene, side, r = small
+    (tmp_path / "wide.toml").write_text(WIDE_CAMERA)
+    calibrated = glasspt.scene.load_camera(tmp_path / "wide.toml", scene.film)
+    assert calibrated.calibrated
     w, h = r.width, r.height
-    frames = [camera_frame(c, w, h) for c in (scene.camera, side)]
-    stacked = r.with_cameras([scene.camera, side]).frame
+    cameras = (scene.camera, side, calibrated)
+    frames = [camera_frame(c, w, h) for c in cameras]
+    stacked = r.with_cameras(list(cameras)).frame
     jitter = jnp.asarray([0.25, 0.75], jnp.float32)
     for v, frame in enumerate(frames):
         for p in (0, 17, w * h - 1):
@@ -50,7 +58,7 @@ def test_a_stacked_frame_gives_each_view_its_own_camera_ray(small):
             o2, d2 = primary_ray(frame, jnp.int32(p % w), jnp.int32(p // w), jitter, w, h)
             np.testing.assert_array_equal(np.asarray(o1), np.asarray(o2))
             np.testing.assert_array_equal(np.asarray(d1), np.asarray(d2))
-    assert not np.allclose(np.asarray(frames[0].eye), np.asarray(frames[1].eye))
+    assert not np.allclose(np.asarray(frames[0].origin), np.asarray(frames[1].origin))
 
 
 def test_gain_columns_are_the_model_image_of_their_view_and_channel(small):
@@ -129,7 +137,7 @@ def test_two_views_with_gains_recover_the_absorption_and_the_gains(scene_file, t
     r = Renderer(scene)
     gains = np.array([[1.7, 1.4, 0.9], [1.2, 1.0, 0.8]], np.float32)
     t1, _ = r.render(4096, seed=12345)
-    t2, _ = r.with_cameras([glasspt.scene.load_camera(cam_file)]).render(4096, seed=777)
+    t2, _ = r.with_cameras([glasspt.scene.load_camera(cam_file, scene.film)]).render(4096, seed=777)
     out = tmp_path / "fit"
     res = glasspt.fit(scene, t1 * gains[0], ["glass.Kt"], views=[glasspt.View(cam_file, t2 * gains[1])],
                       fit_gain=True, init={"glass.Kt": 0.5}, step_paths=64 * 329 * 2, seed=0, out_dir=out)
@@ -152,6 +160,7 @@ def test_two_views_with_gains_recover_the_absorption_and_the_gains(scene_file, t
     ("mask_without_target", "--mask: belongs to --target"),
     ("mixed_channels", "every view's target must be RGB, or every one luminance"),
     ("view_size", "target is 8x16 but the fit renders 16x16"),
+    ("view_aspect", "view wide: its camera is calibrated for 32x16 images but the fit renders 16x16"),
 ])
 def test_bad_view_and_gain_inputs_are_one_line_errors(case, words, scene_file, tmp_path, capsys):
     rgb_file = write_raw(tmp_path / "rgb.exr", {c: np.full((16, 16), 0.5, np.float32) for c in "RGB"})
@@ -159,6 +168,8 @@ def test_bad_view_and_gain_inputs_are_one_line_errors(case, words, scene_file, t
     small_file = write_raw(tmp_path / "small.exr", {c: np.full((16, 8), 0.5, np.float32) for c in "RGB"})
     cam = tmp_path / "side.toml"
     cam.write_text(SIDE_CAMERA)
+    wide = tmp_path / "wide.toml"
+    wide.write_text(WIDE_CAMERA)
     base = ["fit", str(scene_file), "--fit", "glass.Kt", "--out", str(tmp_path / "out")]
     args = {
         "no_target": [],
@@ -170,6 +181,7 @@ def test_bad_view_and_gain_inputs_are_one_line_errors(case, words, scene_file, t
         "mask_without_target": ["--view", f"{cam}:{rgb_file}", "--mask", str(rgb_file)],
         "mixed_channels": ["--target", str(rgb_file), "--view", f"{cam}:{y_file}"],
         "view_size": ["--target", str(rgb_file), "--view", f"{cam}:{small_file}"],
+        "view_aspect": ["--target", str(rgb_file), "--view", f"{wide}:{rgb_file}"],
     }[case]
     code, err = run_cli(base + args, capsys)
     assert code == 2

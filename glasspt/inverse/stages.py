@@ -26,7 +26,7 @@ from .pixels import PixelData, draw
 from .problem import PixelModel
 from .result import FitResult
 from .seeds import Stream, rng_of, seed_of
-from .views import View, gain_names, resolve_cameras
+from .views import View, check_sizes, gain_names, resolve_cameras
 from .weighting import noise_weights, render_all
 
 if TYPE_CHECKING:
@@ -164,6 +164,7 @@ def prepare(scene: Scene, views: list[View], fit: list[str], init: Mapping | Non
     base = Renderer(scene, width=width, height=height, max_depth=depth, backend=backend, rr_depth=depth + 1,
                     devices=devices)
     cameras, view_names = resolve_cameras(views, scene)
+    check_sizes(cameras, view_names, base.width, base.height)
     view_renderers = [base if v.camera is None else base.with_cameras([c]) for v, c in zip(views, cameras)]
     targets = [_target_of(v.target, base.width, base.height, config) for v in views]
     channels = {t.pixels.shape[-1] for t in targets}

@@ -55,13 +55,24 @@ def resolve_cameras(views: list[View], scene: Scene) -> tuple[list[Camera], list
             cameras.append(v.camera)
             base = v.name or f"view{len(names)}"
         else:
-            cameras.append(load_camera(v.camera))
+            cameras.append(load_camera(v.camera, scene.film))
             base = v.name or Path(v.camera).stem
         name, k = base, 2
         while name in names:
             name, k = f"{base}_{k}", k + 1
         names.append(name)
     return cameras, names
+
+
+def check_sizes(cameras: list[Camera], names: list[str], width: int, height: int) -> None:
+    """A calibrated view camera must have the aspect ratio of the film the fit renders (its
+    intrinsics are rescaled to that film, as for a resampled photograph)."""
+    for cam, name in zip(cameras, names, strict=True):
+        if cam.calibrated and cam.width is not None and cam.height is not None \
+                and abs(cam.width * height - cam.height * width) > 0:
+            raise UsageError(f"view {name}: its camera is calibrated for {cam.width}x{cam.height} images but the "
+                             f"fit renders {width}x{height} (another aspect ratio; give the target at the camera's "
+                             "size, or --width/--height in its proportions)")
 
 
 def gain_names(view_names: list[str]) -> list[str]:
