@@ -12,6 +12,7 @@ import pytest
 from test_fit import SCENE, run_cli, write_raw
 
 import glasspt
+import glasspt.cli
 from glasspt.integrator.camera import camera_frame, primary_ray, view_ray
 from glasspt.integrator.render import Renderer
 from glasspt.inverse.pixels import PixelData
@@ -191,3 +192,32 @@ def test_bad_view_and_gain_inputs_are_one_line_errors(case, words, scene_file, t
         assert "none.toml" in err
     if case == "view_size":
         assert str(small_file) in err
+
+
+def test_cli_fits_two_png_views_with_gains_and_a_noise_model(scene_file, tmp_path, capsys):
+    """The command line end to end on 16-bit sRGB PNG photographs of two views: --view,
+    --fit-gain and --target-noise reach the fit, and the report names every view's entries and
+    images (a short loop: this checks the wiring, not the accuracy)."""
+    import json
+
+    from glasspt.io.png import write_png16
+
+    scene = glasspt.load_scene(scene_file)
+    cam = tmp_path / "side.toml"
+    cam.write_text(SIDE_CAMERA)
+    r = Renderer(scene)
+    for name, rv in (("front", r), ("side", r.with_cameras([glasspt.scene.load_camera(cam, scene.film)]))):
+        img, _ = rv.render(64, seed=5)
+        write_png16(tmp_path / f"{name}.png", np.clip(img * np.array([0.5, 0.4, 0.3]), 0.0, 1.0))
+    out = tmp_path / "fit"
+    code = glasspt.cli.main(["fit", str(scene_file), "--fit", "glass.Kt", "--target", str(tmp_path / "front.png"),
+                             "--view", f"{cam}:{tmp_path / 'side.png'}", "--fit-gain", "--target-noise", "1e-4,1e-6",
+                             "--step-paths", "20000", "--average", "2", "--max-steps", "6", "--out", str(out)])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["views"] == ["scene", "side"] and summary["gain_entries"] == 6
+    assert list(summary["parameters"])[3:] == [f"{v}.gain[{c}]" for v in ("scene", "side") for c in range(3)]
+    assert summary["settings"]["target_noise"] == [1e-4, 1e-6]
+    for name in ("fitted_scene.exr", "fitted_side.png", "residual_scene.png", "residual_side.exr"):
+        assert (out / name).is_file(), name

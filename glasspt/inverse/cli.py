@@ -157,7 +157,9 @@ def cmd_fit(args: argparse.Namespace) -> int:
           f"{len(res.iterations)} loop steps ({res.stop_reason}); {res.paths / 1e6:.1f}M paths in {res.wall_s:.1f} s")
     print(f"loss {res.loss:.6g} over the averaged steps, {res.check_loss:.6g} at the estimate with a fresh seed "
           f"at {res.check_spp} spp")
-    print(f"wrote {out}/ (summary.json, history.json, convergence.png, fitted.exr/png, residual.exr/png)")
+    images = "fitted_VIEW.exr/png, residual_VIEW.exr/png" if len(res.view_names) > 1 else \
+        "fitted.exr/png, residual.exr/png"
+    print(f"wrote {out}/ (summary.json, history.json, convergence.png, {images})")
     if args.write_scene:
         print(f"wrote {write_toml_values(args.scene, args.write_scene, res.material_values())}")
     if args.write_gltf:

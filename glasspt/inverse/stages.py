@@ -52,11 +52,6 @@ class Setup:
     scan_positions: dict[int, np.ndarray]  # ior entry -> data rows of the pixels its material reaches
     gain_entries: int = 0  # the last entries of theta are the views' gains (3 per view)
 
-    @property
-    def target(self) -> Target:
-        """The first view's target."""
-        return self.targets[0]
-
 
 def _as_items(d: Mapping | None) -> list[str]:
     out = []
