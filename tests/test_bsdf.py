@@ -101,7 +101,12 @@ def test_sampled_pdf_equals_pdf_function(cfg, inside):
     # is steep, that moves the reflection probability by up to a few 1e-4 (measured 3.4e-4).
     np.testing.assert_allclose(np.asarray(p)[ok], np.asarray(p2)[ok], rtol=1e-3)
     f2 = np.asarray(_eval_batch(v, mat, d))
-    np.testing.assert_allclose(np.asarray(f)[ok], f2[ok], rtol=1e-4, atol=1e-7)  # float32 rounding (3e-5 seen)
+    # f as well, within float32 rounding; refractions that leave the glass at grazing angles are
+    # ill-conditioned (f at the same direction in float32 is off float64's by up to 7.5e-4 in
+    # this batch), and how XLA fuses a graph decides its rounding: since the sampler's graph
+    # grew (index-matched glass) it and evaluate() are 1e-3 apart at three samples of 20000.
+    np.testing.assert_allclose(np.asarray(f)[ok], f2[ok], rtol=2e-3, atol=1e-7)
+    assert np.mean(np.abs(np.asarray(f)[ok] - f2[ok]) > 1e-7 + 1e-4 * np.abs(f2[ok])) < 1e-3
 
 
 @pytest.mark.parametrize("kind", ["phong", "beckmann", "ggx"])

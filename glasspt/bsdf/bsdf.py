@@ -37,6 +37,18 @@ single pair of unit directions (vmap them for batches). Conventions:
   transmission lobe reflects about m. The sampler, pdf and eval make that same test.
 - Sampled directions are *attached*: they are differentiable functions of ``alpha`` and ``ior``
   (reparameterised sampling), so derivatives of f/pdf include the motion of the direction.
+- Index-matched glass, ``|ior - 1|`` below :data:`glasspt.bsdf.eta.INDEX_MATCHED` (1e-3; ``ior``
+  = 1 included): its refraction lobe is a spike around ``-v`` whose half vector cannot be
+  recovered from (v, l) in float32 (see there), so it is treated as a *delta* lobe, found by
+  sampling only. :func:`evaluate` and :func:`pdf` give it nothing (reflection and TIR stay as
+  they are). :func:`sample` refracts v through its sampled m as always (the direction is the
+  model's own, off ``-v`` by ``~|ior - 1| tan(theta_m)``), and returns ``Sample.delta`` True
+  with ``pdf`` the lobe's discrete probability and ``f`` such that ``f |l.n| / pdf`` is the
+  refraction's weight ``(1 - F) G |v.m| eta_v^2 / (|n.v| (m.n) eta_l^2 w_t)``, the microfacet
+  formulas' ratio with D and the Jacobian cancelled, all at m (the same estimator as the
+  general formulas, without their 1e16 / 1e16). The integrator gives emission found through a
+  delta sample the full MIS weight (light sampling cannot find it). Above the threshold nothing
+  changes: ordinary glass renders to the same bits.
 """
 
 from __future__ import annotations
@@ -51,7 +63,7 @@ from jax import Array
 from ..mathutil import dot, max3, mean3, normalize, reflect, safe_div, safe_sqrt, to_world
 from . import fresnel as fr
 from . import ndf
-from .eta import compute_eta
+from .eta import compute_eta, index_matched
 
 DIFFUSE, REFLECT, TRANSMIT = 0, 1, 2
 
@@ -106,6 +118,10 @@ class Sample(NamedTuple):
     # radiance-mode transport scales a path's throughput in crossing the surface, which pbrt-v4's
     # etaScale accumulates for Russian roulette
     eta_scale: Array
+    # () bool: a refraction through index-matched glass, a delta lobe (see the module doc):
+    # ``pdf`` is the lobe's discrete probability, not a density, and light sampling cannot
+    # reach l, so emission found along it takes the whole MIS weight
+    delta: Array
 
 
 class _Frame(NamedTuple):
@@ -115,13 +131,15 @@ class _Frame(NamedTuple):
     eta_l: Array
     dielectric: Array  # bool
     fresnel: Array | int  # the material's Fresnel model (index into BsdfConfig.fresnel)
+    matched: Array  # bool: an index-matched dielectric, whose refraction lobe is a delta
 
 
 def _frame(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial) -> _Frame:
     ns = jnp.where(dot(ns, ng) < 0.0, -ns, ns)
     side = jnp.where(dot(v, ng) > 0.0, 1.0, -1.0)
     eta_v, eta_l = compute_eta(v, ng, mat.ior)
-    return _Frame(ns * side, side, eta_v, eta_l, max3(mat.Kt) > 0.0, mat.fresnel)
+    dielectric = max3(mat.Kt) > 0.0
+    return _Frame(ns * side, side, eta_v, eta_l, dielectric, mat.fresnel, dielectric & index_matched(mat.ior))
 
 
 def _dielectric_f(cos_v: Array, fr_: _Frame, cfg: BsdfConfig) -> Array:
@@ -209,7 +227,7 @@ class _Geometry(NamedTuple):
     same_side: Array  # l on V's side of the geometric surface
     reflect_ok: Array  # l on V's side of both normals
     h: Array  # reflection half vector
-    transmit_ok: Array  # l on the far side, dielectric, valid generalised half vector
+    transmit_ok: Array  # l on the far side, dielectric not index-matched, valid generalised half vector
     ht: Array  # transmission half vector, on V's side
     vh_t: Array
     lh_t: Array
@@ -222,15 +240,18 @@ def _geometry(v: Array, l: Array, ng: Array, fm: _Frame) -> _Geometry:
     same_side = dot(l, ng) * fm.side > 0.0
     reflect_ok = same_side & (cos_v > 0.0) & (cos_l > 0.0)
     h = normalize(v + l)
-    ht = normalize(fm.eta_v * v + fm.eta_l * l)
+    # Index-matched: no generalised half vector (the delta lobe is not evaluated); n stands in,
+    # so that neither the value nor a derivative sees the normalisation of a ~1e-8 vector.
+    ht = normalize(jnp.where(fm.matched, fm.n, fm.eta_v * v + fm.eta_l * l))
     ht = jnp.where(dot(ht, fm.n) < 0.0, -ht, ht)
     vh = dot(v, ht)
     lh = dot(l, ht)
     not_tir = fr.cos_transmitted_sq(vh, fm.eta_v, fm.eta_l) >= 0.0
     transmit_ok = (
-        (~same_side) & fm.dielectric & (cos_v > 0.0) & (cos_l < 0.0) & (vh > 0.0) & (lh < 0.0) & not_tir
+        (~same_side) & fm.dielectric & ~fm.matched & (cos_v > 0.0) & (cos_l < 0.0) & (vh > 0.0) & (lh < 0.0)
+        & not_tir
     )
-    denom = (fm.eta_l * lh + fm.eta_v * vh) ** 2
+    denom = jnp.where(fm.matched, 1.0, (fm.eta_l * lh + fm.eta_v * vh) ** 2)
     return _Geometry(cos_v, cos_l, same_side, reflect_ok, h, transmit_ok, ht, vh, lh, denom)
 
 
@@ -315,7 +336,9 @@ def sample(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial, u: Array, cfg: 
     the direction.
     Returns l with f(v, l) and the mixture pdf, so that
     f |l.ns| / pdf is the path throughput weight. pdf == 0 marks a sample to discard (l under the
-    surface, a back-facing microfacet, or a material that scatters nothing).
+    surface, a back-facing microfacet, or a material that scatters nothing). A refraction through
+    index-matched glass is a delta sample (``Sample.delta``; see the module doc): its f and pdf
+    are those of a delta lobe, and :func:`pdf` / :func:`evaluate` do not see it.
     """
     fm = _frame(v, ng, ns, mat)
     phi = 2.0 * math.pi * u[2]
@@ -348,10 +371,35 @@ def sample(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial, u: Array, cfg: 
     # crossed over (possible through steep microfacets) is discarded, never re-labelled.
     refracted = (lobe == TRANSMIT) & (radicand >= 0.0)
     side_ok = jnp.where(refracted, g.transmit_ok, g.reflect_ok)
+    # Index-matched refraction: a delta lobe, its weight formed at m (see the module doc).
+    delta = fm.matched & refracted
+    lm = dot(l, m)
+    f_delta, delta_ok = _delta_refraction(v, l, m, vm, lm, fm, mat, cfg, g)
+    f = jnp.where(delta, f_delta, f)
+    p = jnp.where(delta, w[2], p)
+    side_ok = jnp.where(delta, delta_ok, side_ok)
     valid = (w[0] + w[1] + w[2] > 0.0) & ((lobe == DIFFUSE) | (vm > 0.0)) & side_ok & (p > 0.0)
     branch = fm.n[2] >= 0.0
     structure = (lobe + 3 * refracted.astype(jnp.int32) + 6 * valid.astype(jnp.int32)
                  + 12 * branch.astype(jnp.int32))
     eta_scale = jnp.where(refracted & valid, jax.lax.stop_gradient((fm.eta_l / fm.eta_v) ** 2), 1.0)
     return Sample(l, jnp.where(valid, f, 0.0), jnp.where(valid, p, 0.0), lobe.astype(jnp.int32),
-                  structure.astype(jnp.int32), w, eta_scale)
+                  structure.astype(jnp.int32), w, eta_scale, delta & valid)
+
+
+def _delta_refraction(v: Array, l: Array, m: Array, vm: Array, lm: Array, fm: _Frame, mat: SurfaceMaterial,
+                      cfg: BsdfConfig, g: _Geometry) -> tuple[Array, Array]:
+    """The value f (3,) of a refraction of v through microfacet m into l, as a delta sample whose
+    pdf is its lobe's probability: ``(1 - F) G |v.m| eta_v^2 / (|n.v| |n.l| (m.n) eta_l^2)``,
+    which is the general BTDF / pdf ratio (D and the refraction Jacobian cancel) times that
+    probability, all at the sampled m; and whether l is a valid refraction (far side, m seen
+    from the front by v and from the back by l)."""
+    cos_v = jnp.where(g.cos_v > 1e-7, g.cos_v, 1e-7)
+    abs_cos_l = jnp.maximum(jnp.abs(g.cos_l), 1e-7)
+    g_m = (ndf.smith_g1(g.cos_v, vm, mat.alpha, cfg.ndf, mat.ndf)
+           * ndf.smith_g1(g.cos_l, lm, mat.alpha, cfg.ndf, mat.ndf))
+    one_minus_f = 1.0 - _dielectric_f(vm, fm, cfg)
+    num = one_minus_f * g_m * vm * (fm.eta_v / fm.eta_l) ** 2
+    f = safe_div(num, abs_cos_l * cos_v * dot(m, fm.n))
+    ok = (~g.same_side) & fm.dielectric & (g.cos_v > 0.0) & (g.cos_l < 0.0) & (vm > 0.0) & (lm < 0.0)
+    return jnp.broadcast_to(f, (3,)), ok

@@ -168,7 +168,7 @@ class PathState(NamedTuple):
     radiance: Array
     alive: Array
     prev_p: Array
-    prev_pdf: Array
+    prev_pdf: Array  # the BSDF sample's pdf (the largest float32 for a delta sample, Sample.delta)
     signature: Array  # () uint32 hash of the path's discrete structure so far
     # (2, 3) lobe probabilities used at the last vertex (zero before the first): those the BSDF
     # sample was chosen with, and those of the light sample's MIS pdf
@@ -317,7 +317,10 @@ def bounce(
     touched = s.touched
     if touch_mask is not None:
         touched = touched | (s.alive & hit.found & touch_mask[hit.material])
-    return PathState(o, d, beta, radiance, alive, hit.p, smp.pdf, signature, used_w, touched, eta_scale)
+    # A delta sample (refraction through index-matched glass) has no density that light sampling
+    # could share: the emission its ray finds takes the whole MIS weight (pdf as the largest float).
+    prev_pdf = jnp.where(smp.delta, _PDF_MAX, smp.pdf)
+    return PathState(o, d, beta, radiance, alive, hit.p, prev_pdf, signature, used_w, touched, eta_scale)
 
 
 def trace(
