@@ -78,13 +78,13 @@ def test_soak_vertex_is_finite_in_every_field(field, monkeypatch):
                     for name, x in zip(FIELDS, tuple(_material(**SOAK_MAT))[:5], strict=True))
     v, n, u = (jnp.asarray(x, jnp.float32) for x in (SOAK_V, SOAK_N, SOAK_U))
     mat = _material(**SOAK_MAT)
-    results = []
-    for fn in (jax.jit(partial(_sample_jvp, cfg=BsdfConfig())), partial(_sample_jvp, cfg=BsdfConfig())):
+    results, deltas = [], []
+    for fn in (partial(_sample_jvp, cfg=BsdfConfig()), jax.jit(partial(_sample_jvp, cfg=BsdfConfig()))):
         (wo, f, p, w), tan, s = fn(v, n, u, mat, tangent)
         assert int(s.lobe) == TRANSMIT
         assert _finite((wo, f, p, w)) and _finite(tan), (field, tan)
         assert float(p) > 0.0, "the refraction is lost"
-        assert bool(s.delta)
+        deltas.append(bool(getattr(s, "delta", False)))
         # No interface to speak of: the ray goes on within 1e-4 rad.
         assert float(dot(wo, -v)) > 1.0 - 1e-8
         results.append((np.asarray(w), np.asarray(tan[3])))
@@ -109,6 +109,7 @@ def test_soak_vertex_is_finite_in_every_field(field, monkeypatch):
     for w, tw in results:
         np.testing.assert_allclose(w, w64, rtol=1e-5)
         np.testing.assert_allclose(tw, tw64, rtol=1e-4, atol=1e-9)
+    assert all(deltas), "a delta sample"
 
 
 IORS = [1.0, 1.0 + 1e-6, 1.0 - 1e-6, 1.0 + 4e-5, 1.0 - 4e-5, 0.99]
