@@ -370,7 +370,12 @@ def main() -> int:
     print(f"{len(cases)} cases over {len(scenes)} scenes, {per_case:,} paths each "
           f"({per_case * len(cases):,} in all), film {args.size}x{args.size}, seed {args.seed}", flush=True)
 
+    package = Path(glasspt.__file__).resolve().parent
+    if ROOT not in package.parents:  # e.g. a worktree run with another checkout's editable install
+        print(f"warning: glasspt is imported from {package}, not from this checkout ({ROOT}); "
+              f"run with PYTHONPATH={ROOT} to soak this checkout's code", flush=True)
     report = {"command": " ".join([Path(sys.argv[0]).name] + sys.argv[1:]), "git_commit": git("rev-parse", "HEAD"),
+              "glasspt_package": str(package),
               "git_dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
               "jax": jax.__version__, "device": str(jax.devices()[0]), "seed": args.seed, "size": args.size,
               "paths_requested": args.paths, "paths_per_case": per_case, "render_paths": args.render_paths,
