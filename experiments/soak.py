@@ -2,6 +2,9 @@
 
     python experiments/soak.py [--paths 1e8] [--seed 0] [--size 32] [--out results/soak.json]
 
+(with ``PYTHONPATH=.`` where the virtual environment's editable install is another checkout's:
+a script's ``sys.path`` starts at ``experiments/``; the report names the package it imported.)
+
 The budget of ``--paths`` camera paths is split evenly over these cases (``--only`` keeps the
 cases whose name contains one of its strings):
 

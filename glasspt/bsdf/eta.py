@@ -18,10 +18,12 @@ lobe is a spike around ``-v`` for any roughness. Its generalised half vector
 0.99996, alpha 5.45e7) the vector is 7.1e-5 long and comes out 1.7e-3 rad off the sampled
 microfacet, 12 lobe widths: the BSDF value and pdf of the refraction, ~1e15 at the true half
 vector, came out 0 (a lost sample) or ~1e-20, depending on rounding, and the forward-mode
-derivative of their ratio, ``-f pdf' / pdf^2``, overflowed. At ``ior`` = 1 exactly, 70% of the
-refractions of near-smooth glass were lost. Below the threshold the BSDF treats the refraction lobe as a delta (see
-:mod:`glasspt.bsdf.bsdf`); above it, at 1e-3 and beyond, the direction error is below 1e-4 rad
-and the general formulas are used unchanged (an ordinary glass renders to the same bits)."""
+derivative of their ratio, ``-f pdf' / pdf^2``, overflowed. At ``ior`` = 1 exactly, half to
+three quarters of the refractions of near-smooth glass were lost. No failure was found from
+``|ior - 1|`` = 1e-4 on; the threshold is ten times that. Below it the BSDF treats the
+refraction lobe as a delta (see :mod:`glasspt.bsdf.bsdf`); at 1e-3 and beyond the direction
+error is below 1e-4 rad and the general formulas are used unchanged (an ordinary glass renders
+to the same bits)."""
 
 
 def index_matched(ior: Array) -> Array:
