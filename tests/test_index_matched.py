@@ -264,3 +264,33 @@ def test_reverse_mode_finite_near_ior_1(cfg):
         for alpha in (1.0, 1e4, 5.45e7, 1e8):
             g = grads(tuple(_material(0.2, 0.5, alpha, [0.9, 0.5, 0.0], ior))[:5])
             assert _finite(g), (ior, alpha, g)
+
+
+def test_furnace_index_matched_glass_vanishes():
+    """A whole render: non-absorbing near-smooth glass of ior 1 and 0.99996 (alpha 5.45e7, exact
+    Fresnel) in a uniform emitter of radiance 1 renders as the emitter (within 4.5 standard
+    errors plus 1e-3 for Smith G), and the forward-mode render in every material field is
+    finite. Before the fix ior 1 rendered dark (lost refractions)."""
+    from glasspt.integrator.render import Renderer
+    from glasspt.scene import parse_scene
+
+    for ior in (1.0, SOAK_MAT["ior"]):
+        scene = parse_scene({
+            "film": {"width": 12, "height": 12},
+            "camera": {"eye": [0.0, 0.0, 2.5], "target": [0.0, 0.0, 0.0], "up": [0, 1, 0], "fov": 40.0},
+            "render": {"spp": 16, "max_depth": 12, "seed": 0, "fresnel": "exact"},
+            "materials": {"glass": {"Ks": 1.0, "Kt": 1.0, "ior": ior, "alpha": 5.45e7},
+                          "furnace": {"emission": 1.0}},
+            "shapes": [{"type": "sphere", "center": [0, 0, 0], "radius": 1.0, "material": "glass"},
+                       {"type": "sphere", "center": [0, 0, 0], "radius": 8.0, "material": "furnace"}],
+        })
+        r = Renderer(scene)
+        img, _ = r.render(64, seed=2)
+        px = img.reshape(-1, 3).astype(np.float64)
+        mean, se = px.mean(0), px.std(0, ddof=1) / math.sqrt(len(px))
+        assert np.all(np.abs(mean - 1.0) < 4.5 * se + 1e-3), (ior, mean, se)
+        ids = jnp.arange(r.npix, dtype=jnp.int32)
+        ones = jax.tree_util.tree_map(jnp.ones_like, r.materials)
+        val, tan = jax.jvp(lambda m, r=r, ids=ids: r.render_pixels_refill_jax(m, ids, jnp.int32(8), jnp.uint32(4)),
+                           (r.materials,), (ones,))
+        assert _finite((val, tan)), ior
