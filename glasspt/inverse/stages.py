@@ -199,30 +199,42 @@ def prepare(scene: Scene, views: list[View], fit: list[str], init: Mapping | Non
     fd = {k: config.ior_step for k in iors}
     gain_views = len(views) if fit_gain else 0
     model = PixelModel(renderer, params, fd, c == 1, min(ids.size, config.max_pixels), gain_views=gain_views)
+    coords = Coordinates(tuple(fields), lo, hi)
     if fit_gain:
-        names = names + gain_names(view_names)
-        fields = fields + ["gain"] * (3 * gain_views)
-        lo = np.concatenate([lo, np.full(3 * gain_views, GAIN_RANGE[0])])
-        hi = np.concatenate([hi, np.full(3 * gain_views, GAIN_RANGE[1])])
-        ones = np.concatenate([theta0, np.ones(3 * gain_views)])
-        gains = _initial_gains(model, data, ones, gain_views, npix, seed_of(config.seed, Stream.GAIN_START),
-                               config.weight_spp)
-        theta0 = np.concatenate([theta0, gains])
-        if progress is not None:
-            progress("initial gains (least squares at the start): "
-                     + "  ".join(f"{n} {g:.4f}" for n, g in zip(names[-gains.size:], gains)))
-    scan_positions = {}
-    for k, p in iors.items():
-        rows = []
-        for v, rv in enumerate(view_renderers):
-            frac = rv.touch_fraction([p.index], config.pilot_spp, seed=seed_of(config.seed, Stream.PILOT, v))
-            frac = frac.reshape(-1)
-            in_view = np.flatnonzero(ids // npix == v)
-            rows.append(in_view[frac[ids[in_view] - v * npix] >= config.roi_threshold])
-        found = np.concatenate(rows)
-        scan_positions[k] = found if found.size else np.arange(ids.size)
-    return Setup(renderer, params, names, Coordinates(tuple(fields), lo, hi), theta0, targets, view_names,
-                 view_renderers, data, model, scan_positions, 3 * gain_views)
+        names, coords, theta0 = _with_gains(model, data, names, coords, theta0, view_names, npix, config, progress)
+    scan_positions = {k: _scan_rows(p, view_renderers, ids, npix, config) for k, p in iors.items()}
+    return Setup(renderer, params, names, coords, theta0, targets, view_names, view_renderers, data, model,
+                 scan_positions, 3 * gain_views)
+
+
+def _with_gains(model: PixelModel, data: PixelData, names: list[str], coords: Coordinates, theta0: np.ndarray,
+                view_names: list[str], npix: int, config: FitConfig, progress
+                ) -> tuple[list[str], Coordinates, np.ndarray]:
+    """The entry names, coordinates and start with each view's three gains appended, starting
+    at their least-squares values (:func:`_initial_gains`)."""
+    n = 3 * len(view_names)
+    names = names + gain_names(view_names)
+    coords = Coordinates(coords.fields + ("gain",) * n, np.concatenate([coords.lo, np.full(n, GAIN_RANGE[0])]),
+                         np.concatenate([coords.hi, np.full(n, GAIN_RANGE[1])]))
+    gains = _initial_gains(model, data, np.concatenate([theta0, np.ones(n)]), len(view_names), npix,
+                           seed_of(config.seed, Stream.GAIN_START), config.weight_spp)
+    if progress is not None:
+        progress("initial gains (least squares at the start): "
+                 + "  ".join(f"{name} {g:.4f}" for name, g in zip(names[-n:], gains, strict=True)))
+    return names, coords, np.concatenate([theta0, gains])
+
+
+def _scan_rows(param: Param, view_renderers: list[Renderer], ids: np.ndarray, npix: int,
+               config: FitConfig) -> np.ndarray:
+    """The data rows of the pixels whose pilot paths reach ``param``'s material (an ior's scan
+    positions), over every view; all rows when none do."""
+    rows = []
+    for v, rv in enumerate(view_renderers):
+        frac = rv.touch_fraction([param.index], config.pilot_spp, seed=seed_of(config.seed, Stream.PILOT, v))
+        in_view = np.flatnonzero(ids // npix == v)
+        rows.append(in_view[frac.reshape(-1)[ids[in_view] - v * npix] >= config.roi_threshold])
+    found = np.concatenate(rows)
+    return found if found.size else np.arange(ids.size)
 
 
 def global_step(setup: Setup, config: FitConfig, progress) -> tuple[np.ndarray, dict, int]:
