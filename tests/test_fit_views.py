@@ -129,7 +129,6 @@ def test_two_views_with_gains_recover_the_absorption_and_the_gains(scene_file, t
     and (1.2, 1.0, 0.8); fit Kt and the six gains (no ior: no scan) from Kt 0.5 and gains 1.
     Each value within 4 of its reported standard errors of the truth (a calibrated error fails
     that with probability 6e-5 per entry); the report holds each view's images."""
-    scene = glasspt.load_scene(scene_file.parent / scene_file.name)
     text = scene_file.read_text().replace("width = 16", "width = 32").replace("height = 16", "height = 32")
     scene_file.write_text(text)
     scene = glasspt.load_scene(scene_file)
