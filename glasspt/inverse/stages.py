@@ -98,11 +98,13 @@ def _start(params: list[Param], renderer, inits: dict, lo: np.ndarray, hi: np.nd
 
 
 def _view_pixels(renderer: Renderer, params: list[Param], target: Target, weights: np.ndarray | None,
-                 config: FitConfig, view: int, context: int, label: str) -> tuple[np.ndarray, np.ndarray, str]:
-    """One view's fitted pixels: flat ids (K,), their mask weights (K,), and how they were
-    chosen; without a mask, up to ``context`` pixels that no fitted material reaches are added
+                 config: FitConfig, view: int, context: int, label: str
+                 ) -> tuple[np.ndarray, np.ndarray, str, np.ndarray | None]:
+    """One view's fitted pixels: flat ids (K,), their mask weights (K,), how they were chosen,
+    and the pilot's touch fraction of the fitted materials (H * W,) (None with a mask); without a mask, up to ``context`` pixels that no fitted material reaches are added
     (drawn evenly over them: a gain's context). Pixels the target has saturated are left out
     (a clipped value is unknown). ``label`` names the view in errors."""
+    frac = None
     if weights is None:
         pilot = seed_of(config.seed, Stream.PILOT, view)
         frac = renderer.touch_fraction(sorted({p.index for p in params}), config.pilot_spp, seed=pilot).reshape(-1)
@@ -123,7 +125,7 @@ def _view_pixels(renderer: Renderer, params: list[Param], target: Target, weight
     if target.saturation is not None:
         how += f"; {saturated} left out as saturated, a stored value >= {target.saturation:g}"
     mask_w = np.ones(ids.size, np.float32) if weights is None else weights.reshape(-1)[ids]
-    return ids, mask_w, how
+    return ids, mask_w, how, frac
 
 
 def _initial_gains(model: PixelModel, data: PixelData, theta: np.ndarray, views: int, npix: int,
@@ -179,10 +181,13 @@ def prepare(scene: Scene, views: list[View], fit: list[str], init: Mapping | Non
     theta0 = _start(params, base, inits, lo, hi, names, fields)
     npix = base.npix
     ids_all, target_rows, w_rows = [], [], []
+    pilot_fracs: list[np.ndarray | None] = []
     for v, (rv, tgt, view) in enumerate(zip(view_renderers, targets, views)):
         where = f" of view {view_names[v]}" if len(views) > 1 else ""
-        ids, mask_w, how = _view_pixels(rv, params, tgt, _mask_of(view.mask, base.width, base.height, tgt), config,
-                                        v, config.gain_context if fit_gain else 0, where)
+        weights = _mask_of(view.mask, base.width, base.height, tgt)
+        ids, mask_w, how, frac = _view_pixels(rv, params, tgt, weights, config, v,
+                                              config.gain_context if fit_gain else 0, where)
+        pilot_fracs.append(frac)
         if progress is not None:
             progress(f"fitting {ids.size} of {npix} pixels{where} ({how})")
         ids_all.append(ids + v * npix)
@@ -202,7 +207,9 @@ def prepare(scene: Scene, views: list[View], fit: list[str], init: Mapping | Non
     coords = Coordinates(tuple(fields), lo, hi)
     if fit_gain:
         names, coords, theta0 = _with_gains(model, data, names, coords, theta0, view_names, npix, config, progress)
-    scan_positions = {k: _scan_rows(p, view_renderers, ids, npix, config) for k, p in iors.items()}
+    one_material = len({p.index for p in params}) == 1  # the pilot's fractions are then each ior's own
+    scan_positions = {k: _scan_rows(p, view_renderers, ids, npix, config, pilot_fracs if one_material else None)
+                      for k, p in iors.items()}
     return Setup(renderer, params, names, coords, theta0, targets, view_names, view_renderers, data, model,
                  scan_positions, 3 * gain_views)
 
@@ -224,13 +231,16 @@ def _with_gains(model: PixelModel, data: PixelData, names: list[str], coords: Co
     return names, coords, np.concatenate([theta0, gains])
 
 
-def _scan_rows(param: Param, view_renderers: list[Renderer], ids: np.ndarray, npix: int,
-               config: FitConfig) -> np.ndarray:
+def _scan_rows(param: Param, view_renderers: list[Renderer], ids: np.ndarray, npix: int, config: FitConfig,
+               known: list[np.ndarray | None] | None = None) -> np.ndarray:
     """The data rows of the pixels whose pilot paths reach ``param``'s material (an ior's scan
-    positions), over every view; all rows when none do."""
+    positions), over every view; all rows when none do. ``known``: each view's pilot touch
+    fraction of that material where it was rendered already."""
     rows = []
     for v, rv in enumerate(view_renderers):
-        frac = rv.touch_fraction([param.index], config.pilot_spp, seed=seed_of(config.seed, Stream.PILOT, v))
+        frac = known[v] if known is not None else None
+        if frac is None:
+            frac = rv.touch_fraction([param.index], config.pilot_spp, seed=seed_of(config.seed, Stream.PILOT, v))
         in_view = np.flatnonzero(ids // npix == v)
         rows.append(in_view[frac.reshape(-1)[ids[in_view] - v * npix] >= config.roi_threshold])
     found = np.concatenate(rows)

@@ -62,20 +62,11 @@ def write_png(path: str | Path, rgb_linear: np.ndarray, exposure: float = 0.0) -
     """
     p = Path(path)
     a = np.asarray(rgb_linear)
-    if a.ndim != 3 or a.shape[2] != 3 or a.shape[0] < 1 or a.shape[1] < 1:
-        raise ImageError(str(p), f"image to write must have shape (H, W, 3) (got {a.shape})")
+    _check_rgb(p, a)
     if isinstance(exposure, bool) or not math.isfinite(float(exposure)):
         raise ImageError(str(p), f"exposure must be a finite number (got {exposure!r})")
     data = encode_png(linear_to_srgb8(a, exposure))
-
-    folder = p.parent if str(p.parent) else Path(".")
-    if not folder.is_dir():
-        raise ImageError(str(p), f"cannot write: folder {folder} does not exist")
-    try:
-        with atomic_path(p, ".tmp.png") as tmp, open(tmp, "wb") as f:
-            f.write(data)
-    except OSError as e:
-        raise ImageError(str(p), f"cannot write PNG: {e.strerror or e}") from None
+    _write_bytes(p, data)
 
 
 def write_png16(path: str | Path, rgb_linear: np.ndarray) -> None:
@@ -88,15 +79,23 @@ def write_png16(path: str | Path, rgb_linear: np.ndarray) -> None:
 
     p = Path(path)
     a = np.asarray(rgb_linear)
-    if a.ndim != 3 or a.shape[2] != 3 or a.shape[0] < 1 or a.shape[1] < 1:
-        raise ImageError(str(p), f"image to write must have shape (H, W, 3) (got {a.shape})")
+    _check_rgb(p, a)
     if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
         raise ImageError(str(p), f"image to write must be numeric (got dtype {a.dtype})")
     if not np.all(np.isfinite(a)):
         raise ImageError(str(p), f"image to write has {int(np.count_nonzero(~np.isfinite(a)))} NaN/Inf values")
     codes = np.round(srgb_encode(np.clip(a.astype(np.float64), 0.0, 1.0)) * 65535.0).astype(np.uint16)
     data = bytes(imagecodecs.png_encode(np.ascontiguousarray(codes)))
+    _write_bytes(p, data)
 
+
+def _check_rgb(p: Path, a: np.ndarray) -> None:
+    if a.ndim != 3 or a.shape[2] != 3 or a.shape[0] < 1 or a.shape[1] < 1:
+        raise ImageError(str(p), f"image to write must have shape (H, W, 3) (got {a.shape})")
+
+
+def _write_bytes(p: Path, data: bytes) -> None:
+    """Write an encoded PNG atomically, with a one-line error for a missing folder or a failed write."""
     folder = p.parent if str(p.parent) else Path(".")
     if not folder.is_dir():
         raise ImageError(str(p), f"cannot write: folder {folder} does not exist")
