@@ -96,3 +96,27 @@ def test_translation_of_models():
     room.materials.Ks[room.materials.index("floor")] = 0.5
     with pytest.raises(ReferenceError_, match=r"materials\.floor: Lambert plus a Schlick lobe"):
         mitsuba_scene_dict(room)
+
+
+def test_translation_of_the_environment():
+    """A constant sky becomes a ``constant`` emitter of its radiance times the scale; an
+    environment map, whose orientation is not matched to Mitsuba's ``envmap``, is refused."""
+    from pathlib import Path
+
+    from glasspt.reference.mitsuba_render import use_variant
+    from glasspt.reference.mitsuba_scene import ReferenceError_, mitsuba_scene_dict
+    from glasspt.scene.loader import parse_scene
+
+    use_variant("scalar_rgb")
+    data = {"film": {"width": 8, "height": 8}, "camera": {"eye": [0, 0, 3], "target": [0, 0, 0], "fov": 40},
+            "environment": {"radiance": [0.5, 1.0, 2.0], "scale": 3.0},
+            "materials": {"glass": {"Ks": 1.0, "alpha": 100.0, "Kt": 1.0, "ior": 1.5, "ndf": "ggx",
+                                    "fresnel": "exact"}},
+            "shapes": [{"type": "sphere", "center": [0, 0, 0], "radius": 1.0, "material": "glass"}]}
+    scene = parse_scene(data, Path("sky.toml"))
+    env = mitsuba_scene_dict(scene)["environment"]
+    assert env["type"] == "constant"
+    np.testing.assert_allclose(env["radiance"]["value"], [1.5, 3.0, 6.0], rtol=1e-6)
+    scene.environment.texture[0, 0] = 0.0  # a texture that is not constant: a map
+    with pytest.raises(ReferenceError_, match=r"sky\.toml: environment\.file"):
+        mitsuba_scene_dict(scene)

@@ -179,6 +179,7 @@ def test_ints_accepted_for_floats():
         ("render.ndf", 3, "render.ndf", ["string"]),
         ("render.fresnel", "fast", "render.fresnel", ["schlick"]),
         ("render.mesh_backend", "gpu", "render.mesh_backend", ["embree"]),
+        ("render.side_normal", "vertex", "render.side_normal", ["geometric", "shading"]),
         ("materials", [1], "materials", ["table"]),
         ("materials.glass", 1.5, "materials.glass", ["table"]),
         ("materials.glass.ior", "1.5", "materials.glass.ior", ["number", "string"]),

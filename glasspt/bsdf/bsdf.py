@@ -6,7 +6,8 @@ single pair of unit directions (vmap them for batches). Conventions:
 - ``v`` points from the surface back toward the previous vertex (the camera side), ``l`` away
   from the surface toward the next vertex (the light side). Both unit length.
 - ``ng`` is the outward geometric normal, ``ns`` the outward shading normal. The side of the
-  surface (and so the indices on either side) comes from ``ng`` through
+  surface (and so the indices on either side) comes from ``ns`` (turned to ``ng``'s
+  hemisphere), or from ``ng`` with ``BsdfConfig.side_normal = "geometric"``, through
   :func:`glasspt.bsdf.eta.compute_eta`; the lobes live in the frame of ``ns`` flipped to V's side.
 - :func:`evaluate` returns f(v, l) in 1/sr *without* the cosine factor |l.ns|. Transmission is
   in radiance mode: the BTDF carries eta_v^2 in its numerator, so radiance entering a denser
@@ -83,11 +84,21 @@ class BsdfConfig(NamedTuple):
     ``"macro"`` (the default: the more efficient of the two on scene1, scene2 and sky_glass, see
     the README's Speed section) picks the lobe with weights from F at the macro normal
     (transmission at least :data:`TRANSMIT_FLOOR`) before m is drawn.
+
+    ``side_normal`` is the normal that decides which side of the surface a direction is on,
+    and so the indices on either side and whether a direction is a reflection or a refraction
+    (:data:`glasspt.scene.types.SIDE_NORMALS`): ``"shading"`` (the default, and Mitsuba 3's convention) takes it
+    from ``ns`` alone; ``"geometric"`` takes it from ``ng`` and discards a sampled direction on
+    the wrong geometric side for its lobe. They differ only where the two normals disagree
+    (interpolated vertex normals); Beer's law follows the geometric surface in both (see the
+    integrator). In a white furnace, lossless glass on a smooth-shaded 80-face icosphere
+    keeps more of its energy with ``"shading"`` (see docs/validation.md).
     """
 
     ndf: str | tuple[str, ...] = "phong"
     fresnel: str | tuple[str, ...] = "schlick"
     dielectric_sampling: str = "macro"
+    side_normal: str = "shading"
 
 
 class SurfaceMaterial(NamedTuple):
@@ -142,6 +153,14 @@ def _frame(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial) -> _Frame:
     return _Frame(ns * side, side, eta_v, eta_l, dielectric, mat.fresnel, dielectric & index_matched(mat.ior))
 
 
+def _side_normal(ng: Array, ns: Array, cfg: BsdfConfig) -> Array:
+    """The normal whose side of the surface counts (``cfg.side_normal``): ``ng``, or ``ns``
+    turned to ``ng``'s hemisphere (an outward normal either way)."""
+    if cfg.side_normal == "geometric":
+        return ng
+    return jnp.where(dot(ns, ng) < 0.0, -ns, ns)
+
+
 def _dielectric_f(cos_v: Array, fr_: _Frame, cfg: BsdfConfig) -> Array:
     return fr.dielectric(cos_v, fr_.eta_v, fr_.eta_l, cfg.fresnel, fr_.fresnel)
 
@@ -150,6 +169,7 @@ def lobe_weights(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial, cfg: Bsdf
     """Selection probabilities (3,) of (diffuse, reflect, transmit) at the macro normal; all zero
     if nothing scatters. With microfacet-first dielectric sampling the second entry is the whole
     microfacet lobe (reflection and transmission, split at the sampled m) and the third is 0."""
+    ng = _side_normal(ng, ns, cfg)
     return _lobe_weights(v, _frame(v, ng, ns, mat), mat, cfg)
 
 
@@ -198,6 +218,7 @@ def _eval_microfacet(g: _Geometry) -> Array:
 def direction_weights(v: Array, l: Array, ng: Array, ns: Array, mat: SurfaceMaterial, cfg: BsdfConfig,
                       select: SurfaceMaterial | Array | None = None) -> Array:
     """The lobe probabilities (3,) that :func:`pdf` uses at direction ``l`` (``select`` as there)."""
+    ng = _side_normal(ng, ns, cfg)
     fm = _frame(v, ng, ns, mat)
     return _select_weights(v, ng, ns, fm, mat, select, cfg, _eval_microfacet(_geometry(v, l, ng, fm)))
 
@@ -301,6 +322,7 @@ def _pdf(v, l, fm: _Frame, mat: SurfaceMaterial, cfg: BsdfConfig, g: _Geometry, 
 
 def evaluate(v: Array, l: Array, ng: Array, ns: Array, mat: SurfaceMaterial, cfg: BsdfConfig) -> Array:
     """f(v, l), RGB (3,) in 1/sr, without the cosine; radiance-mode transmission."""
+    ng = _side_normal(ng, ns, cfg)
     fm = _frame(v, ng, ns, mat)
     return _evaluate(v, l, ng, fm, mat, cfg, _geometry(v, l, ng, fm))
 
@@ -313,6 +335,7 @@ def pdf(v: Array, l: Array, ng: Array, ns: Array, mat: SurfaceMaterial, cfg: Bsd
     probabilities (3,) themselves, as from :func:`direction_weights` or ``Sample.weights``; it
     must be what the sampler was given.
     """
+    ng = _side_normal(ng, ns, cfg)
     fm = _frame(v, ng, ns, mat)
     g = _geometry(v, l, ng, fm)
     w = _select_weights(v, ng, ns, fm, mat, select, cfg, _eval_microfacet(g))
@@ -322,6 +345,7 @@ def pdf(v: Array, l: Array, ng: Array, ns: Array, mat: SurfaceMaterial, cfg: Bsd
 def eval_and_pdf(v, l, ng, ns, mat: SurfaceMaterial, cfg: BsdfConfig,
                  select: SurfaceMaterial | Array | None = None) -> tuple[Array, Array]:
     """Both f(v, l) and pdf(v, l), sharing the geometry (what next-event estimation needs)."""
+    ng = _side_normal(ng, ns, cfg)
     fm = _frame(v, ng, ns, mat)
     g = _geometry(v, l, ng, fm)
     w = _select_weights(v, ng, ns, fm, mat, select, cfg, _eval_microfacet(g))
@@ -340,6 +364,7 @@ def sample(v: Array, ng: Array, ns: Array, mat: SurfaceMaterial, u: Array, cfg: 
     index-matched glass is a delta sample (``Sample.delta``; see the module doc): its f and pdf
     are those of a delta lobe, and :func:`pdf` / :func:`evaluate` do not see it.
     """
+    ng = _side_normal(ng, ns, cfg)
     fm = _frame(v, ng, ns, mat)
     phi = 2.0 * math.pi * u[2]
 

@@ -57,6 +57,7 @@ class TraceConfig(NamedTuple):
     fresnel: str | tuple[str, ...] = "schlick"
     light_select: str = "power"  # power | uniform (see glasspt.lights.table)
     dielectric_sampling: str = "macro"  # macro | microfacet (see glasspt.bsdf.BsdfConfig)
+    side_normal: str = "shading"  # shading | geometric (see glasspt.bsdf.BsdfConfig)
     # Russian roulette's survival probability: "eta" max3(beta * eta_scale) (the throughput with
     # the eta^2 factors of its refractions divided out, as pbrt-v4), "throughput" max3(beta),
     # "albedo" the vertex material's max3(Kd + Ks) (1 for a dielectric), read from the
@@ -68,7 +69,7 @@ class TraceConfig(NamedTuple):
     def bsdf(self) -> bsdf.BsdfConfig:
         """The BSDF's models: a per-material choice becomes the tuple of the models used, which
         :func:`model_ids` index."""
-        return bsdf.BsdfConfig(_models(self.ndf), _models(self.fresnel), self.dielectric_sampling)
+        return bsdf.BsdfConfig(_models(self.ndf), _models(self.fresnel), self.dielectric_sampling, self.side_normal)
 
 
 def _models(spec: str | tuple[str, ...]) -> str | tuple[str, ...]:

@@ -296,6 +296,7 @@ class Renderer:
             ndf=self.scene.materials.models("ndf", st.ndf),
             fresnel=self.scene.materials.models("fresnel", st.fresnel),
             light_select=st.light_select,
+            side_normal=st.side_normal,
         )
         self.frame = camera_frame(self.scene.camera, self.width, self.height)
         self.geometry = device_geometry(self.scene)

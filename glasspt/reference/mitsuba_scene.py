@@ -36,6 +36,8 @@ than approximating.
   black ``diffuse`` (glasspt lights reflect nothing). Mitsuba's area emitter is one-sided
   (outward); glasspt's sphere lights are two-sided, which differs only when a light is seen
   from inside.
+- Environment: a constant sky is a ``constant`` emitter (its radiance times the scale); an
+  environment map is refused.
 - Depth: glasspt's ``max_depth`` counts scattering events, Mitsuba's counts path segments, so
   Mitsuba gets ``max_depth + 1`` (and ``rr_depth + 1``). Medium interactions end the path
   (albedo 0) and so never use up depth.
@@ -115,6 +117,22 @@ def mitsuba_width(alpha: float) -> float:
 
 def _rgb(c: np.ndarray) -> dict[str, Any]:
     return {"type": "rgb", "value": [float(x) for x in c]}
+
+
+def mitsuba_environment(scene: Scene) -> dict[str, Any] | None:
+    """The Mitsuba emitter of ``scene``'s environment: a ``constant`` emitter of the sky's
+    radiance times its scale for a constant sky, None without one. An environment map (a
+    texture that is not constant) is refused: its orientation has not been matched to
+    Mitsuba's ``envmap`` and checked by a comparison."""
+    env = scene.environment
+    if env is None:
+        return None
+    texture = np.asarray(env.texture, np.float64)
+    if not np.all(texture == texture[0, 0]):
+        file = str(scene.path) if scene.path is not None else "<scene>"
+        raise ReferenceError_(file, "environment.file", "an environment map has no Mitsuba translation here "
+                              "(a constant sky, environment.radiance, has)")
+    return {"type": "constant", "radiance": _rgb(texture[0, 0] * scene.materials.emission[env.material])}
 
 
 def _medium(kt: np.ndarray) -> dict[str, Any] | None:
@@ -296,4 +314,7 @@ def mitsuba_scene_dict(
 
     for key, mat, tris, normals in triangle_groups(scene):
         d[key] = _mesh(mi, key, tris, normals, loaded(shape_props(mat)))
+    environment = mitsuba_environment(scene)
+    if environment is not None:
+        d["environment"] = environment
     return d

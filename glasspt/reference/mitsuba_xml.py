@@ -16,7 +16,7 @@ import numpy as np
 
 from ..io.atomic import atomic_path
 from ..scene.types import Scene
-from .mitsuba_scene import _material, mitsuba_sensor, triangle_groups
+from .mitsuba_scene import _material, mitsuba_environment, mitsuba_sensor, triangle_groups
 
 __all__ = ["write_mitsuba_xml", "write_ply"]
 
@@ -126,6 +126,9 @@ def write_mitsuba_xml(scene: Scene, dest: str | Path, *, width: int | None = Non
         write_ply(ply, tris, normals)
         written.append(ply)
         shape("ply", mat, {"filename": f"{folder.name}/{ply.name}", "face_normals": normals is None})
+    environment = mitsuba_environment(scene)
+    if environment is not None:
+        _add(root, "emitter", environment)
     ET.indent(root)
     dest.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(dest, suffix=".xml") as tmp:

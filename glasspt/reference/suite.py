@@ -163,6 +163,9 @@ CASES["mixed_models"] = ReferenceCase(
 )
 CASES["bunny"] = ReferenceCase("bunny", "glass bunny mesh, flat shaded (a = 0.1, ior 1.4, Kt (0.9, 0.5, 0.6))",
                                **_bunny("face"))
+CASES["bunny_smooth_normals"] = ReferenceCase(
+    "bunny_smooth_normals", "the same bunny smooth shaded (vertex normals; the side of the surface from the "
+    "shading normal in both renderers)", **_bunny("vertex"))
 
 _ROUGH = CASES["glass_rough"]
 MODEL_CASES: dict[str, ReferenceCase] = {
@@ -176,8 +179,10 @@ MODEL_CASES: dict[str, ReferenceCase] = {
         ReferenceCase("glass_rough_phong_exact", "the same with glasspt's exact Fresnel: Phong against Beckmann only",
                       _ROUGH.materials, _ROUGH.shapes, render={"ndf": "phong", "fresnel": "exact"}, aligned=False,
                       camera=CLOSE_UP),
-        ReferenceCase("bunny_smooth_normals", "the bunny with smooth shading (vertex normals): glasspt takes the "
-                      "side from the geometric normal, Mitsuba from the shading normal", **_bunny("vertex")),
+        ReferenceCase("bunny_smooth_normals_geometric_side", "the smooth-shaded bunny with glasspt's other side "
+                      "rule (side_normal = \"geometric\": the side from the geometric normal, directions on the "
+                      "wrong geometric side dropped) against Mitsuba's (the shading normal)", **_bunny("vertex"),
+                      render={"side_normal": "geometric"}),
         ReferenceCase("glass_rough_beckmann", "the same, aligned: Beckmann and exact Fresnel in both",
                       _ROUGH.materials, _ROUGH.shapes, render={"ndf": "beckmann", "fresnel": "exact"},
                       camera=CLOSE_UP),

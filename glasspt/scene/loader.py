@@ -43,6 +43,7 @@ film's when not given); rendering at another size (``--width``/``--height``) res
     fresnel = "schlick"          # "schlick" | "exact"
     mesh_backend = "auto"        # "auto" | "brute" | "embree" | "bvh"
     light_select = "power"       # "power" | "uniform": how a light sample picks its light
+    side_normal = "shading"      # "shading" | "geometric": the normal that decides a surface's side
 
     [environment]                # optional: a light at infinity (see glasspt.lights.environment)
     file = "sky.exr"             # equirectangular EXR (width = 2 x height), texels >= 0, finite
@@ -117,6 +118,7 @@ from .types import (
     MESH_BACKENDS,
     MIS_MODES,
     NDFS,
+    SIDE_NORMALS,
     Camera,
     Environment,
     Film,
@@ -137,7 +139,7 @@ _LOOKAT_KEYS = ("eye", "target", "up", "fov")
 _CALIBRATED_KEYS = ("fx", "fy", "cx", "cy", "matrix", "R", "t", "dist", "width", "height")
 _ROTATION_TOL = 1e-4  # max |R R^T - I| of a calibrated camera's rotation (then made exact by SVD)
 _RENDER_KEYS = ("spp", "max_depth", "seed", "mis", "rr_depth", "ndf", "fresnel", "mesh_backend",
-                "light_select")
+                "light_select", "side_normal")
 _ENVIRONMENT_KEYS = ("file", "radiance", "scale", "rotate")
 _CONSTANT_SKY_SHAPE = (8, 16)  # texels of a constant-colour sky: fine enough that sampling by
 # luminance x solid angle is uniform over the sphere
@@ -443,7 +445,7 @@ def _parse_render(ck: _Checker, data: dict[str, Any]) -> RenderSettings:
     if "rr_depth" in t:
         kw["rr_depth"] = ck.integer(t["rr_depth"], "render.rr_depth", ge=0)
     for key, options in (("mis", MIS_MODES), ("ndf", NDFS), ("fresnel", FRESNELS), ("mesh_backend", MESH_BACKENDS),
-                         ("light_select", LIGHT_SELECTIONS)):
+                         ("light_select", LIGHT_SELECTIONS), ("side_normal", SIDE_NORMALS)):
         if key in t:
             kw[key] = ck.choice(t[key], f"render.{key}", options)
     return RenderSettings(**kw)

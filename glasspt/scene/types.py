@@ -27,6 +27,7 @@ MATERIAL_MODELS: tuple[str, ...] = ("ndf", "fresnel")
 """A material's model choices (not parameters: strings, not differentiable)."""
 MESH_BACKENDS: tuple[str, ...] = ("auto", "brute", "embree", "bvh")
 LIGHT_SELECTIONS: tuple[str, ...] = ("power", "uniform")
+SIDE_NORMALS: tuple[str, ...] = ("shading", "geometric")  # see glasspt.bsdf.BsdfConfig.side_normal
 ENVIRONMENT_MATERIAL = "environment"
 """Name of the material row whose ``emission`` scales the environment map (its radiance scale,
 a differentiable parameter ``environment.emission`` like any other)."""
@@ -89,6 +90,7 @@ class RenderSettings:
     fresnel: str = "schlick"  # one of FRESNELS
     mesh_backend: str = "auto"  # one of MESH_BACKENDS
     light_select: str = "power"  # one of LIGHT_SELECTIONS: how NEE chooses a light
+    side_normal: str = "shading"  # one of SIDE_NORMALS: the normal that decides a surface's side
 
 
 @dataclass
