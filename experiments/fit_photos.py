@@ -87,6 +87,14 @@ def photograph(clean: np.ndarray, photons: float, read_noise: float, seed: int) 
     return np.clip(counts / photons + rng.normal(0.0, read_noise, clean.shape), 0.0, 1.0)
 
 
+def write_results(dest: Path, out: dict) -> None:
+    """Write ``out`` as JSON to ``dest`` atomically (after every fit, so a stopped run keeps its rows)."""
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(out, indent=1))
+    tmp.replace(dest)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", choices=sorted(MATERIALS), default="scene1")
@@ -120,6 +128,7 @@ def main() -> None:
     noise = (1.0 / args.photons, args.read_noise**2)
     fit = [f"{material}.ior", f"{material}.Kt"]
     rows = []
+    dest = ROOT / "results" / f"fit_photos_{args.scene}_{args.variants.replace(',', '+')}.json"
     for variant in args.variants.split(","):
         views = [glasspt.View(c, p, name=f"view{k}") for k, (c, p) in enumerate(zip(cams, photos, strict=True))][1:]
         if variant == "oneview":
@@ -141,10 +150,8 @@ def main() -> None:
                    "wall_s": time.perf_counter() - t0}
             rows.append(row)
             print(json.dumps(row), flush=True)
-    out = {**vars(args), "gains": GAINS, "truth": truth.tolist(), "material": material, "rows": rows}
-    dest = ROOT / "results" / f"fit_photos_{args.scene}_{args.variants.replace(',', '+')}.json"
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    dest.write_text(json.dumps(out, indent=1))
+            write_results(dest, {**vars(args), "gains": GAINS, "truth": truth.tolist(), "material": material,
+                                 "rows": rows})
     print("| variant | start (ior, Kt) | ior err | max Kt err | max gain err | max abs z | wall |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:
