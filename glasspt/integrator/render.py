@@ -28,9 +28,10 @@ from .caches import LRUCache, by_identity
 from .camera import CameraFrame, camera_frame, view_ray
 from .device_scene import device_geometry, device_materials
 from .devices import DevicePlan, DeviceSpec, select_devices
+from .outputs import RADIANCE, SIGNATURE, TOUCH, WEIGHTS, PassOutput
 from .path import TraceConfig, light_table, trace
 from .refill import render_paths
-from .rng import hash32, path_key, uniforms
+from .rng import path_key, uniforms
 
 DEFAULT_BATCH_PATHS = 1 << 17  # paths per jit call of the fixed loop
 DEFAULT_REFILL_BATCH_PATHS = 1 << 19  # paths per call with lane refill (a long batch hides the tail)
@@ -94,19 +95,17 @@ _COMPILED: LRUCache[Callable] = LRUCache(COMPILED_CACHE_SIZE)  # compile time is
 
 
 def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backend, lanes: int = 0,
-                   output: str = "radiance", roi: int = 0) -> PassFunction:
+                   output: PassOutput = RADIANCE, roi: int = 0) -> PassFunction:
     """fn(frame, mats, geo, light_spheres, seed, first_sample[, sel, frozen_w, pixel_ids, touch_mask])
     -> per pixel sums.
 
-    ``output`` (fixed loop only) chooses what is returned:
-
-    - ``"radiance"``: the (H*W, 3) sum of the ``passes`` samples of each pixel;
-    - ``"signature"``: the (H*W,) uint32 sum over the pixel's samples of a hash of each path's
-      discrete structure (see :meth:`Renderer.signatures`);
-    - ``"weights"``: (passes * H*W, max_depth + 1, 2, 3) lobe probabilities of every path's vertices,
-      which ``frozen_w`` (same shape) takes back to replay the paths with those weights;
-    - ``"touch"``: the (H*W,) int32 number of the pixel's samples whose path hit a material
-      that ``touch_mask`` ((M,) bool, one entry per material) marks.
+    ``output`` (fixed loop only; see :mod:`.outputs`) is what is returned: :data:`RADIANCE` the
+    (H*W, 3) sum of the ``passes`` samples of each pixel, :data:`SIGNATURE` the (H*W,) uint32
+    structure fingerprints (see :meth:`Renderer.signatures`), :data:`WEIGHTS` the
+    (passes * H*W, max_depth + 1, 2, 3) lobe probabilities of every path's vertices, which
+    ``frozen_w`` (same shape) takes back to replay the paths with those weights, and
+    :data:`TOUCH` the (H*W,) int32 number of the pixel's samples whose path hit a material that
+    ``touch_mask`` ((M,) bool, one entry per material) marks.
 
     ``roi > 0`` traces only the ``roi`` pixels ``pixel_ids`` (flat indices y * W + x) instead of
     the whole film; per-pixel results then have ``roi`` rows, in that order.
@@ -125,6 +124,8 @@ def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backe
     mesh_tree = jax.tree_util.tree_structure(backend)
 
     if lanes > 0:
+        if output != RADIANCE:
+            raise ValueError(f"lane refill renders radiance only (got output {output.name!r})")
 
         def fn_refill(mesh_leaves, frame, mats, geo, light_spheres, seed, first_sample):
             mesh = jax.tree_util.tree_unflatten(mesh_tree, mesh_leaves)
@@ -141,13 +142,9 @@ def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backe
         key = path_key(seed, pixel, sample)
         jitter = uniforms(key, 0, 2)
         o, d = view_ray(frame, pixel, jitter, width, height)
-        end, w = trace(mats, geo, lights, mesh, cfg, key, o, d, sel, frozen_w, output == "weights",
-                       touch_mask if output == "touch" else None)
-        if output == "weights":
-            return w
-        if output == "touch":
-            return end.touched.astype(jnp.int32)
-        return hash32(end.signature ^ key) if output == "signature" else end.radiance
+        end, w = trace(mats, geo, lights, mesh, cfg, key, o, d, sel, frozen_w, output.record_weights,
+                       touch_mask if output.uses_touch_mask else None)
+        return output.of_path(end, w, key)
 
     def fn(mesh_leaves, frame: CameraFrame, mats: DeviceMaterials, geo: DeviceGeometry, light_spheres: Array,
            seed, first_sample, sel: DeviceMaterials | None = None, frozen_w: Array | None = None,
@@ -159,13 +156,7 @@ def _pass_function(cfg: TraceConfig, width: int, height: int, passes: int, backe
         out = jax.vmap(one, in_axes=(None, None, None, None, None, None, None, 0, None, w_axis, None, None))(
             mesh, frame, mats, geo, lights, seed, first_sample, flat, sel, frozen_w, pixel_ids, touch_mask
         )
-        if output == "weights":
-            return out
-        if output == "touch":
-            return out.reshape(passes, npix).sum(axis=0)
-        if output == "signature":
-            return out.reshape(passes, npix).sum(axis=0, dtype=jnp.uint32)
-        return out.reshape(passes, npix, 3).sum(axis=0)
+        return output.reduce(out, passes, npix)
 
     _PASS_FUNCTIONS[key] = PassFunction(jax.jit(fn), backend)
     return _PASS_FUNCTIONS[key]
@@ -347,7 +338,7 @@ class Renderer:
     def passes_per_batch(self, spp: int, batch_paths: int | None = None) -> int:
         return int(max(1, min(spp, (batch_paths or self.batch_paths) // self.npix)))
 
-    def pass_fn(self, passes: int, lanes: int = 0, output: str = "radiance", roi: int = 0) -> PassFunction:
+    def pass_fn(self, passes: int, lanes: int = 0, output: PassOutput = RADIANCE, roi: int = 0) -> PassFunction:
         """The jitted function tracing ``passes`` samples per pixel (shared, see _pass_function)."""
         return _pass_function(self.cfg, self.width, self.height, passes, self.mesh_backend, lanes,
                               output, roi)
@@ -519,10 +510,19 @@ class Renderer:
     def _fixed_loop_batches(self, spp: int):
         return self.batches(spp, min(self.batch_paths, DEFAULT_BATCH_PATHS))
 
-    def _frozen_slice(self, frozen_w: Array | None, first: int, n: int) -> Array | None:
-        if frozen_w is None:
-            return None
-        return frozen_w[first * self.npix:(first + n) * self.npix]
+    def _fixed_loop(self, output: PassOutput, materials: DeviceMaterials, spp: int, seed: int | Array,
+                    select: DeviceMaterials | None = None, frozen_w: Array | None = None,
+                    touch_mask: Array | None = None) -> list[Array]:
+        """Each fixed-loop batch's ``output`` over the film, for ``spp`` samples from sample 0:
+        the one batch loop of the whole-film fixed-loop renders. ``frozen_w`` (spp * H * W, ...)
+        is sliced to each batch's paths."""
+        outs = []
+        for first, n in self._fixed_loop_batches(spp):
+            frozen = None if frozen_w is None else frozen_w[first * self.npix:(first + n) * self.npix]
+            outs.append(self.pass_fn(n, output=output)(self.frame, materials, self.geometry, self.light_spheres,
+                                                       jnp.uint32(seed), jnp.int32(first), select, frozen,
+                                                       None, touch_mask))
+        return outs
 
     def render_jax(self, materials: DeviceMaterials, spp: int, seed: int | Array = 0,
                    select: DeviceMaterials | None = None, frozen_w: Array | None = None) -> Array:
@@ -535,10 +535,8 @@ class Renderer:
         random numbers the estimator is the function whose derivative autodiff computes.
         """
         total = jnp.zeros((self.npix, 3), jnp.float32)
-        for first, n in self._fixed_loop_batches(spp):
-            fn = self.pass_fn(n)
-            total = total + fn(self.frame, materials, self.geometry, self.light_spheres, jnp.uint32(seed),
-                               jnp.int32(first), select, self._frozen_slice(frozen_w, first, n))
+        for part in self._fixed_loop(RADIANCE, materials, spp, seed, select, frozen_w):
+            total = total + part
         return (total / spp).reshape(self.height, self.width, 3)
 
     def lobe_weights(self, materials: DeviceMaterials, spp: int, seed: int = 0,
@@ -548,12 +546,7 @@ class Renderer:
 
         Path ``sample * H * W + pixel``; the order :meth:`render_jax` takes them back in.
         """
-        parts = []
-        for first, n in self._fixed_loop_batches(spp):
-            fn = self.pass_fn(n, output="weights")
-            parts.append(fn(self.frame, materials, self.geometry, self.light_spheres, jnp.uint32(seed),
-                            jnp.int32(first), select))
-        return jnp.concatenate(parts, axis=0)
+        return jnp.concatenate(self._fixed_loop(WEIGHTS, materials, spp, seed, select), axis=0)
 
     def signatures(self, materials: DeviceMaterials, spp: int, seed: int = 0,
                    select: DeviceMaterials | None = None, frozen_w: Array | None = None) -> np.ndarray:
@@ -567,11 +560,8 @@ class Renderer:
         materials, and elsewhere a finite difference sees a jump that no derivative has.
         """
         total = np.zeros(self.npix, np.uint32)
-        for first, n in self._fixed_loop_batches(spp):
-            fn = self.pass_fn(n, output="signature")
-            out = fn(self.frame, materials, self.geometry, self.light_spheres, jnp.uint32(seed),
-                     jnp.int32(first), select, self._frozen_slice(frozen_w, first, n))
-            total = total + np.asarray(out, np.uint32)
+        for part in self._fixed_loop(SIGNATURE, materials, spp, seed, select, frozen_w):
+            total = total + np.asarray(part, np.uint32)
         return total.reshape(self.height, self.width)
 
     def touch_fraction(self, material_ids: Iterable[int], spp: int, seed: int = 0) -> np.ndarray:
@@ -590,11 +580,8 @@ class Renderer:
         mask = np.zeros(n_mats, bool)
         mask[ids] = True
         total = np.zeros(self.npix, np.int64)
-        for first, n in self._fixed_loop_batches(spp):
-            fn = self.pass_fn(n, output="touch")
-            out = fn(self.frame, self.materials, self.geometry, self.light_spheres, jnp.uint32(seed),
-                     jnp.int32(first), None, None, None, jnp.asarray(mask))
-            total += np.asarray(out, np.int64)
+        for part in self._fixed_loop(TOUCH, self.materials, spp, seed, touch_mask=jnp.asarray(mask)):
+            total += np.asarray(part, np.int64)
         return (total / spp).reshape(self.height, self.width)
 
     def render_pixels_jax(self, materials: DeviceMaterials, pixel_ids: Array, spp: int, seed: int | Array = 0,

@@ -19,6 +19,7 @@ import OpenEXR
 
 from glasspt.errors import ImageError
 from glasspt.io.atomic import atomic_path
+from glasspt.io.checks import rgb_to_write
 
 __all__ = ["read_exr", "read_exr_channels", "read_exr_channels_typed", "read_exr_rgb", "write_exr"]
 
@@ -77,13 +78,8 @@ def write_exr(path: str | Path, rgb: np.ndarray, extra_header: dict[str, Any] | 
     NaN/Inf, or the file cannot be written.
     """
     p = Path(path)
-    a = np.asarray(rgb)
-    if a.ndim != 3 or a.shape[2] != 3 or a.shape[0] < 1 or a.shape[1] < 1:
-        raise ImageError(str(p), f"image to write must have shape (H, W, 3) (got {a.shape})")
-    if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
-        raise ImageError(str(p), f"image to write must be numeric (got dtype {a.dtype})")
-    a = np.ascontiguousarray(a, dtype=np.float32)
-    if not np.all(np.isfinite(a)):
+    a = np.ascontiguousarray(rgb_to_write(p, rgb), dtype=np.float32)
+    if not np.all(np.isfinite(a)):  # finite values beyond float32's range
         raise ImageError(str(p), f"image to write has {int(np.count_nonzero(~np.isfinite(a)))} NaN/Inf values")
 
     header: dict[str, Any] = {

@@ -18,6 +18,7 @@ import numpy as np
 
 from glasspt.errors import ImageError
 from glasspt.io.atomic import atomic_path
+from glasspt.io.checks import rgb_to_write
 from glasspt.io.srgb import srgb_encode
 
 __all__ = ["encode_png", "linear_to_srgb8", "write_figure_png", "write_png", "write_png16"]
@@ -61,8 +62,7 @@ def write_png(path: str | Path, rgb_linear: np.ndarray, exposure: float = 0.0) -
     shape, a non-finite exposure or an unwritable file.
     """
     p = Path(path)
-    a = np.asarray(rgb_linear)
-    _check_rgb(p, a)
+    a = rgb_to_write(p, rgb_linear, finite=False)
     if isinstance(exposure, bool) or not math.isfinite(float(exposure)):
         raise ImageError(str(p), f"exposure must be a finite number (got {exposure!r})")
     data = encode_png(linear_to_srgb8(a, exposure))
@@ -78,20 +78,10 @@ def write_png16(path: str | Path, rgb_linear: np.ndarray) -> None:
     import imagecodecs
 
     p = Path(path)
-    a = np.asarray(rgb_linear)
-    _check_rgb(p, a)
-    if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
-        raise ImageError(str(p), f"image to write must be numeric (got dtype {a.dtype})")
-    if not np.all(np.isfinite(a)):
-        raise ImageError(str(p), f"image to write has {int(np.count_nonzero(~np.isfinite(a)))} NaN/Inf values")
+    a = rgb_to_write(p, rgb_linear)
     codes = np.round(srgb_encode(np.clip(a.astype(np.float64), 0.0, 1.0)) * 65535.0).astype(np.uint16)
     data = bytes(imagecodecs.png_encode(np.ascontiguousarray(codes)))
     _write_bytes(p, data)
-
-
-def _check_rgb(p: Path, a: np.ndarray) -> None:
-    if a.ndim != 3 or a.shape[2] != 3 or a.shape[0] < 1 or a.shape[1] < 1:
-        raise ImageError(str(p), f"image to write must have shape (H, W, 3) (got {a.shape})")
 
 
 def _write_bytes(p: Path, data: bytes) -> None:
