@@ -19,7 +19,8 @@ camera's noise model (``target_noise = (1 / photons, read_noise^2)``):
 - ``nogain``: every view, no gain (the gain is taken as 1): what ignoring exposure costs;
 - ``oneview``: the scene's camera alone, the gains fitted.
 
-Writes results/fit_photos_SCENE_VARIANTS.json and prints a table.
+Writes results/fit_photos_SCENE_VARIANTS.json after every fit (a run over some of the starts
+keeps the other starts' rows of an earlier run with the same settings) and prints a table.
 """
 
 from __future__ import annotations
@@ -95,6 +96,17 @@ def write_results(dest: Path, out: dict) -> None:
     tmp.replace(dest)
 
 
+def kept_rows(dest: Path, args: argparse.Namespace) -> list[dict]:
+    """The rows of an earlier run's ``dest`` with the same settings that this run does not redo
+    (other starts): a run over some of the starts adds to the file instead of replacing it."""
+    if not dest.is_file():
+        return []
+    old = json.loads(dest.read_text())
+    same = all(old.get(k) == v for k, v in vars(args).items() if k != "starts")
+    starts = [list(STARTS[int(x)]) for x in args.starts.split(",")]
+    return [r for r in old["rows"] if r["start"] not in starts] if same else []
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", choices=sorted(MATERIALS), default="scene1")
@@ -127,8 +139,8 @@ def main() -> None:
         photos.append(path)
     noise = (1.0 / args.photons, args.read_noise**2)
     fit = [f"{material}.ior", f"{material}.Kt"]
-    rows = []
     dest = ROOT / "results" / f"fit_photos_{args.scene}_{args.variants.replace(',', '+')}.json"
+    rows = kept_rows(dest, args)
     for variant in args.variants.split(","):
         views = [glasspt.View(c, p, name=f"view{k}") for k, (c, p) in enumerate(zip(cams, photos, strict=True))][1:]
         if variant == "oneview":
