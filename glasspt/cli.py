@@ -64,12 +64,6 @@ def _positive_float(text: str) -> float:
     return v
 
 
-def print_notes(scene) -> None:
-    """List on stderr the approximations a scene's import made (``--approximate``)."""
-    for note in scene.notes:
-        print(f"glasspt: approximated: {note}", file=sys.stderr)
-
-
 def cmd_render(args: argparse.Namespace) -> int:
     distributed = (args.coordinator, args.num_processes, args.process_id)
     if any(x is not None for x in distributed):
@@ -86,7 +80,7 @@ def cmd_render(args: argparse.Namespace) -> int:
     from .render_job import RenderJob, default_checkpoint_path, run_render_job
 
     scene = load_scene(args.scene, approximate=args.approximate)
-    print_notes(scene)
+    scene.print_notes()
     out = Path(args.output) if args.output else Path("out") / (Path(args.scene).stem + ".exr")
     if out.suffix.lower() != ".exr":
         raise UsageError(f"-o/--output: expected a path ending in .exr, got {str(out)!r}")
@@ -154,7 +148,7 @@ def cmd_convert(args: argparse.Namespace) -> int:
     if out.suffix.lower() != ".xml":
         raise UsageError(f"output: expected a path ending in .xml, got {str(out)!r}")
     scene = load_scene(args.scene, approximate=args.approximate)
-    print_notes(scene)
+    scene.print_notes()
     check_output("output", out)
     written = write_mitsuba_xml(scene, out, width=args.width, height=args.height, max_depth=args.max_depth,
                                 spp=args.spp, aligned=not args.nearest)

@@ -120,8 +120,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
                        weighted=not args.unweighted, seed=args.seed, target_encoding=args.target_encoding,
                        saturation=args.saturation)
     scene = load_scene(args.scene, approximate=args.approximate)
-    for note in scene.notes:
-        print(f"glasspt: approximated: {note}", file=sys.stderr)
+    scene.print_notes()
     params = parse_params(args.fit, scene.materials, flag="--fit")
     inits = parse_inits(args.init, params)
     parse_ranges(args.range, params)  # checked here (one-line errors), passed by name below

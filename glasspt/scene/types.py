@@ -14,6 +14,7 @@ are the rows of :data:`glasspt.core.fields.MATERIAL_TABLE` (``MATERIAL_FIELDS`` 
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -184,3 +185,8 @@ class Scene:
     meshes: list[MeshInfo] = field(default_factory=list)
     environment: Environment | None = None
     notes: list[str] = field(default_factory=list)  # approximations made on import (glTF --approximate)
+
+    def print_notes(self) -> None:
+        """List on stderr the approximations this scene's import made (``--approximate``)."""
+        for note in self.notes:
+            print(f"glasspt: approximated: {note}", file=sys.stderr)
