@@ -590,6 +590,49 @@ def _box_quads(lo: np.ndarray, hi: np.ndarray, rotate: np.ndarray) -> list[tuple
     return [(r @ p + c, r @ e1, r @ e2) for p, e1, e2 in local]
 
 
+class _ShapeLists:
+    """The shapes of a scene as they are parsed, one list per array of Spheres, Quads and
+    Triangles, and the dielectric solids that the overlap check needs."""
+
+    def __init__(self) -> None:
+        self.sph_c: list[np.ndarray] = []
+        self.sph_r: list[float] = []
+        self.sph_m: list[int] = []
+        self.quads: list[tuple[np.ndarray, np.ndarray, np.ndarray, int]] = []
+        self.tris: list[tuple[np.ndarray, np.ndarray, int, bool]] = []
+        self.infos: list[MeshInfo] = []
+        self.solids: list[Solid] = []
+
+    def add_mesh(self, placed, mat: int) -> None:
+        self.tris.append((placed.vertices, placed.normals, mat, placed.smooth))
+        self.infos.append(placed.info)
+
+    def arrays(self, ck: _Checker) -> tuple[Spheres, Quads, Triangles]:
+        def vecs(rows: list[np.ndarray]) -> np.ndarray:
+            return np.array(rows, dtype=np.float32).reshape(len(rows), 3)
+
+        spheres = Spheres(center=vecs(self.sph_c), radius=np.array(self.sph_r, dtype=np.float32).reshape(-1),
+                          material=np.array(self.sph_m, dtype=np.int32).reshape(-1))
+        quads = Quads(corner=vecs([q[0] for q in self.quads]), edge1=vecs([q[1] for q in self.quads]),
+                      edge2=vecs([q[2] for q in self.quads]),
+                      material=np.array([q[3] for q in self.quads], dtype=np.int32).reshape(-1))
+        if self.tris:
+            triangles = Triangles(
+                vertices=np.concatenate([v for v, _, _, _ in self.tris]).astype(np.float32),
+                normals=np.concatenate([n for _, n, _, _ in self.tris]).astype(np.float32),
+                material=np.concatenate([np.full(len(v), m, np.int32) for v, _, m, _ in self.tris]),
+                smooth=np.concatenate([np.full(len(v), sm, bool) for v, _, _, sm in self.tris]),
+            )
+        else:
+            triangles = Triangles(vertices=np.zeros((0, 3, 3), np.float32), normals=np.zeros((0, 3, 3), np.float32),
+                                  material=np.zeros((0,), np.int32), smooth=np.zeros((0,), bool))
+        for name, arr in (("center", spheres.center), ("radius", spheres.radius), ("corner", quads.corner),
+                          ("edge1", quads.edge1), ("edge2", quads.edge2)):
+            if not np.all(np.isfinite(arr)):
+                raise ck.fail("shapes", f"a {name} overflows float32")
+        return spheres, quads, triangles
+
+
 def _parse_shapes(ck: _Checker, data: dict[str, Any], materials: Materials, base: Path,
                   gltfs: dict[int, GltfContent]) -> tuple[Spheres, Quads, Triangles, list[MeshInfo]]:
     if "shapes" not in data:
@@ -599,13 +642,7 @@ def _parse_shapes(ck: _Checker, data: dict[str, Any], materials: Materials, base
         raise ck.fail("shapes", f"must be an array of tables ([[shapes]]) (got {_describe(shapes)})")
     if not shapes:
         raise ck.fail("shapes", "a scene needs at least one shape")
-
-    sph_c, sph_r, sph_m = [], [], []
-    q_c, q_e1, q_e2, q_m = [], [], [], []
-    t_v, t_n, t_m, t_s = [], [], [], []
-    infos: list[MeshInfo] = []
-    solids: list[Solid] = []
-
+    out = _ShapeLists()
     for i, shape in enumerate(shapes):
         field = f"shapes[{i}]"
         if not isinstance(shape, dict):
@@ -616,14 +653,10 @@ def _parse_shapes(ck: _Checker, data: dict[str, Any], materials: Materials, base
         if kind == "gltf":  # its meshes carry their own materials
             for content_mesh in gltfs[i].meshes:
                 mat = materials.index(content_mesh.material)
-                placed = content_mesh.placed
-                t_v.append(placed.vertices)
-                t_n.append(placed.normals)
-                t_m.append(np.full(len(placed.vertices), mat, dtype=np.int32))
-                t_s.append(np.full(len(placed.vertices), placed.smooth, dtype=bool))
-                infos.append(placed.info)
+                out.add_mesh(content_mesh.placed, mat)
                 if np.max(materials.Kt[mat]) > 0:
-                    solids.append(Solid(i, "mesh", content_mesh.label, triangles=_as_float32(placed.vertices)))
+                    out.solids.append(Solid(i, "mesh", content_mesh.label,
+                                            triangles=_as_float32(content_mesh.placed.vertices)))
             continue
         t = ck.table(shape, field, _SHAPE_COMMON + _SHAPE_KEYS[kind])
         ck.require(t, field, _REQUIRED[kind] + ("material",))
@@ -634,117 +667,87 @@ def _parse_shapes(ck: _Checker, data: dict[str, Any], materials: Materials, base
             known = ", ".join(materials.names) if materials.names else "none defined"
             raise ck.fail(f"{field}.material", f"unknown material {mname!r} (known: {known})")
         mat = materials.index(mname)
-        dielectric = bool(np.max(materials.Kt[mat]) > 0)
-        name = t.get("name")
+        solid = _SHAPE_PARSERS[kind](ck, t, field, mat, out, materials, base)
+        if solid is not None and np.max(materials.Kt[mat]) > 0:
+            out.solids.append(Solid(i, kind, t.get("name"), **solid))
+    spheres, quads, triangles = out.arrays(ck)
+    _check_overlaps(ck, out.solids)
+    return spheres, quads, triangles, out.infos
 
-        if kind == "sphere":
-            sph_c.append(ck.vec3(t["center"], f"{field}.center"))
-            sph_r.append(ck.real(t["radius"], f"{field}.radius", gt=0.0))
-            sph_m.append(mat)
-            if dielectric:
-                solids.append(Solid(i, kind, name, center=_as_float32(sph_c[-1]), radius=float(_as_float32(sph_r[-1]))))
-        elif kind == "quad":
-            corner = ck.vec3(t["corner"], f"{field}.corner")
-            e1 = ck.vec3(t["edge1"], f"{field}.edge1")
-            e2 = ck.vec3(t["edge2"], f"{field}.edge2")
-            if _parallel(e1, e2):
-                raise ck.fail(f"{field}.edge2", "edge1 and edge2 are zero or parallel: the quad is degenerate")
-            q_c.append(corner)
-            q_e1.append(e1)
-            q_e2.append(e2)
-            q_m.append(mat)
-        elif kind == "box":
-            lo = ck.vec3(t["min"], f"{field}.min")
-            hi = ck.vec3(t["max"], f"{field}.max")
-            for axis in range(3):
-                if not hi[axis] > lo[axis]:
-                    raise ck.fail(f"{field}.max", f"must exceed min on every axis "
-                                  f"(axis {'xyz'[axis]}: {hi[axis]:g} <= {lo[axis]:g})")
-            rot = ck.vec3(t["rotate"], f"{field}.rotate") if "rotate" in t else np.zeros(3)
-            faces = _box_quads(lo, hi, rot)
-            for corner, e1, e2 in faces:
-                q_c.append(corner)
-                q_e1.append(e1)
-                q_e2.append(e2)
-                q_m.append(mat)
-            if dielectric:
-                solids.append(Solid(i, kind, name, triangles=_quad_triangles(faces)))
-        else:  # mesh
-            fname = ck.string(t["file"], f"{field}.file")
-            if not fname:
-                raise ck.fail(f"{field}.file", "must not be empty")
-            if "scale" in t:
-                s = t["scale"]
-                if isinstance(s, list):
-                    scale = ck.vec3(s, f"{field}.scale")
-                else:
-                    scale = np.full(3, ck.number(s, f"{field}.scale"))
-                if np.any(scale == 0):
-                    raise ck.fail(f"{field}.scale", "scale factors must be non-zero")
-            else:
-                scale = np.ones(3)
-            rot = ck.vec3(t["rotate"], f"{field}.rotate") if "rotate" in t else np.zeros(3)
-            trans = ck.vec3(t["translate"], f"{field}.translate") if "translate" in t else np.zeros(3)
-            normals = ck.choice(t["normals"], f"{field}.normals", ("vertex", "face")) if "normals" in t else "vertex"
-            matrix = _matrix(ck, t, field) if "matrix" in t else None
-            path = Path(fname)
-            if not path.is_absolute():
-                path = base / path
-            close = t.get("close_holes", True)
-            if not isinstance(close, bool):
-                raise ck.fail(f"{field}.close_holes", f"must be true or false (got {_describe(close)})")
-            if dielectric and not close:
-                raise ck.fail(f"{field}.close_holes", "a dielectric mesh must be closed (its holes are filled)")
-            placed = load_mesh(path, ck.file, f"{field}.file", scale=scale, rotate=rot, translate=trans,
-                               normals=normals, matrix=matrix, close=close)
-            if np.max(materials.emission[mat]) > 0:
-                v = placed.vertices
-                area = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1).sum()
-                if not area > 0:
-                    raise ck.fail(f"{field}.file", f"emissive mesh {path.name} has zero area after scale "
-                                  "(it would emit nothing and cannot be light-sampled)")
-            t_v.append(placed.vertices)
-            t_n.append(placed.normals)
-            t_m.append(np.full(len(placed.vertices), mat, dtype=np.int32))
-            t_s.append(np.full(len(placed.vertices), placed.smooth, dtype=bool))
-            infos.append(placed.info)
-            if dielectric:
-                solids.append(Solid(i, kind, name, triangles=_as_float32(placed.vertices)))
 
-    def vecs(rows: list[np.ndarray]) -> np.ndarray:
-        return np.array(rows, dtype=np.float32).reshape(len(rows), 3)
+def _sphere(ck: _Checker, t: dict, field: str, mat: int, out: _ShapeLists, materials: Materials,
+            base: Path) -> dict[str, Any]:
+    center = ck.vec3(t["center"], f"{field}.center")
+    radius = ck.real(t["radius"], f"{field}.radius", gt=0.0)
+    out.sph_c.append(center)
+    out.sph_r.append(radius)
+    out.sph_m.append(mat)
+    return {"center": _as_float32(center), "radius": float(_as_float32(radius))}
 
-    spheres = Spheres(
-        center=vecs(sph_c),
-        radius=np.array(sph_r, dtype=np.float32).reshape(len(sph_r)),
-        material=np.array(sph_m, dtype=np.int32).reshape(len(sph_m)),
-    )
-    quads = Quads(
-        corner=vecs(q_c),
-        edge1=vecs(q_e1),
-        edge2=vecs(q_e2),
-        material=np.array(q_m, dtype=np.int32).reshape(len(q_m)),
-    )
-    if t_v:
-        triangles = Triangles(
-            vertices=np.concatenate(t_v).astype(np.float32),
-            normals=np.concatenate(t_n).astype(np.float32),
-            material=np.concatenate(t_m).astype(np.int32),
-            smooth=np.concatenate(t_s).astype(bool),
-        )
+
+def _quad(ck: _Checker, t: dict, field: str, mat: int, out: _ShapeLists, materials: Materials,
+          base: Path) -> None:
+    corner = ck.vec3(t["corner"], f"{field}.corner")
+    e1 = ck.vec3(t["edge1"], f"{field}.edge1")
+    e2 = ck.vec3(t["edge2"], f"{field}.edge2")
+    if _parallel(e1, e2):
+        raise ck.fail(f"{field}.edge2", "edge1 and edge2 are zero or parallel: the quad is degenerate")
+    out.quads.append((corner, e1, e2, mat))
+
+
+def _box(ck: _Checker, t: dict, field: str, mat: int, out: _ShapeLists, materials: Materials,
+         base: Path) -> dict[str, Any]:
+    lo = ck.vec3(t["min"], f"{field}.min")
+    hi = ck.vec3(t["max"], f"{field}.max")
+    for axis in range(3):
+        if not hi[axis] > lo[axis]:
+            raise ck.fail(f"{field}.max", f"must exceed min on every axis "
+                          f"(axis {'xyz'[axis]}: {hi[axis]:g} <= {lo[axis]:g})")
+    rot = ck.vec3(t["rotate"], f"{field}.rotate") if "rotate" in t else np.zeros(3)
+    faces = _box_quads(lo, hi, rot)
+    out.quads.extend((corner, e1, e2, mat) for corner, e1, e2 in faces)
+    return {"triangles": _quad_triangles(faces)}
+
+
+def _mesh(ck: _Checker, t: dict, field: str, mat: int, out: _ShapeLists, materials: Materials,
+          base: Path) -> dict[str, Any]:
+    fname = ck.string(t["file"], f"{field}.file")
+    if not fname:
+        raise ck.fail(f"{field}.file", "must not be empty")
+    if "scale" in t:
+        s = t["scale"]
+        scale = ck.vec3(s, f"{field}.scale") if isinstance(s, list) else np.full(3, ck.number(s, f"{field}.scale"))
+        if np.any(scale == 0):
+            raise ck.fail(f"{field}.scale", "scale factors must be non-zero")
     else:
-        triangles = Triangles(
-            vertices=np.zeros((0, 3, 3), np.float32),
-            normals=np.zeros((0, 3, 3), np.float32),
-            material=np.zeros((0,), np.int32),
-            smooth=np.zeros((0,), bool),
-        )
-    for name, arr in (("center", spheres.center), ("radius", spheres.radius), ("corner", quads.corner),
-                      ("edge1", quads.edge1), ("edge2", quads.edge2)):
-        if not np.all(np.isfinite(arr)):
-            raise ck.fail("shapes", f"a {name} overflows float32")
-    _check_overlaps(ck, solids)
-    return spheres, quads, triangles, infos
+        scale = np.ones(3)
+    rot = ck.vec3(t["rotate"], f"{field}.rotate") if "rotate" in t else np.zeros(3)
+    trans = ck.vec3(t["translate"], f"{field}.translate") if "translate" in t else np.zeros(3)
+    normals = ck.choice(t["normals"], f"{field}.normals", ("vertex", "face")) if "normals" in t else "vertex"
+    matrix = _matrix(ck, t, field) if "matrix" in t else None
+    path = Path(fname)
+    if not path.is_absolute():
+        path = base / path
+    close = t.get("close_holes", True)
+    if not isinstance(close, bool):
+        raise ck.fail(f"{field}.close_holes", f"must be true or false (got {_describe(close)})")
+    if np.max(materials.Kt[mat]) > 0 and not close:
+        raise ck.fail(f"{field}.close_holes", "a dielectric mesh must be closed (its holes are filled)")
+    placed = load_mesh(path, ck.file, f"{field}.file", scale=scale, rotate=rot, translate=trans,
+                       normals=normals, matrix=matrix, close=close)
+    if np.max(materials.emission[mat]) > 0:
+        v = placed.vertices
+        area = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1).sum()
+        if not area > 0:
+            raise ck.fail(f"{field}.file", f"emissive mesh {path.name} has zero area after scale "
+                          "(it would emit nothing and cannot be light-sampled)")
+    out.add_mesh(placed, mat)
+    return {"triangles": _as_float32(placed.vertices)}
+
+
+_SHAPE_PARSERS = {"sphere": _sphere, "quad": _quad, "box": _box, "mesh": _mesh}
+"""Each shape type's parser: it checks the shape's own keys, adds it to the lists, and returns
+the geometry of its solid for the overlap check (None for a quad, which bounds nothing)."""
 
 
 def _as_float32(x) -> np.ndarray:
