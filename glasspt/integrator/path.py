@@ -37,6 +37,7 @@ from jax import Array
 from .. import bsdf
 from ..core.arrays import DeviceGeometry, DeviceMaterials
 from ..core.fields import BSDF_FIELDS
+from ..core.hit import Hit
 from ..lights.table import LightTable, emitter_pdf, environment_radiance, light_table, light_visible, sample_light
 from ..mathutil import dot, max3, safe_div
 from .intersect import closest_hit
@@ -253,19 +254,7 @@ def bounce(
     beer = beer_transmittance(jnp.where(alive, hit.t, 0.0), mat.Kt)  # t = inf on a miss
     beta = jnp.where(inside & dielectric & alive, s.beta * beer, s.beta)
 
-    # Emission found by the previous BSDF sample (or the camera ray), MIS-weighted against the
-    # light sample that could have found it; the camera ray's weight is 1.
-    is_light, p_light = emitter_pdf(lights, geo, s.prev_p, hit)
-    w_emit = _bsdf_hit_weight(is_light, s.prev_pdf, p_light, cfg.mis, i)
-    emitted = mats.emission[hit.material]
-    radiance = s.radiance + jnp.where(alive, beta * emitted * w_emit, 0.0)
-    hit_index = hit.prim
-    if geo.env is not None:  # a ray that escaped sees the sky
-        le_env, p_env, texel = environment_radiance(lights, mats, geo, s.d)
-        escaped = s.alive & ~hit.found
-        w_env = _bsdf_hit_weight(jnp.asarray(True), s.prev_pdf, p_env, cfg.mis, i)
-        radiance = radiance + jnp.where(escaped, beta * le_env * w_env, 0.0)
-        hit_index = jnp.where(escaped, texel, hit_index)
+    radiance, hit_index = _emission_found(mats, geo, lights, cfg, s, hit, alive, beta, i)
 
     scatter = alive & (i < cfg.max_depth)
     u = uniforms(key, 8 + 8 * i, 8)
@@ -273,21 +262,9 @@ def bounce(
     nee_counts = light_branch = jnp.asarray(False)
     light_kind = jnp.int32(0)
     if use_nee:
-        ls = sample_light(lights, mats, geo, hit.p, jnp.stack([u[0], u[1], u[2], u[7]]))
-        light_branch = scatter & ls.frame_branch
-        light_kind = jnp.where(scatter, ls.kind, 0)
-        wl = ls.direction
-        o_shadow = jnp.where(scatter, offset_origin(hit.p, hit.ng, wl), 0.0)
-        shadow = closest_hit(geo, backend, o_shadow, jnp.where(scatter, wl, 0.0))
-        visible = light_visible(ls, shadow)
-        w_nee = (bsdf.direction_weights(v, wl, hit.ng, hit.ns, mat, bcfg, select_nee)
-                 if isinstance(select_nee, bsdf.SurfaceMaterial) else select_nee)
-        f, p_bsdf = bsdf.eval_and_pdf(v, wl, hit.ng, hit.ns, mat, bcfg, w_nee)
-        w = mis_weight(ls.pdf, p_bsdf, cfg.mis)
-        contrib = beta * f * jnp.abs(dot(wl, hit.ns)) * ls.radiance * safe_div(w, ls.pdf, eps=1e-30)
-        nee_on = scatter & visible & (ls.pdf > 0.0)
-        nee_counts = nee_on & (max3(f) > 0.0)
-        radiance = radiance + jnp.where(nee_on, contrib, 0.0)
+        nee = _next_event(mats, geo, lights, backend, cfg, hit, mat, v, beta, scatter, u, select_nee)
+        radiance = radiance + nee.radiance
+        nee_counts, light_branch, light_kind, w_nee = nee.counts, nee.light_branch, nee.light_kind, nee.weights
 
     smp = bsdf.sample(v, hit.ng, hit.ns, mat, u[3:6], bcfg, select_smp)
     used_w = jnp.stack([smp.weights, w_nee if use_nee else smp.weights])
@@ -322,6 +299,56 @@ def bounce(
     # could share: the emission its ray finds takes the whole MIS weight (pdf as the largest float).
     prev_pdf = jnp.where(smp.delta, _PDF_MAX, smp.pdf)
     return PathState(o, d, beta, radiance, alive, hit.p, prev_pdf, signature, used_w, touched, eta_scale)
+
+
+def _emission_found(mats: DeviceMaterials, geo: DeviceGeometry, lights: LightTable, cfg: TraceConfig,
+                    s: PathState, hit: Hit, alive: Array, beta: Array, i: Array) -> tuple[Array, Array]:
+    """The path's radiance (3,) after adding the emission its ray ``s.d`` found (the previous
+    BSDF sample's, or the camera ray's), MIS-weighted against the light sample that could have
+    found it (the camera ray's weight is 1), and the index the vertex's signature names: the
+    primitive hit, or for a ray that escaped into an environment map the texel it saw."""
+    is_light, p_light = emitter_pdf(lights, geo, s.prev_p, hit)
+    w_emit = _bsdf_hit_weight(is_light, s.prev_pdf, p_light, cfg.mis, i)
+    emitted = mats.emission[hit.material]
+    radiance = s.radiance + jnp.where(alive, beta * emitted * w_emit, 0.0)
+    hit_index = hit.prim
+    if geo.env is not None:
+        le_env, p_env, texel = environment_radiance(lights, mats, geo, s.d)
+        escaped = s.alive & ~hit.found
+        w_env = _bsdf_hit_weight(jnp.asarray(True), s.prev_pdf, p_env, cfg.mis, i)
+        radiance = radiance + jnp.where(escaped, beta * le_env * w_env, 0.0)
+        hit_index = jnp.where(escaped, texel, hit_index)
+    return radiance, hit_index
+
+
+class _NextEvent(NamedTuple):
+    radiance: Array  # (3,) the light sample's MIS-weighted contribution (0 where it has none)
+    counts: Array  # () bool: it contributed (visible light, pdf > 0, f > 0)
+    light_branch: Array  # () bool: the tangent frame that mapped its uniforms (for the signature)
+    light_kind: Array  # () int32: the kind of light it chose (0 where the path does not scatter)
+    weights: Array  # (3,) the lobe probabilities of the BSDF pdf in its MIS weight
+
+
+def _next_event(mats: DeviceMaterials, geo: DeviceGeometry, lights: LightTable, backend, cfg: TraceConfig,
+                hit: Hit, mat: bsdf.SurfaceMaterial, v: Array, beta: Array, scatter: Array, u: Array,
+                select_nee: bsdf.SurfaceMaterial | Array) -> _NextEvent:
+    """Next-event estimation at a vertex: a light sample, its shadow ray, and its contribution
+    ``beta f |l.ns| Le w / pdf_light`` with the MIS weight ``w`` against BSDF sampling
+    (``select_nee``: the lobe probabilities of that BSDF pdf, or the material that sets them)."""
+    ls = sample_light(lights, mats, geo, hit.p, jnp.stack([u[0], u[1], u[2], u[7]]))
+    wl = ls.direction
+    o_shadow = jnp.where(scatter, offset_origin(hit.p, hit.ng, wl), 0.0)
+    shadow = closest_hit(geo, backend, o_shadow, jnp.where(scatter, wl, 0.0))
+    visible = light_visible(ls, shadow)
+    bcfg = cfg.bsdf
+    w_nee = (bsdf.direction_weights(v, wl, hit.ng, hit.ns, mat, bcfg, select_nee)
+             if isinstance(select_nee, bsdf.SurfaceMaterial) else select_nee)
+    f, p_bsdf = bsdf.eval_and_pdf(v, wl, hit.ng, hit.ns, mat, bcfg, w_nee)
+    w = mis_weight(ls.pdf, p_bsdf, cfg.mis)
+    contrib = beta * f * jnp.abs(dot(wl, hit.ns)) * ls.radiance * safe_div(w, ls.pdf, eps=1e-30)
+    nee_on = scatter & visible & (ls.pdf > 0.0)
+    return _NextEvent(jnp.where(nee_on, contrib, 0.0), nee_on & (max3(f) > 0.0), scatter & ls.frame_branch,
+                      jnp.where(scatter, ls.kind, 0), w_nee)
 
 
 def trace(
