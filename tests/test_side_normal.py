@@ -17,25 +17,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from chi2util import run_chi2
+from test_bsdf import direction, material
 
 from glasspt import bsdf
-from glasspt.bsdf.bsdf import BsdfConfig, SurfaceMaterial
+from glasspt.bsdf.bsdf import BsdfConfig
 
-NG = jnp.array([1.0, 0.0, 0.0], jnp.float32)  # on the chi-square grid's equator, as in test_bsdf
+NG = jnp.array([1.0, 0.0, 0.0], jnp.float32)  # test_bsdf's N_UP: on the chi-square grid's equator
 TILT = math.radians(20.0)  # the shading normal, turned 20 degrees from NG toward +y
 NS = jnp.array([math.cos(TILT), math.sin(TILT), 0.0], jnp.float32)
 RULES = [BsdfConfig(side_normal="geometric"), BsdfConfig(side_normal="shading")]
-
-
-def material(Kd=0.0, Ks=1.0, alpha=20.0, Kt=1.0, ior=1.5) -> SurfaceMaterial:
-    c = lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), (3,))  # noqa: E731
-    return SurfaceMaterial(c(Kd), c(Ks), jnp.float32(alpha), c(Kt), jnp.float32(ior))
-
-
-def direction(theta_deg: float, phi_deg: float) -> jnp.ndarray:
-    """Unit vector at ``theta_deg`` from NG, azimuth ``phi_deg`` from +y (toward +z)."""
-    t, p = math.radians(theta_deg), math.radians(phi_deg)
-    return jnp.array([math.cos(t), math.sin(t) * math.cos(p), math.sin(t) * math.sin(p)], jnp.float32)
 
 
 @partial(jax.jit, static_argnums=(3, 4))
@@ -65,7 +55,7 @@ ALPHA_FAMILY = 0.01 / (len(CASES) * len(RULES))
 @pytest.mark.parametrize("case", CASES, ids=lambda c: f"th{c[0]:.0f}ph{c[1]:.0f}{'in' if c[2] else 'out'}")
 def test_chi2_sampling_matches_pdf_with_tilted_shading_normal(case, cfg):
     th, ph, inside, kw = case
-    v = direction(th, ph) * (-1.0 if inside else 1.0)
+    v = direction(th, phi_deg=ph) * (-1.0 if inside else 1.0)
     mat = material(**kw)
     pval, integral, stat, dof = run_chi2(lambda u: _sample(v, mat, u, cfg)[:2], lambda d: _pdf(v, mat, d, cfg),
                                          n=400_000)
@@ -77,7 +67,7 @@ def test_shading_rule_keeps_what_the_geometric_rule_drops():
     """Where V is outside by the geometric normal but inside by the shading normal, the geometric
     rule has no valid direction at all; the shading rule samples one in most draws (the rest are
     microfacets facing away from V, which grazes them)."""
-    v, mat = direction(80.0, 180.0), material(alpha=10.0)
+    v, mat = direction(80.0, phi_deg=180.0), material(alpha=10.0)
     u = jax.random.uniform(jax.random.PRNGKey(1), (4096, 3))
     valid = {c.side_normal: float(np.mean(np.asarray(_sample(v, mat, u, c)[1]) > 0.0)) for c in RULES}
     assert valid["geometric"] == 0.0
@@ -90,7 +80,7 @@ def test_rules_agree_exactly_where_the_normals_agree(inside):
     mat = material(Kd=0.1, alpha=30.0, Kt=0.8, ior=1.4)
     u = jax.random.uniform(jax.random.PRNGKey(2), (2048, 3))
     for th, ph in [(10.0, 0.0), (50.0, 90.0), (85.0, 200.0)]:
-        v = direction(th, ph) * (-1.0 if inside else 1.0)
+        v = direction(th, phi_deg=ph) * (-1.0 if inside else 1.0)
         a, b = (_sample(v, mat, u, c, True) for c in RULES)
         for x, y in zip(a, b, strict=True):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
