@@ -261,7 +261,6 @@ def bench_against_mitsuba(
     g = RendererRuns(f"glasspt ({r.backend_name})", g_t, np.stack(g_img), spp)
     m = RendererRuns(f"Mitsuba {variant}", m_t, np.stack(m_img), spp)
     has_eff = rounds >= 2 and bool(mask.any())
-    name = str(scene.path) if scene.path is not None else "<scene>"
-    return AgainstReport(name, w, h, spp, depth, models, variant, r.backend_name, g, m, mask,
+    return AgainstReport(scene.file_label, w, h, spp, depth, models, variant, r.backend_name, g, m, mask,
                          efficiency(g.images, g.seconds, mask) if has_eff else None,
                          efficiency(m.images, m.seconds, mask) if has_eff else None)

@@ -93,7 +93,7 @@ def mitsuba_sensor(scene: Scene, width: int, height: int, aligned: bool = True) 
     doc). Raises :class:`ReferenceError_` for a camera Mitsuba's sensor cannot express: focal
     lengths that differ, or lens distortion (``aligned=False``: fy for both, no distortion)."""
     cam = scene.camera
-    file = str(scene.path) if scene.path is not None else "<scene>"
+    file = scene.file_label
     flip = np.diag([-1.0, -1.0, 1.0, 1.0])  # OpenCV's camera axes -> Mitsuba's
     if not cam.calibrated:
         assert cam.fov is not None and cam.eye is not None and cam.target is not None and cam.up is not None
@@ -129,8 +129,7 @@ def mitsuba_environment(scene: Scene) -> dict[str, Any] | None:
         return None
     texture = np.asarray(env.texture, np.float64)
     if not np.all(texture == texture[0, 0]):
-        file = str(scene.path) if scene.path is not None else "<scene>"
-        raise ReferenceError_(file, "environment.file", "an environment map has no Mitsuba translation here "
+        raise ReferenceError_(scene.file_label, "environment.file", "an environment map has no Mitsuba translation here "
                               "(a constant sky, environment.radiance, has)")
     return {"type": "constant", "radiance": _rgb(texture[0, 0] * scene.materials.emission[env.material])}
 
@@ -150,7 +149,7 @@ def _material(scene: Scene, i: int, aligned: bool, smooth: bool) -> tuple[dict, 
     """(bsdf, interior medium or None, area emitter or None) of material ``i``."""
     m = scene.materials
     name = m.names[i]
-    file = str(scene.path) if scene.path is not None else "<scene>"
+    file = scene.file_label
     field = f"materials.{name}"
     kd, ks, kt, em = m.Kd[i], m.Ks[i], m.Kt[i], m.emission[i]
     alpha = float(m.alpha[i])

@@ -106,7 +106,7 @@ from glasspt.io.exr import read_exr_rgb
 from ..core.fields import MATERIAL_FIELDS, MATERIAL_TABLE, MaterialField
 from .camera import undistortion_failure
 from .gltf import GLTF_SUFFIXES, GltfContent, read_gltf
-from .meshes import load_mesh, rotation_matrix
+from .meshes import PlacedMesh, load_mesh, rotation_matrix
 from .mitsuba_xml import read_mitsuba_xml
 from .overlaps import Solid, find_overlap
 from .types import (
@@ -603,7 +603,7 @@ class _ShapeLists:
         self.infos: list[MeshInfo] = []
         self.solids: list[Solid] = []
 
-    def add_mesh(self, placed, mat: int) -> None:
+    def add_mesh(self, placed: PlacedMesh, mat: int) -> None:
         self.tris.append((placed.vertices, placed.normals, mat, placed.smooth))
         self.infos.append(placed.info)
 

@@ -186,6 +186,11 @@ class Scene:
     environment: Environment | None = None
     notes: list[str] = field(default_factory=list)  # approximations made on import (glTF --approximate)
 
+    @property
+    def file_label(self) -> str:
+        """The scene's file, as error messages name it (``"<scene>"`` for one built in memory)."""
+        return str(self.path) if self.path is not None else "<scene>"
+
     def print_notes(self) -> None:
         """List on stderr the approximations this scene's import made (``--approximate``)."""
         for note in self.notes:
