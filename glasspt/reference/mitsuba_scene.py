@@ -129,8 +129,8 @@ def mitsuba_environment(scene: Scene) -> dict[str, Any] | None:
         return None
     texture = np.asarray(env.texture, np.float64)
     if not np.all(texture == texture[0, 0]):
-        raise ReferenceError_(scene.file_label, "environment.file", "an environment map has no Mitsuba translation here "
-                              "(a constant sky, environment.radiance, has)")
+        raise ReferenceError_(scene.file_label, "environment.file", "an environment map has no Mitsuba "
+                              "translation here (a constant sky, environment.radiance, has)")
     return {"type": "constant", "radiance": _rgb(texture[0, 0] * scene.materials.emission[env.material])}
 
 
