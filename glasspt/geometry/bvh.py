@@ -85,13 +85,87 @@ def _half_area(mn: np.ndarray, mx: np.ndarray) -> np.ndarray:
     return e[..., 0] * e[..., 1] + e[..., 1] * e[..., 2] + e[..., 2] * e[..., 0]
 
 
+def _sah_costs(c: np.ndarray, si: np.ndarray, lo_p: np.ndarray, ext_p: np.ndarray, ext: np.ndarray,
+               tmin_t: np.ndarray, tmax_t: np.ndarray, n_nodes: int, n_bins: int) -> np.ndarray:
+    """(K, 3, B - 1) surface-area cost of each node's split after each bin on each axis (inf
+    where one side would be empty or the axis has no extent). ``c`` (N, 3) are the centroids of
+    the nodes' triangles, ``si`` (N,) their node, ``lo_p``/``ext_p`` (N, 3) their node's centroid
+    bounds, ``ext`` (K, 3) per node, ``tmin_t``/``tmax_t`` (3, N) the triangles' bounds."""
+    B = n_bins
+    costs = np.full((n_nodes, 3, B - 1), np.inf)
+    for ax in range(3):
+        b = _bin_index(c[:, ax], lo_p[:, ax], ext_p[:, ax], B)
+        key = si * B + b
+        cnt = np.bincount(key, minlength=n_nodes * B).reshape(n_nodes, B)
+        # Per-bin triangle bounds (1-D ufunc.at per coordinate is ~4x faster than 2-D).
+        mn_c = np.full((3, n_nodes * B), np.inf, np.float32)
+        mx_c = np.full((3, n_nodes * B), -np.inf, np.float32)
+        for k in range(3):
+            np.minimum.at(mn_c[k], key, tmin_t[k])
+            np.maximum.at(mx_c[k], key, tmax_t[k])
+        mn = mn_c.T.reshape(n_nodes, B, 3)
+        mx = mx_c.T.reshape(n_nodes, B, 3)
+        lcnt = np.cumsum(cnt, axis=1)[:, :-1]
+        rcnt = np.cumsum(cnt[:, ::-1], axis=1)[:, ::-1][:, 1:]
+        lmn = np.minimum.accumulate(mn, axis=1)[:, :-1]
+        lmx = np.maximum.accumulate(mx, axis=1)[:, :-1]
+        rmn = np.minimum.accumulate(mn[:, ::-1], axis=1)[:, ::-1][:, 1:]
+        rmx = np.maximum.accumulate(mx[:, ::-1], axis=1)[:, ::-1][:, 1:]
+        cost = lcnt * _half_area(lmn, lmx) + rcnt * _half_area(rmn, rmx)
+        ok = (lcnt > 0) & (rcnt > 0) & (ext[:, ax : ax + 1] > 0)
+        costs[:, ax] = np.where(ok, cost, np.inf)
+    return costs
+
+
+def _split(perm: np.ndarray, pos: np.ndarray, p: np.ndarray, cnt_i: np.ndarray, cen: np.ndarray,
+           tri_min: np.ndarray, tri_max: np.ndarray, use_sah: bool, n_bins: int) -> np.ndarray:
+    """Split the inner nodes of one level: reorder their triangles in ``perm`` (in place; ``p``
+    are the triangles at slots ``pos``, node by node, ``cnt_i`` per node) so that each node's
+    left child comes first, and return (K,) the left children's triangle counts. A node splits
+    at its cheapest SAH bin (``use_sah``), else at the median centroid of its widest axis."""
+    B = n_bins
+    Ki = cnt_i.size
+    offs_i = np.cumsum(cnt_i) - cnt_i
+    si = np.repeat(np.arange(Ki), cnt_i)
+    c = cen[p]
+    cmin = np.minimum.reduceat(c, offs_i, axis=0)
+    cmax = np.maximum.reduceat(c, offs_i, axis=0)
+    ext = cmax - cmin
+    lo_p = cmin[si]
+    ext_p = ext[si]
+    if use_sah:
+        costs = _sah_costs(c, si, lo_p, ext_p, ext, np.ascontiguousarray(tri_min[p].T),
+                           np.ascontiguousarray(tri_max[p].T), Ki, B)
+    else:
+        costs = np.full((Ki, 3, B - 1), np.inf)
+    flat = costs.reshape(Ki, -1)
+    best = np.argmin(flat, axis=1)
+    sah_ok = np.isfinite(flat[np.arange(Ki), best])
+    best_axis = np.where(sah_ok, best // (B - 1), np.argmax(ext, axis=1))
+    best_split = best % (B - 1)
+
+    # Secondary sort key inside each node: SAH nodes -> 0/1 side, median nodes -> centroid.
+    ax_p = best_axis[si]
+    rows = np.arange(p.size)
+    c_ax = c[rows, ax_p]
+    b_p = _bin_index(c_ax, lo_p[rows, ax_p], ext_p[rows, ax_p], B)
+    right_p = b_p > best_split[si]
+    sah_p = sah_ok[si]
+    key2 = np.where(sah_p, right_p.astype(np.float64), c_ax)
+    order = np.lexsort((key2, si))
+    perm[pos] = p[order]
+    n_right_sah = np.bincount(si, weights=right_p & sah_p, minlength=Ki).astype(np.int64)
+    return np.where(sah_ok, cnt_i - n_right_sah, cnt_i // 2)
+
+
 def build_bvh(
     vertices: Float[np.ndarray, "T 3 3"],
     max_leaf: int = 4,
     n_bins: int = 12,
     sah_depth: int = 32,
 ) -> BVH:
-    """Binned-SAH BVH over a (T, 3, 3) triangle soup (numpy; ~0.5 s for 70k triangles).
+    """Binned-SAH BVH over a (T, 3, 3) triangle soup (numpy; ~0.5 s for 70k triangles), built
+    a level at a time: every node of a level is bounded, and split unless it is a leaf.
 
     Args:
       vertices: (T, 3, 3) float triangle soup (T >= 0).
@@ -120,19 +194,17 @@ def build_bvh(
     if T == 0:
         return BVH(bmin, bmax, left, right, pstart, pcount, np.zeros(0, np.int32), 1, max_leaf)
 
+    # The nodes of the current level: their ids, and the slots of perm their triangles fill.
     a_id = np.zeros(1, np.int64)
     a_start = np.zeros(1, np.int64)
     a_count = np.full(1, T, np.int64)
     next_id = 1
     depth = 0
-    B = n_bins
     while a_id.size:
         depth += 1
-        K = a_id.size
         offs = np.cumsum(a_count) - a_count
-        total = int(a_count.sum())
-        seg = np.repeat(np.arange(K), a_count)
-        pos = a_start[seg] + (np.arange(total) - offs[seg])
+        seg = np.repeat(np.arange(a_id.size), a_count)
+        pos = a_start[seg] + (np.arange(int(a_count.sum())) - offs[seg])
         p = perm[pos]
         bmin[a_id] = np.minimum.reduceat(tri_min[p], offs, axis=0)
         bmax[a_id] = np.maximum.reduceat(tri_max[p], offs, axis=0)
@@ -144,71 +216,15 @@ def build_bvh(
         if not inner.any():
             break
 
-        # ---- split every inner node of this level ----
         m = inner[seg]
-        pi = p[m]
-        posi = pos[m]
-        Ki = int(inner.sum())
         cnt_i = a_count[inner]
-        offs_i = np.cumsum(cnt_i) - cnt_i
-        si = np.repeat(np.arange(Ki), cnt_i)
-        c = cen[pi]
-        cmin = np.minimum.reduceat(c, offs_i, axis=0)
-        cmax = np.maximum.reduceat(c, offs_i, axis=0)
-        ext = cmax - cmin
-        lo_p = cmin[si]
-        ext_p = ext[si]
-        tmin_t = np.ascontiguousarray(tri_min[pi].T)
-        tmax_t = np.ascontiguousarray(tri_max[pi].T)
-
-        costs = np.full((Ki, 3, B - 1), np.inf)
-        if depth <= sah_depth:
-            for ax in range(3):
-                b = _bin_index(c[:, ax], lo_p[:, ax], ext_p[:, ax], B)
-                key = si * B + b
-                cnt = np.bincount(key, minlength=Ki * B).reshape(Ki, B)
-                # Per-bin triangle bounds (1-D ufunc.at per coordinate is ~4x faster than 2-D).
-                mn_c = np.full((3, Ki * B), np.inf, np.float32)
-                mx_c = np.full((3, Ki * B), -np.inf, np.float32)
-                for k in range(3):
-                    np.minimum.at(mn_c[k], key, tmin_t[k])
-                    np.maximum.at(mx_c[k], key, tmax_t[k])
-                mn = mn_c.T.reshape(Ki, B, 3)
-                mx = mx_c.T.reshape(Ki, B, 3)
-                lcnt = np.cumsum(cnt, axis=1)[:, :-1]
-                rcnt = np.cumsum(cnt[:, ::-1], axis=1)[:, ::-1][:, 1:]
-                lmn = np.minimum.accumulate(mn, axis=1)[:, :-1]
-                lmx = np.maximum.accumulate(mx, axis=1)[:, :-1]
-                rmn = np.minimum.accumulate(mn[:, ::-1], axis=1)[:, ::-1][:, 1:]
-                rmx = np.maximum.accumulate(mx[:, ::-1], axis=1)[:, ::-1][:, 1:]
-                cost = lcnt * _half_area(lmn, lmx) + rcnt * _half_area(rmn, rmx)
-                ok = (lcnt > 0) & (rcnt > 0) & (ext[:, ax : ax + 1] > 0)
-                costs[:, ax] = np.where(ok, cost, np.inf)
-        flat = costs.reshape(Ki, -1)
-        best = np.argmin(flat, axis=1)
-        sah_ok = np.isfinite(flat[np.arange(Ki), best])
-        best_axis = np.where(sah_ok, best // (B - 1), np.argmax(ext, axis=1))
-        best_split = best % (B - 1)
-
-        # Secondary sort key inside each node: SAH nodes -> 0/1 side, median nodes -> centroid.
-        ax_p = best_axis[si]
-        rows = np.arange(pi.size)
-        c_ax = c[rows, ax_p]
-        b_p = _bin_index(c_ax, lo_p[rows, ax_p], ext_p[rows, ax_p], B)
-        right_p = b_p > best_split[si]
-        sah_p = sah_ok[si]
-        key2 = np.where(sah_p, right_p.astype(np.float64), c_ax)
-        order = np.lexsort((key2, si))
-        perm[posi] = pi[order]
-        n_right_sah = np.bincount(si, weights=right_p & sah_p, minlength=Ki).astype(np.int64)
-        n_left = np.where(sah_ok, cnt_i - n_right_sah, cnt_i // 2)
-
+        n_left = _split(perm, pos[m], p[m], cnt_i, cen, tri_min, tri_max, depth <= sah_depth, n_bins)
         ids_i = a_id[inner]
         start_i = a_start[inner]
-        child = next_id + 2 * np.arange(Ki)
+        child = next_id + 2 * np.arange(ids_i.size)
         left[ids_i] = child
         right[ids_i] = child + 1
-        next_id += 2 * Ki
+        next_id += 2 * ids_i.size
         a_id = np.stack([child, child + 1], axis=1).reshape(-1)
         a_start = np.stack([start_i, start_i + n_left], axis=1).reshape(-1)
         a_count = np.stack([n_left, cnt_i - n_left], axis=1).reshape(-1)
