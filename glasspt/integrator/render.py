@@ -406,6 +406,24 @@ class Renderer:
         exe, mesh = _COMPILED[sig], fn.leaves_on(device)
         return (lambda *a: exe(mesh, *a)), compile_s
 
+    def _round(self, round_batches: list[tuple[int, int]], mats: DeviceMaterials, seed: int, like: np.ndarray
+               ) -> tuple[np.ndarray, float, float, int]:
+        """One round of :meth:`render_progressive` on this process's device slots: the sum of
+        its batches' fixed-point totals (shaped as ``like``), compile and render seconds, and the
+        paths traced."""
+        calls = []
+        compile_s = 0.0
+        for slot, dev in self.device_plan.my_slots(len(round_batches)):
+            first, n = round_batches[slot]
+            args = self._device_inputs(dev, mats) + tuple(jax.device_put((np.uint32(seed), np.int32(first)), dev))
+            exe, c = self._executable(self.pass_fn(n, self.lanes), args, dev)
+            compile_s += c
+            calls.append((exe, args, n))
+        t0 = time.perf_counter()
+        outs = [exe(*args) for exe, args, _ in calls]  # dispatched to all devices at once
+        fixed = sum((to_fixed(np.asarray(o)) for o in outs), np.zeros_like(like))
+        return fixed, compile_s, time.perf_counter() - t0, sum(n for _, _, n in calls) * self.npix
+
     def render_progressive(
         self,
         spp: int,
@@ -452,19 +470,8 @@ class Renderer:
             round_batches = todo[r0:r0 + plan.global_slots]
             ok, fixed = True, None
             try:
-                calls = []
-                for slot, dev in plan.my_slots(len(round_batches)):
-                    first, n = round_batches[slot]
-                    args = self._device_inputs(dev, mats) + tuple(
-                        jax.device_put((np.uint32(seed), np.int32(first)), dev))
-                    exe, c = self._executable(self.pass_fn(n, self.lanes), args, dev)
-                    compile_s += c
-                    calls.append((exe, args, n))
-                t0 = time.perf_counter()
-                outs = [exe(*args) for exe, args, _ in calls]  # dispatched to all devices at once
-                fixed = sum((to_fixed(np.asarray(o)) for o in outs), np.zeros_like(local.total))
-                render_s += time.perf_counter() - t0
-                timed_paths += sum(n for _, _, n in calls) * self.npix
+                fixed, c_s, r_s, paths = self._round(round_batches, mats, seed, local.total)
+                compile_s, render_s, timed_paths = compile_s + c_s, render_s + r_s, timed_paths + paths
             except KeyboardInterrupt:
                 ok = False
             stop = (not ok) or (should_stop is not None and should_stop())
