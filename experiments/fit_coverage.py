@@ -54,6 +54,7 @@ def main() -> None:
                           seed=100 + i, width=args.size, height=args.size)
         rows.append({"value": res.value.tolist(), "stderr": res.stderr.tolist(),
                      "stderr_iterates": res.extra["stderr_iterates"], "error": (res.value - truth).tolist(),
+                     "error_targets_mean": (np.asarray(res.extra["targets_mean"]) - truth).tolist(),
                      "wall_s": time.perf_counter() - t0})
         print(json.dumps(rows[-1]), flush=True)
         steps[f"target{i}"] = res.averaged_steps
@@ -68,17 +69,20 @@ def main() -> None:
                "within_2": np.mean(np.abs(z) <= 2, axis=0).tolist(),
                "mean_error": err.mean(axis=0).tolist(),
                "mean_error_se": (err.std(axis=0, ddof=1) / np.sqrt(len(rows))).tolist(),
-               "mean_z2_iterates": np.mean((err / se_it) ** 2, axis=0).tolist()}
+               "mean_z2_iterates": np.mean((err / se_it) ** 2, axis=0).tolist(),
+               "mean_z2_targets_mean": np.mean((np.array([r["error_targets_mean"] for r in rows]) / se) ** 2,
+                                               axis=0).tolist()}
     out = {**vars(args), "truth": truth.tolist(), "rows": rows, "summary": summary}
     dest = ROOT / "results" / f"fit_coverage_{args.scene}.json"
     dest.parent.mkdir(parents=True, exist_ok=True)
     dest.write_text(json.dumps(out, indent=1))
-    print("| entry | mean z^2 | within 1 s.e. | within 2 s.e. | mean error | mean z^2 (iterates' spread) |")
-    print("|---|---|---|---|---|---|")
+    print("| entry | mean z^2 | within 1 s.e. | within 2 s.e. | mean error | mean z^2 (iterates' spread) "
+          "| mean z^2 (mean of targets) |")
+    print("|---|---|---|---|---|---|---|")
     for k, n in enumerate(res.names):
         print(f"| {n} | {summary['mean_z2'][k]:.2f} | {summary['within_1'][k]:.0%} | {summary['within_2'][k]:.0%} | "
               f"{summary['mean_error'][k]:+.4f} ± {summary['mean_error_se'][k]:.4f} | "
-              f"{summary['mean_z2_iterates'][k]:.2f} |")
+              f"{summary['mean_z2_iterates'][k]:.2f} | {summary['mean_z2_targets_mean'][k]:.2f} |")
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ from glasspt.cli import main
 from glasspt.inverse.basin import Scan, bounded_step, margin
 from glasspt.inverse.config import FitConfig
 from glasspt.inverse.coords import Coordinates
-from glasspt.inverse.errors import sandwich_covariance
+from glasspt.inverse.errors import pooled_estimate, sandwich_covariance
 from glasspt.inverse.pixels import PixelData, draw
 from glasspt.inverse.seeds import Stream, seed_of
 
@@ -236,18 +236,23 @@ def test_bounded_step_matches_a_bounded_least_squares_solver():
         np.testing.assert_allclose(got, want, atol=1e-6)
 
 
-def test_margin_is_the_gap_to_the_best_other_basin_over_its_noise():
+def test_margin_is_the_least_gap_to_another_basin_over_its_noise():
     """Candidates 0..5 with losses (3, 1, 2, 5, 4, 9): the best (1) climbs to 2 and 5, then
-    falls to 4: the best basin is candidates 0 to 3, the other basin's best is candidate 4
-    (loss 4, gap 3). Its two renders' per-block margins differ by (1, -1): noise
-    sqrt((1 + 1) / 4), so z = 3 / sqrt(0.5). A window whose loss only climbs from its best
-    holds one basin: z is inf."""
+    falls to 4: the best basin is candidates 0 to 3, the other basin holds 4 and 5. Candidate
+    4's two renders' per-block margins differ by (1, -1): noise sqrt((1 + 1) / 4), z = 3 /
+    sqrt(0.5) = 4.2 (candidate 5 has no noise). Give candidate 5 (gap 8) a noise of
+    sqrt((10^2 + 10^2) / 4) = 7.07 and the margin is its z = 1.13, though its loss is the
+    higher: the noise leaves it plausible. A window whose loss only climbs from its best holds
+    one basin: z is inf."""
     loss = np.array([3.0, 1.0, 2.0, 5.0, 4.0, 9.0])
     d_a, d_b = np.zeros((6, 2)), np.zeros((6, 2))
     d_a[4], d_b[4] = [3.0, 2.0], [2.0, 3.0]
     z, noise, basin = margin(loss, d_a, d_b, 1)
     assert basin.tolist() == [True, True, True, True, False, False]
     assert z == pytest.approx(3.0 / np.sqrt(0.5)) and noise[4] == pytest.approx(np.sqrt(0.5))
+    d_a[5], d_b[5] = [10.0, 0.0], [0.0, 10.0]
+    z, noise, _ = margin(loss, d_a, d_b, 1)
+    assert z == pytest.approx(8.0 / np.sqrt(50.0)) and noise[5] == pytest.approx(np.sqrt(50.0))
     z, _, basin = margin(np.array([3.0, 1.0, 2.0, 5.0]), np.zeros((4, 2)), np.zeros((4, 2)), 1)
     assert z == float("inf") and basin.all()
 
@@ -314,11 +319,14 @@ def test_global_step_without_noise_spends_the_least_spp():
     assert all(lv.spp == 32 for lv in levels)
 
 
-def _linear_fit(replicate: int, n_steps: int = 40):
+def _linear_fit(replicate: int, jacobian_noise: float, n_steps: int = 40):
     """The loop and its errors on a linear model with known noise: K = 300 pixels of one
     channel, r = X theta - y, y = X truth + target noise (s.d. 0.05, fixed per replicate) +
-    render noise (s.d. 0.1, fresh per step), and a Jacobian with its own noise (s.d. 0.3 per
-    entry, fresh per step, the difference column's kind)."""
+    render noise (s.d. 0.1, fresh per step), and a Jacobian with its own noise (s.d.
+    ``jacobian_noise`` per entry against X's 1, fresh per step: the difference column's kind),
+    whose columns the step rescales to their noise-free norm (as the loop's attenuation gain
+    does). Returns the pooled estimate, the mean of the steps' targets, the sandwich
+    covariance at the pooled estimate, and the truth."""
     import equinox as eqx
     import jax
     import jax.numpy as jnp
@@ -344,33 +352,39 @@ def _linear_fit(replicate: int, n_steps: int = 40):
         fixed = jax.lax.stop_gradient(theta)
         x, y = args.x, args.y
         r = x @ fixed - y + 0.1 * jax.random.normal(k1, (k,))
-        jac = x + 0.3 * jax.random.normal(k2, (k, p))
+        jac = x + jacobian_noise * jax.random.normal(k2, (k, p))
+        gain = jnp.sum(x * x, axis=0) / jnp.sum(jac * jac, axis=0)
         aux = {"count": jnp.ones(k), "r": r[:, None], "jac": jac[:, None, :], "theta": fixed,
-               "normal": jac.T @ jac - k * 0.09 * jnp.eye(p)}
-        return r + x @ (theta - fixed), aux
+               "normal": jac.T @ jac - k * jacobian_noise**2 * jnp.eye(p)}
+        return r + (jac * gain) @ (theta - fixed), aux
 
     solver = StochasticGaussNewton(average=n_steps, burn_in=2, settle=1, search=StepCap(10.0))
     sol = optx.least_squares(fn, solver, jnp.zeros(p), Args(jnp.int32(0), jax.random.key(replicate), x, y),
                              has_aux=True, max_steps=n_steps + 10, throw=False)
     steps = {key: np.asarray(v, np.float64) for key, v in sol.stats["late_aux"].items()}
-    value = np.asarray(sol.value, np.float64)
-    return value, sandwich_covariance(steps, k, value), np.asarray(truth, np.float64)
+    targets_mean = np.asarray(sol.value, np.float64)
+    value = pooled_estimate(steps, k, targets_mean, np.full(p, -10.0), np.full(p, 10.0))
+    return value, targets_mean, sandwich_covariance(steps, k, value), np.asarray(truth, np.float64)
 
 
-def test_loop_estimate_and_errors_on_a_linear_model():
-    """Over 40 replicates (fixed seeds), the mean of the averaged steps' targets is unbiased and its
-    sandwich errors are calibrated: the mean z^2 over 40 x 2 entries (each chi^2_1 for
-    calibrated errors) has standard deviation sqrt(2 / 80) = 0.16, so [0.6, 1.5] is a 2.5-sigma
-    band; the mean error is within 4 standard errors of 0."""
-    z2, errs = [], []
+@pytest.mark.parametrize("jacobian_noise", [0.3, 1.0])
+def test_loop_estimate_and_errors_on_a_linear_model(jacobian_noise):
+    """Over 40 replicates (fixed seeds), the pooled estimate is unbiased and its sandwich
+    errors are calibrated: the mean z^2 over 40 x 2 entries (each chi^2_1 for calibrated
+    errors) has standard deviation sqrt(2 / 80) = 0.16, so [0.6, 1.5] is a 2.5-sigma band; the
+    mean error is within 4 standard errors of 0. The pooled estimate differs from the mean of
+    the steps' targets by less than one standard error (the same estimate to first order)."""
+    z2, errs, gaps = [], [], []
     for rep in range(40):
-        value, cov, truth = _linear_fit(rep)
+        value, targets_mean, cov, truth = _linear_fit(rep, jacobian_noise)
         se = np.sqrt(np.diag(cov))
         z2.append(((value - truth) / se) ** 2)
         errs.append((value - truth) / se)
+        gaps.append(np.abs(value - targets_mean) / se)
     z2 = np.array(z2)
     assert 0.6 < z2.mean() < 1.5, z2.mean(axis=0)
     assert np.all(np.abs(np.mean(errs, axis=0)) < 4.0 / np.sqrt(40))
+    assert np.max(gaps) < 1.0, np.max(gaps)
 
 
 def test_chunked_pixel_render_is_the_same_estimator(scene_file):
@@ -473,7 +487,7 @@ def test_small_fit_recovers_ior_and_kt(scene_file, tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["parameters"]["glass.ior"]["stderr"] == pytest.approx(res.stderr[0])
     assert summary["parameters"]["glass.Kt[0]"]["sigma"] == pytest.approx(res.sigma[1])
-    assert summary["stop_reason"].startswith("mean of 10 averaged steps' targets")
+    assert summary["stop_reason"].startswith("pooled estimate of 10 averaged steps")
     for name in ("summary.json", "history.json", "scan.json", "convergence.png", "scan.png",
                  "fitted.exr", "fitted.png", "residual.exr", "residual.png"):
         assert (out / name).is_file(), name

@@ -15,9 +15,9 @@ error.) The loss is the cross product 0.5 sum R_A . R_B of two independent rende
 unbiased estimate of the noise-free loss; every candidate of a level is rendered with the same
 two seeds (common random numbers), so their differences carry less noise than each loss.
 
-A level starts at ``scan_spp`` and doubles its samples (new seeds, averaged in) until the best
-basin's margin over the best candidate of any other basin exceeds ``scan_z`` times that
-margin's noise (or ``scan_max_spp`` is reached); the best basin is the run of candidates
+A level starts at ``scan_spp`` and doubles its samples (new seeds, averaged in) until every
+candidate of every other basin lies more than ``scan_z`` times its own margin's noise above the
+best (or ``scan_max_spp`` is reached); the best basin is the run of candidates
 around the best along which the loss climbs, so a window whose loss is seen to climb both
 ways from its best costs one round. The next level's window covers the
 best basin and every candidate whose loss is within ``scan_z`` noise of the best: two basins
@@ -113,17 +113,18 @@ def best_basin(loss: np.ndarray, best: int) -> np.ndarray:
 
 
 def margin(loss: np.ndarray, d_a: np.ndarray, d_b: np.ndarray, best: int) -> tuple[float, np.ndarray, np.ndarray]:
-    """(z, noise, basin): the best basin's margin over the best candidate of any other basin in
-    units of that margin's noise (inf when the window holds one basin), each candidate's
-    margin noise (N,) and the best basin's candidates (N,) (see :func:`best_basin`)."""
+    """(z, noise, basin): the best basin's margin over the other basins, the least over their
+    candidates of each one's loss gap to the best in units of that gap's noise (inf when the
+    window holds one basin), each candidate's margin noise (N,) and the best basin's
+    candidates (N,) (see :func:`best_basin`). A candidate with a large gap may carry a large
+    noise too, so it is not enough to look at the other basins' lowest loss."""
     noise = pair_noise(d_a, d_b, best)
     basin = best_basin(loss, best)
-    if basin.all():
-        return float("inf"), noise, basin
-    others = np.flatnonzero(~basin)
-    comp = int(others[np.argmin(loss[others])])
-    gap = float(loss[comp] - loss[best])
-    return (gap / noise[comp] if noise[comp] > 0 else float("inf") if gap > 0 else 0.0), noise, basin
+    gap = loss - loss[best]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = np.where(noise > 0, gap / noise, np.where(gap > 0, np.inf, 0.0))
+    z[basin] = np.inf
+    return float(z.min()), noise, basin
 
 
 class Scan:

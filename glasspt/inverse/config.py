@@ -28,8 +28,8 @@ class FitConfig:
       only through e^T r (relative variance |e|^2 / |J|^2), so samples go to the residuals.
     - ``burn_in`` (3), ``settle`` (2), ``average`` (``--average``, 10): averaging starts after
       at least ``burn_in`` steps once ``settle`` steps in a row were full Gauss-Newton steps;
-      the estimate is the mean of the next ``average`` steps' targets (its render noise falls as
-      1 / average). ``max_steps`` (``--max-steps``, 20) bounds the loop.
+      the estimate pools the next ``average`` steps' renders (:mod:`glasspt.inverse.errors`;
+      its render noise falls as 1 / average). ``max_steps`` (``--max-steps``, 20) bounds the loop.
     - ``ramp`` (3): the first steps render at 1/8, 1/4, 1/2 of ``step_paths`` (far from the
       solution a step needs direction, not precision).
     - ``max_step`` (1.0): the largest move of any entry in one step, in units of its step scale
@@ -44,9 +44,9 @@ class FitConfig:
     - ``scan_block`` (8): the coarsest level compares residuals summed over blocks of this
       many pixels a side (a loss that is wide and smooth in ior); each level halves it, to 1.
     - ``scan_spp`` (``--scan-spp``, 32) and ``scan_max_spp`` (``--scan-max-spp``, 256): a level
-      that tells basins apart starts at ``scan_spp`` and doubles its samples until the best
-      candidate's margin over the best one outside its neighbourhood exceeds ``scan_z`` (3) of
-      the margin's own noise, measured from two independent renders; at ``scan_max_spp`` it
+      that tells basins apart starts at ``scan_spp`` and doubles its samples until every
+      candidate outside the best one's basin lies more than ``scan_z`` (3) of its own margin's
+      noise above it, measured from two independent renders; at ``scan_max_spp`` it
       goes on, and the next level searches every candidate the noise left plausible.
     - ``global_step`` (``--no-global-step`` turns it off): an ior given with ``--init`` is
       where the search starts, not a reason to skip it.

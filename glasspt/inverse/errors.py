@@ -1,11 +1,13 @@
-"""Standard errors of the loop's estimate, from the averaged steps' own renders.
+"""The loop's estimate and its standard errors, from the averaged steps' own renders.
 
-The estimate is the mean of n late step targets, each a Gauss-Newton step (on a draw of M of
-the K fitted pixels) from the running mean of the targets before it: to first order
-theta - A^-1 (K / (n M)) sum_p G_p, with A the noise-free normal matrix of all K pixels and
-G_p = Jbar_p^T sum_i r_ip, the sum over the steps i that drew pixel p of its residuals (moved
-from the step's point to the estimate along the pixel's Jacobian), times its mean Jacobian
-over those steps. Pixels carry independent noise (the target's and each step's render noise;
+Each of the n averaged steps renders M of the K fitted pixels at its own point theta_i. The
+estimate (:func:`pooled_estimate`) is the point where the scores sum to zero: with G_p =
+Jbar_p^T sum_i r_ip, the sum over the steps i that drew pixel p of its residuals (moved from
+the step's point to the estimate along the pixel's Jacobian), times its mean Jacobian over
+those steps, it is theta - A^-1 (K / (n M)) sum_p G_p, with A the noise-free normal matrix of
+all K pixels. (The mean of the steps' own targets, where the loop's point goes, is the same
+to first order but with each step's own Jacobian, whose noise enters times that step's
+residuals.) Pixels carry independent noise (the target's and each step's render noise;
 a pixel's channels share their paths, so the pixel is the unit), so the covariance is the
 sandwich
 
@@ -33,16 +35,12 @@ from __future__ import annotations
 import numpy as np
 
 
-def sandwich_covariance(steps: dict, pixels_per_step: int, theta_hat: np.ndarray) -> np.ndarray:
-    """(P, P) covariance of the loop's estimate ``theta_hat`` from its n averaged steps'
-    renders, stacked (see :func:`glasspt.inverse.loop.run_loop`; NaN when n = 0): ``count`` (n, K) 1 where
-    the step drew the pixel, ``r`` (n, K, C), ``jac`` (n, K, C, P) (0 where not drawn),
-    ``theta`` (n, P) the step's point and ``normal`` (n, P, P)."""
+def _scores(steps: dict, share: float, theta_hat: np.ndarray) -> np.ndarray:
+    """(K, P) each pixel's score G_p at ``theta_hat``: its mean Jacobian times its residuals
+    summed over the steps that drew it, moved to ``theta_hat`` along the other steps' mean
+    Jacobian of the pixel (its own where no other step drew it), times ``share / n``."""
     count, r, jac = steps["count"], steps["r"], steps["jac"]
-    n, k = count.shape
-    if n == 0:  # the loop never settled: no averaged step to estimate the errors from
-        return np.full((theta_hat.size, theta_hat.size), np.nan)
-    share = k / min(pixels_per_step, k)
+    n = count.shape[0]
     drawn = count.sum(axis=0)
     others = np.maximum(drawn[None, :] - count, 1.0)
     jac_others = (jac.sum(axis=0)[None] - jac) / others[..., None, None]  # (n, K, C, P)
@@ -50,10 +48,43 @@ def sandwich_covariance(steps: dict, pixels_per_step: int, theta_hat: np.ndarray
     jac_move = np.where(lone[..., None, None], jac, jac_others)
     moved = r + np.einsum("ikcp,ip->ikc", jac_move, theta_hat[None, :] - steps["theta"]) * count[..., None]
     jac_mean = jac.sum(axis=0) / np.maximum(drawn, 1.0)[:, None, None]
-    g = np.einsum("kcp,kc->kp", jac_mean, moved.sum(axis=0)) * (share / n)
+    return np.einsum("kcp,kc->kp", jac_mean, moved.sum(axis=0)) * (share / n)
+
+
+def pooled_estimate(steps: dict, pixels_per_step: int, start: np.ndarray, lo: np.ndarray, hi: np.ndarray
+                    ) -> np.ndarray:
+    """(P,) the point whose scores sum to zero: ``start - A^-1 sum_p G_p(start)``, the
+    least-squares solution of every averaged step's residuals linearised along each pixel's
+    mean Jacobian (``start``, physical, is where they are moved to first: the mean of the
+    steps' targets), kept inside [``lo``, ``hi``]. It is the estimator whose covariance
+    :func:`sandwich_covariance` gives: a step's own target uses its own Jacobian, whose noise
+    (ior's difference column carries about as much noise as signal) enters each target times
+    the step's residuals; the mean Jacobian holds 1 / n of it. Returns ``start`` when no step
+    was averaged."""
+    n, k = steps["count"].shape
+    if n == 0:
+        return np.asarray(start, np.float64)
+    share = k / min(pixels_per_step, k)
+    a_inv = np.linalg.pinv(_normal_matrix(steps, share))
+    value = np.asarray(start, np.float64)
+    for _ in range(2):  # the moves use the other steps' Jacobians, so one step is not exact
+        value = value - a_inv @ _scores(steps, share, value).sum(axis=0)
+    span = np.asarray(hi, np.float64) - np.asarray(lo, np.float64)
+    return np.clip(value, lo + 1e-6 * span, hi - 1e-6 * span)
+
+
+def sandwich_covariance(steps: dict, pixels_per_step: int, theta_hat: np.ndarray) -> np.ndarray:
+    """(P, P) covariance of the loop's estimate ``theta_hat`` from its n averaged steps'
+    renders, stacked (see :func:`glasspt.inverse.loop.run_loop`; NaN when n = 0): ``count`` (n, K) 1 where
+    the step drew the pixel, ``r`` (n, K, C), ``jac`` (n, K, C, P) (0 where not drawn),
+    ``theta`` (n, P) the step's point and ``normal`` (n, P, P)."""
+    n, k = steps["count"].shape
+    if n == 0:  # the loop never settled: no averaged step to estimate the errors from
+        return np.full((theta_hat.size, theta_hat.size), np.nan)
+    share = k / min(pixels_per_step, k)
+    g = _scores(steps, share, theta_hat)
     b = g.T @ g
-    a = _normal_matrix(steps, share)
-    a_inv = np.linalg.pinv(a)
+    a_inv = np.linalg.pinv(_normal_matrix(steps, share))
     return a_inv @ b @ a_inv
 
 

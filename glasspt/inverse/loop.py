@@ -27,6 +27,7 @@ import optimistix as optx
 
 from .config import FitConfig
 from .coords import Coordinates
+from .errors import pooled_estimate
 from .pixels import PixelData, draw
 from .problem import GAIN_MIN, PixelModel
 from .seeds import Stream, rng_of, seed_of
@@ -49,10 +50,11 @@ class Iteration:
 
 @dataclass
 class LoopResult:
-    value: np.ndarray  # (P,) physical: the mean of the averaged steps' targets
+    value: np.ndarray  # (P,) physical: the averaged steps' pooled estimate (glasspt.inverse.errors)
     steps: dict  # each averaged step's renders, stacked (see glasspt.inverse.errors)
     late_steps: int
     iterate_cov: np.ndarray  # (P, P) physical: the averaged steps' targets' covariance (render noise)
+    targets_mean: np.ndarray  # (P,) physical: the mean of the averaged steps' targets (the loop's last point)
     iterations: list[Iteration] = field(default_factory=list)
     spp: int = 0
     jacobian_spp: int = 0
@@ -132,13 +134,14 @@ def run_loop(model: PixelModel, data: PixelData, coords: Coordinates, theta0: np
     sol: optx.Solution = optx.least_squares(fn, solver, y0, StepArgs(jnp.int32(0)), has_aux=True,
                                             max_steps=config.max_steps, throw=False)
     mean_u = np.asarray(sol.value, np.float64) * coords.scale
-    value = np.asarray(coords.to_theta(jnp.asarray(mean_u, jnp.float32)), np.float64)
+    targets_mean = np.asarray(coords.to_theta(jnp.asarray(mean_u, jnp.float32)), np.float64)
     d = np.asarray(coords.dtheta_du(jnp.asarray(mean_u, jnp.float32)), np.float64) * coords.scale
     cov_y = np.asarray(sol.stats["late_cov"], np.float64)
+    late = int(sol.stats["late_steps"])
+    steps = {k: np.asarray(v, np.float64)[:late] for k, v in sol.stats["late_aux"].items()}
     spp, jac_spp = step_spp(model, config, config.ramp)
     n_steps = len(iterations)
     paths = sum(m * (step_spp(model, config, i)[0] + 4 * step_spp(model, config, i)[1]) for i in range(n_steps))
-    return LoopResult(value=value, steps={k: np.asarray(v, np.float64)[:int(sol.stats["late_steps"])]
-                                              for k, v in sol.stats["late_aux"].items()},
-                      late_steps=int(sol.stats["late_steps"]), iterate_cov=cov_y * np.outer(d, d),
+    return LoopResult(value=pooled_estimate(steps, m, targets_mean, coords.lo, coords.hi), steps=steps,
+                      late_steps=late, iterate_cov=cov_y * np.outer(d, d), targets_mean=targets_mean,
                       iterations=iterations, spp=spp, jacobian_spp=jac_spp, pixels=m, paths=paths)

@@ -314,7 +314,7 @@ def summarise(setup: Setup, data: PixelData, start: np.ndarray, loop: LoopResult
     paths = (scan_paths + loop.paths + data.count * (config.weight_renders * config.weight_spp * config.weighted
                                                      + loop.jacobian_spp) + FILM_SPP * r.npix * len(films))
     if loop.late_steps >= config.average:
-        stop = f"mean of {loop.late_steps} averaged steps' targets after {len(loop.iterations)} steps"
+        stop = f"pooled estimate of {loop.late_steps} averaged steps after {len(loop.iterations)} steps"
     elif loop.late_steps > 0:
         stop = (f"--max-steps {config.max_steps} reached with {loop.late_steps} of {config.average} steps "
                 "averaged: the loop did not settle (errors are from those)")
@@ -331,4 +331,4 @@ def summarise(setup: Setup, data: PixelData, start: np.ndarray, loop: LoopResult
         averaged_steps=loop.steps,
         extra={"stderr_iterates": np.sqrt(np.maximum(np.diag(loop.iterate_cov), 0.0) / max(loop.late_steps, 1)
                                           ).tolist(),
-               "spp": loop.spp, "jacobian_spp": loop.jacobian_spp, "pixels_per_step": loop.pixels})
+               "targets_mean": loop.targets_mean.tolist(), "spp": loop.spp, "jacobian_spp": loop.jacobian_spp, "pixels_per_step": loop.pixels})
