@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from glasspt.inverse.errors import _normal_matrix, sandwich_covariance
+from glasspt.inverse.errors import _normal_matrix, _scores, sandwich_covariance
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -51,23 +51,31 @@ def main() -> None:
     truth = np.array(res["truth"])
     names = res["summary"]["names"]
     fd = np.array([n.endswith(".ior") for n in names])
-    z = {"fit's (mean Jacobian)": [], "per-step Jacobian": [], "mixed": []}
+    models = ("fit's (mean Jacobian, leverage-corrected)", "mean Jacobian, no leverage correction",
+              "per-step Jacobian", "mixed")
+    z: dict[str, list] = {name: [] for name in models}
+    var: dict[str, list] = {name: [] for name in models}
+    errs = []
     x_err, t_err = [], []
     for t, row in enumerate(res["rows"]):
         steps = {k: data[f"target{t}_{k}"] for k in ("count", "r", "jac", "theta", "normal")}
         value = np.array(row["value"])
         err = value - truth
+        errs.append(err)
         a_inv = np.linalg.pinv(_normal_matrix(steps, 1.0))
-        covs = {"fit's (mean Jacobian)": sandwich_covariance(steps, 10**9, value)}
-        for name, per_step in (("per-step Jacobian", np.ones_like(fd)), ("mixed", ~fd)):
+        g0 = _scores(steps, 1.0, value)
+        covs = {models[0]: sandwich_covariance(steps, 10**9, value), models[1]: a_inv @ (g0.T @ g0) @ a_inv}
+        for name, per_step in ((models[2], np.ones_like(fd)), (models[3], ~fd)):
             g = scores(steps, value, per_step)
             covs[name] = a_inv @ (g.T @ g) @ a_inv
         for name, cov in covs.items():
             z[name].append(err / np.sqrt(np.diag(cov)))
+            var[name].append(np.diag(cov))
+        targets_mean = truth + np.array(row["error_targets_mean"])
         th = steps["theta"]
         n = len(th)
         targets = np.array([th[j] + (j + 1) * (th[j + 1] - th[j]) for j in range(n - 1)])
-        targets = np.vstack([targets, n * value - targets.sum(axis=0)])
+        targets = np.vstack([targets, n * targets_mean - targets.sum(axis=0)])
         x_err.append(th - th.mean(axis=0))
         t_err.append(targets - targets.mean(axis=0))
     print(f"{len(res['rows'])} targets of {args.scene}; mean z^2 per entry (1 when calibrated, "
@@ -76,6 +84,11 @@ def main() -> None:
     print("|---|" + "---|" * len(names))
     for name, zs in z.items():
         print(f"| {name} | " + " | ".join(f"{v:.2f}" for v in (np.array(zs) ** 2).mean(axis=0)) + " |")
+    mse = (np.array(errs) ** 2).mean(axis=0)
+    print("mean squared error over mean variance (1 when calibrated on average; the mean z^2 is also raised "
+          "by the scatter of each fit's own variance):")
+    for name in models:
+        print(f"| {name} | " + " | ".join(f"{v:.2f}" for v in mse / np.mean(var[name], axis=0)) + " |")
     x, y = np.concatenate(x_err), np.concatenate(t_err)
     slopes = [np.polyfit(x[:, k], y[:, k], 1)[0] for k in range(len(names))]
     print("within-fit slope of a step's target on its point: " + ", ".join(f"{s:.2f}" for s in slopes))

@@ -387,6 +387,29 @@ def test_loop_estimate_and_errors_on_a_linear_model(jacobian_noise):
     assert np.max(gaps) < 1.0, np.max(gaps)
 
 
+def test_sandwich_corrects_for_a_pixel_of_high_leverage():
+    """Least squares on 40 pixels, one of which holds half of entry 0's information (x = (6, 0),
+    leverage 0.47): its residual at the estimate understates its noise, and the plain sandwich's
+    mean z^2 for entry 0 is 1.80 over these replicates. With the leverage correction it is 1.13
+    (measured). Over 1000 replicates the mean of z^2 has a standard error of about 0.07, so
+    [0.85, 1.4] holds the corrected value with room and leaves out the plain one."""
+    z2 = []
+    for seed in range(1000):
+        rng = np.random.default_rng(seed)
+        x = rng.normal(size=(40, 2))
+        x[0] = (6.0, 0.0)
+        truth = np.array([0.3, -0.2])
+        eps = 0.1 * rng.normal(size=40)  # the target's noise, shared by both steps
+        theta = np.zeros((2, 2))
+        r = np.stack([x @ (theta[i] - truth) - eps + 0.05 * rng.normal(size=40) for i in range(2)])
+        steps = {"count": np.ones((2, 40)), "r": r[..., None], "jac": np.repeat(x[None, :, None, :], 2, axis=0),
+                 "theta": theta, "normal": np.repeat((x.T @ x)[None], 2, axis=0)}
+        value = pooled_estimate(steps, 40, np.zeros(2), np.full(2, -10.0), np.full(2, 10.0))
+        z2.append((value - truth) ** 2 / np.diag(sandwich_covariance(steps, 40, value)))
+    mean = np.mean(z2, axis=0)
+    assert 0.85 < mean[0] < 1.4 and 0.85 < mean[1] < 1.4, mean
+
+
 def test_chunked_pixel_render_is_the_same_estimator(scene_file):
     """The fit renders ``n_chunks`` chunks of samples in a loop (one compile for every spp): the
     same sample indices, so the same paths and the same numbers (up to float summation order)

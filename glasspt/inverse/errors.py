@@ -11,7 +11,7 @@ residuals.) Pixels carry independent noise (the target's and each step's render 
 a pixel's channels share their paths, so the pixel is the unit), so the covariance is the
 sandwich
 
-    A^-1 B A^-1,   B = (K / (n M))^2 sum_p G_p G_p^T,
+    A^-1 B A^-1,   B = (K / (n M))^2 sum_p G_p G_p^T / (1 - h_p)^2,
 
 which holds the render noise of all the averaged steps once each and what they share (the
 target's noise, the model's misfit) in full. Scores are made with the mean Jacobian, not each
@@ -19,7 +19,11 @@ step's: ior's difference column has heavy-tailed per-pixel noise (a few paths th
 structure across the difference step), and scores of single steps made the sandwich's own
 scatter over seeds larger than the errors it estimates (measured on the tests' small scene:
 ior s.e. from 0.004 to 0.046 over 8 seeds). The move to the estimate uses the mean of the
-*other* steps' Jacobians of the pixel, so that no column's noise is squared.
+*other* steps' Jacobians of the pixel, so that no column's noise is squared. h_p is the pixel's
+leverage (:func:`leverage`): a pixel that holds much of an entry's information pulls the
+estimate towards itself, so its residual at the estimate understates its noise (the HC3
+correction of a least-squares sandwich; on scene1's coverage targets the largest leverage of
+a single pixel is 0.05 to 0.54).
 
 A must be the noise-free normal matrix: a column's own squared norm holds its noise too (for
 ior's difference column about as much as its signal). Each pixel drawn by two or more steps
@@ -33,6 +37,8 @@ cross products, scaled by K / M.
 from __future__ import annotations
 
 import numpy as np
+
+MAX_LEVERAGE = 0.95  # a pixel's leverage is capped here, so that no score is scaled past 20x
 
 
 def _scores(steps: dict, share: float, theta_hat: np.ndarray) -> np.ndarray:
@@ -82,10 +88,24 @@ def sandwich_covariance(steps: dict, pixels_per_step: int, theta_hat: np.ndarray
     if n == 0:  # the loop never settled: no averaged step to estimate the errors from
         return np.full((theta_hat.size, theta_hat.size), np.nan)
     share = k / min(pixels_per_step, k)
-    g = _scores(steps, share, theta_hat)
-    b = g.T @ g
     a_inv = np.linalg.pinv(_normal_matrix(steps, share))
-    return a_inv @ b @ a_inv
+    g = _scores(steps, share, theta_hat) / (1.0 - leverage(steps, a_inv))[:, None]
+    return a_inv @ (g.T @ g) @ a_inv
+
+
+def leverage(steps: dict, a_inv: np.ndarray) -> np.ndarray:
+    """(K,) each pixel's leverage h_p = sum_c J_pc A^-1 J_pc^T, at most MAX_LEVERAGE. A pixel
+    drawn by two or more steps takes the mean of J_ip A^-1 J_jp^T over pairs of distinct steps
+    (unbiased for the noise-free leverage, as A is: the noise of a difference column would
+    raise a pixel's leverage, most where a firefly sits); a pixel drawn once, its own. The
+    leverages of all K pixels sum to about the number of entries."""
+    jac, count = steps["jac"], steps["count"]
+    drawn = count.sum(axis=0)
+    total = jac.sum(axis=0)
+    own = np.einsum("ikcp,pq,ikcq->k", jac, a_inv, jac)
+    whole = np.einsum("kcp,pq,kcq->k", total, a_inv, total)
+    pairs = (whole - own) / np.maximum(drawn * (drawn - 1.0), 1.0)
+    return np.clip(np.where(drawn >= 2, pairs, own), 0.0, MAX_LEVERAGE)
 
 
 def _normal_matrix(steps: dict, share: float) -> np.ndarray:

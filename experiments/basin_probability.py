@@ -1,0 +1,115 @@
+"""How often the global step lands in the true basin, against the samples it spends.
+
+    python experiments/basin_probability.py [--scene scene1|scene2] [--size 128]
+                                            [--budgets 64,128,256,512] [--starts 0,1,2,3,4]
+                                            [--seeds 1] [--roi-target-spp N]
+
+For each of the five fixed starts of experiments/fit_recovery.py (ior and Kt given with
+``--init``), each fit seed (``--seeds`` of them per start: seed = 10 * start + i, so every run's
+noise is its own) and each budget B of ``--budgets``, runs the fit's inputs and global step
+only (``glasspt.inverse.stages``) with ``scan_max_spp = B`` (and ``scan_spp = min(32, B)``),
+against the target of experiments/fit_recovery.py (cached); a render's spp is rounded up to the
+fit's chunk (64 spp at scene1's 285 pixels), so smaller budgets are the same as 64. A run lands in the true basin when
+the loop would start within its first capped step of the truth (|ior - truth| <= max_step x
+0.05 = 0.05). Reports, per budget, the share of runs that landed and the samples the global
+step spent per fitted pixel (its paths over the fitted pixels: mean and range). Writes
+results/basin_probability_SCENE.json after every run (atomically; runs already there for the
+same scene, size and target are kept, so a rerun with other starts or budgets adds to them)
+and prints the README table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+from fit_recovery import MATERIALS, STARTS, make_target, truth_of
+
+import glasspt
+from glasspt.integrator.render import enable_compilation_cache
+from glasspt.inverse import stages
+from glasspt.inverse.config import FitConfig
+from glasspt.inverse.coords import STEP_SCALE
+from glasspt.inverse.views import View
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def write_atomic(dest: Path, data: dict) -> None:
+    tmp = dest.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, dest)
+
+
+def table(runs: list[dict]) -> list[str]:
+    lines = ["| scan_max_spp | runs | in the true basin | spp spent per fitted pixel (mean, range) | wall (mean) |",
+             "|---|---|---|---|---|"]
+    for b in sorted({r["budget"] for r in runs}):
+        sel = [r for r in runs if r["budget"] == b]
+        spent = np.array([r["spp_spent"] for r in sel])
+        hit = sum(r["landed"] for r in sel)
+        lines.append(f"| {b} | {len(sel)} | {hit} of {len(sel)} ({hit / len(sel):.0%}) | {spent.mean():.0f} "
+                     f"({spent.min():.0f} to {spent.max():.0f}) | {np.mean([r['wall_s'] for r in sel]):.0f} s |")
+    return lines
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scene", choices=("scene1", "scene2"), default="scene1")
+    ap.add_argument("--size", type=int, default=128)
+    ap.add_argument("--budgets", default="64,128,256,512")
+    ap.add_argument("--starts", default="0,1,2,3,4")
+    ap.add_argument("--seeds", type=int, default=1, help="fit seeds per start")
+    ap.add_argument("--target-spp", type=int, default=1024)
+    ap.add_argument("--roi-target-spp", type=int, default=65536)
+    args = ap.parse_args()
+    enable_compilation_cache()
+
+    scene = glasspt.load_scene(ROOT / "scenes" / f"{args.scene}.toml")
+    mats = MATERIALS[args.scene]
+    truth = truth_of(scene, mats)
+    target = make_target(scene, mats, args.size, args.target_spp, args.roi_target_spp)
+    fit = [f"{m}.{f}" for m in mats for f in ("ior", "Kt")]
+    reach = FitConfig().max_step * STEP_SCALE["ior"]
+    dest = ROOT / "results" / f"basin_probability_{args.scene}.json"
+    key = {"scene": args.scene, "size": args.size, "target_spp": args.target_spp,
+           "roi_target_spp": args.roi_target_spp}
+    old = json.loads(dest.read_text()) if dest.is_file() else {}
+    runs = old.get("runs", []) if all(old.get(k) == v for k, v in key.items()) else []
+    budgets = [int(b) for b in args.budgets.split(",")]
+    for s in (int(x) for x in args.starts.split(",")):
+        ior0, kt0 = STARTS[s]
+        init = {f"{m}.ior": ior0 for m in mats} | {f"{m}.Kt": kt0 for m in mats}
+        for i in range(args.seeds):
+            seed = 10 * s + i
+            base = FitConfig(seed=seed)
+            t0 = time.perf_counter()
+            setup = stages.prepare(scene, [View(None, target, None)], fit, init, None, base, args.size, args.size,
+                                   None, None, None, None)
+            inputs_s = time.perf_counter() - t0
+            for b in budgets:
+                config = dataclasses.replace(base, scan_max_spp=b, scan_spp=min(base.scan_spp, b))
+                t1 = time.perf_counter()
+                theta, levels, paths = stages.global_step(setup, config, None)
+                ior_found = [float(theta[k]) for k in setup.scan_positions]
+                ior_truth = [float(truth[k]) for k in setup.scan_positions]
+                run = {"start": s, "seed": seed, "budget": b, "ior": ior_found,
+                       "error": [f - t for f, t in zip(ior_found, ior_truth, strict=True)],
+                       "landed": bool(all(abs(f - t) <= reach for f, t in zip(ior_found, ior_truth, strict=True))),
+                       "spp_spent": paths / setup.data.count, "levels": {n: [(lv["block"], lv["spp"], lv["best"],
+                                                                               lv["margin_z"]) for lv in lvs]
+                                                                        for n, lvs in levels.items()},
+                       "inputs_s": inputs_s, "wall_s": time.perf_counter() - t1}
+                runs = [r for r in runs if (r["start"], r["seed"], r["budget"]) != (s, seed, b)] + [run]
+                print(json.dumps(run), flush=True)
+                write_atomic(dest, {**key, "truth": truth.tolist(), "reach": reach, "runs": runs})
+    print("\n".join(table(runs)))
+
+
+if __name__ == "__main__":
+    main()
