@@ -11,11 +11,13 @@ only (``glasspt.inverse.stages``) with ``scan_max_spp = B`` (and ``scan_spp = mi
 against the target of experiments/fit_recovery.py (cached); a render's spp is rounded up to the
 fit's chunk (64 spp at scene1's 285 pixels), so smaller budgets are the same as 64. A run lands in the true basin when
 the loop would start within its first capped step of the truth (|ior - truth| <= max_step x
-0.05 = 0.05). Reports, per budget, the share of runs that landed and the samples the global
-step spent per fitted pixel (its paths over the fitted pixels: mean and range). Writes
+0.05 = 0.05), a strict test: the loop's later steps reach further. Reports, per budget, how
+many runs landed within 0.05 and within 0.1, the largest error, and the samples the global
+step spent per fitted pixel (its paths, a Jacobian render counted as one, over the fitted
+pixels: mean and range). Writes
 results/basin_probability_SCENE.json after every run (atomically; runs already there for the
 same scene, size and target are kept, so a rerun with other starts or budgets adds to them)
-and prints the README table.
+and prints the README table (``--starts ''`` prints it from the JSON alone).
 """
 
 from __future__ import annotations
@@ -47,14 +49,17 @@ def write_atomic(dest: Path, data: dict) -> None:
 
 
 def table(runs: list[dict]) -> list[str]:
-    lines = ["| scan_max_spp | runs | in the true basin | spp spent per fitted pixel (mean, range) | wall (mean) |",
-             "|---|---|---|---|---|"]
+    lines = ["| scan_max_spp | runs | within the loop's first step (0.05) | within 0.1 | largest error "
+             "| spp spent per fitted pixel (mean, range) | wall (mean) |", "|---|---|---|---|---|---|---|"]
     for b in sorted({r["budget"] for r in runs}):
         sel = [r for r in runs if r["budget"] == b]
         spent = np.array([r["spp_spent"] for r in sel])
         hit = sum(r["landed"] for r in sel)
-        lines.append(f"| {b} | {len(sel)} | {hit} of {len(sel)} ({hit / len(sel):.0%}) | {spent.mean():.0f} "
-                     f"({spent.min():.0f} to {spent.max():.0f}) | {np.mean([r['wall_s'] for r in sel]):.0f} s |")
+        near = sum(all(abs(e) <= 0.1 for e in r["error"]) for r in sel)
+        worst = max((max(r["error"], key=abs) for r in sel), key=abs)
+        lines.append(f"| {b} | {len(sel)} | {hit} of {len(sel)} | {near} of {len(sel)} | {worst:+.3f} | "
+                     f"{spent.mean():.0f} ({spent.min():.0f} to {spent.max():.0f}) | "
+                     f"{np.mean([r['wall_s'] for r in sel]):.0f} s |")
     return lines
 
 
@@ -82,7 +87,7 @@ def main() -> None:
     old = json.loads(dest.read_text()) if dest.is_file() else {}
     runs = old.get("runs", []) if all(old.get(k) == v for k, v in key.items()) else []
     budgets = [int(b) for b in args.budgets.split(",")]
-    for s in (int(x) for x in args.starts.split(",")):
+    for s in (int(x) for x in args.starts.split(",") if x):
         ior0, kt0 = STARTS[s]
         init = {f"{m}.ior": ior0 for m in mats} | {f"{m}.Kt": kt0 for m in mats}
         for i in range(args.seeds):
