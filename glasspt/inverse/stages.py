@@ -331,4 +331,5 @@ def summarise(setup: Setup, data: PixelData, start: np.ndarray, loop: LoopResult
         averaged_steps=loop.steps,
         extra={"stderr_iterates": np.sqrt(np.maximum(np.diag(loop.iterate_cov), 0.0) / max(loop.late_steps, 1)
                                           ).tolist(),
-               "targets_mean": loop.targets_mean.tolist(), "spp": loop.spp, "jacobian_spp": loop.jacobian_spp, "pixels_per_step": loop.pixels})
+               "targets_mean": loop.targets_mean.tolist(), "spp": loop.spp, "jacobian_spp": loop.jacobian_spp,
+               "pixels_per_step": loop.pixels})
