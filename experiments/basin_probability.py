@@ -30,9 +30,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-from fit_recovery import MATERIALS, STARTS, make_target, truth_of
+from fit_recovery import recovery_case, start_init
 
-import glasspt
 from glasspt.integrator.render import enable_compilation_cache
 from glasspt.inverse import stages
 from glasspt.inverse.config import FitConfig
@@ -75,11 +74,7 @@ def main() -> None:
     args = ap.parse_args()
     enable_compilation_cache()
 
-    scene = glasspt.load_scene(ROOT / "scenes" / f"{args.scene}.toml")
-    mats = MATERIALS[args.scene]
-    truth = truth_of(scene, mats)
-    target = make_target(scene, mats, args.size, args.target_spp, args.roi_target_spp)
-    fit = [f"{m}.{f}" for m in mats for f in ("ior", "Kt")]
+    scene, mats, truth, target, fit = recovery_case(args.scene, args.size, args.target_spp, args.roi_target_spp)
     reach = FitConfig().max_step * STEP_SCALE["ior"]
     dest = ROOT / "results" / f"basin_probability_{args.scene}.json"
     key = {"scene": args.scene, "size": args.size, "target_spp": args.target_spp,
@@ -88,8 +83,7 @@ def main() -> None:
     runs = old.get("runs", []) if all(old.get(k) == v for k, v in key.items()) else []
     budgets = [int(b) for b in args.budgets.split(",")]
     for s in (int(x) for x in args.starts.split(",") if x):
-        ior0, kt0 = STARTS[s]
-        init = {f"{m}.ior": ior0 for m in mats} | {f"{m}.Kt": kt0 for m in mats}
+        init = start_init(mats, s)
         for i in range(args.seeds):
             seed = 10 * s + i
             base = FitConfig(seed=seed)

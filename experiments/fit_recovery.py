@@ -66,6 +66,21 @@ def truth_of(scene, mats: list[str]) -> np.ndarray:
     return np.concatenate([[m.ior[m.index(k)], *m.Kt[m.index(k)]] for k in mats])
 
 
+def recovery_case(name: str, size: int, target_spp: int, roi_spp: int):
+    """(scene, fitted materials, truth (P,), target (size, size, 3), fit entries) of scene
+    ``name``: its target from :func:`make_target` (cached)."""
+    scene = glasspt.load_scene(ROOT / "scenes" / f"{name}.toml")
+    mats = MATERIALS[name]
+    target = make_target(scene, mats, size, target_spp, roi_spp)
+    return scene, mats, truth_of(scene, mats), target, [f"{m}.{f}" for m in mats for f in ("ior", "Kt")]
+
+
+def start_init(mats: list[str], start: int) -> dict[str, float]:
+    """The ``init`` of fixed start ``start`` (an index into :data:`STARTS`) for every material."""
+    ior0, kt0 = STARTS[start]
+    return {f"{m}.ior": ior0 for m in mats} | {f"{m}.Kt": kt0 for m in mats}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", choices=sorted(MATERIALS), default="scene1")
@@ -78,19 +93,15 @@ def main() -> None:
     args = ap.parse_args()
     enable_compilation_cache()
 
-    scene = glasspt.load_scene(ROOT / "scenes" / f"{args.scene}.toml")
-    mats = MATERIALS[args.scene]
-    truth = truth_of(scene, mats)
-    target = make_target(scene, mats, args.size, args.target_spp, args.roi_target_spp)
+    scene, mats, truth, target, fit = recovery_case(args.scene, args.size, args.target_spp, args.roi_target_spp)
     if args.noise > 0:
         rng = np.random.default_rng(1)
         target = np.maximum(target + rng.normal(0.0, args.noise * float(target.mean()), target.shape), 0.0)
         target = target.astype(np.float32)
-    fit = [f"{m}.{f}" for m in mats for f in ("ior", "Kt")]
     rows = []
     for s in (int(x) for x in args.starts.split(",")):
         ior0, kt0 = STARTS[s]
-        init = {f"{m}.ior": ior0 for m in mats} | {f"{m}.Kt": kt0 for m in mats}
+        init = start_init(mats, s)
         t0 = time.perf_counter()
         res = glasspt.fit(scene, target, fit, init=init, seed=args.seed, width=args.size, height=args.size,
                           progress=lambda line: print("  " + line, flush=True))
