@@ -21,12 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
-from glasspt.inverse.errors import _normal_matrix, _scores, sandwich_covariance
+from glasspt.inverse import errors
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def scores(steps: dict, value: np.ndarray, per_step: np.ndarray) -> np.ndarray:
+def mixed_scores(steps: dict, value: np.ndarray, per_step: np.ndarray) -> np.ndarray:
     """(K, P) per-pixel scores: each step's own Jacobian for the entries ``per_step``, the
     pixel's mean Jacobian for the others (residuals moved to ``value`` along the other steps'
     Jacobians, as in glasspt.inverse.errors)."""
@@ -62,11 +62,12 @@ def main() -> None:
         value = np.array(row["value"])
         err = value - truth
         errs.append(err)
-        a_inv = np.linalg.pinv(_normal_matrix(steps, 1.0))
-        g0 = _scores(steps, 1.0, value)
-        covs = {models[0]: sandwich_covariance(steps, 10**9, value), models[1]: a_inv @ (g0.T @ g0) @ a_inv}
+        a_inv = np.linalg.pinv(errors.normal_matrix(steps, 1.0))
+        g0 = errors.scores(steps, 1.0, value)
+        g1 = g0 / (1.0 - errors.leverage(steps, a_inv))[:, None]
+        covs = {models[0]: a_inv @ (g1.T @ g1) @ a_inv, models[1]: a_inv @ (g0.T @ g0) @ a_inv}
         for name, per_step in ((models[2], np.ones_like(fd)), (models[3], ~fd)):
-            g = scores(steps, value, per_step)
+            g = mixed_scores(steps, value, per_step)
             covs[name] = a_inv @ (g.T @ g) @ a_inv
         for name, cov in covs.items():
             z[name].append(err / np.sqrt(np.diag(cov)))

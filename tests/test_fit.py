@@ -15,7 +15,7 @@ from glasspt.cli import main
 from glasspt.inverse.basin import Scan, bounded_step, margin
 from glasspt.inverse.config import FitConfig
 from glasspt.inverse.coords import Coordinates
-from glasspt.inverse.errors import pooled_estimate, sandwich_covariance
+from glasspt.inverse.errors import pool
 from glasspt.inverse.pixels import PixelData, draw
 from glasspt.inverse.seeds import Stream, seed_of
 
@@ -363,8 +363,8 @@ def _linear_fit(replicate: int, jacobian_noise: float, n_steps: int = 40):
                              has_aux=True, max_steps=n_steps + 10, throw=False)
     steps = {key: np.asarray(v, np.float64) for key, v in sol.stats["late_aux"].items()}
     targets_mean = np.asarray(sol.value, np.float64)
-    value = pooled_estimate(steps, k, targets_mean, np.full(p, -10.0), np.full(p, 10.0))
-    return value, targets_mean, sandwich_covariance(steps, k, value), np.asarray(truth, np.float64)
+    pooled = pool(steps, k, targets_mean, np.full(p, -10.0), np.full(p, 10.0))
+    return pooled.value, targets_mean, pooled.covariance, np.asarray(truth, np.float64)
 
 
 @pytest.mark.parametrize("jacobian_noise", [0.3, 1.0])
@@ -404,8 +404,8 @@ def test_sandwich_corrects_for_a_pixel_of_high_leverage():
         r = np.stack([x @ (theta[i] - truth) - eps + 0.05 * rng.normal(size=40) for i in range(2)])
         steps = {"count": np.ones((2, 40)), "r": r[..., None], "jac": np.repeat(x[None, :, None, :], 2, axis=0),
                  "theta": theta, "normal": np.repeat((x.T @ x)[None], 2, axis=0)}
-        value = pooled_estimate(steps, 40, np.zeros(2), np.full(2, -10.0), np.full(2, 10.0))
-        z2.append((value - truth) ** 2 / np.diag(sandwich_covariance(steps, 40, value)))
+        pooled = pool(steps, 40, np.zeros(2), np.full(2, -10.0), np.full(2, 10.0))
+        z2.append((pooled.value - truth) ** 2 / np.diag(pooled.covariance))
     mean = np.mean(z2, axis=0)
     assert 0.85 < mean[0] < 1.4 and 0.85 < mean[1] < 1.4, mean
 

@@ -1,7 +1,7 @@
 """The loop's estimate and its standard errors, from the averaged steps' own renders.
 
 Each of the n averaged steps renders M of the K fitted pixels at its own point theta_i. The
-estimate (:func:`pooled_estimate`) is the point where the scores sum to zero: with G_p =
+estimate (:func:`pool`) is the point where the scores sum to zero: with G_p =
 Jbar_p^T sum_i r_ip, the sum over the steps i that drew pixel p of its residuals (moved from
 the step's point to the estimate along the pixel's Jacobian), times its mean Jacobian over
 those steps, it is theta - A^-1 (K / (n M)) sum_p G_p, with A the noise-free normal matrix of
@@ -36,12 +36,51 @@ cross products, scaled by K / M.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Callable
+
 import numpy as np
 
 MAX_LEVERAGE = 0.95  # a pixel's leverage is capped here, so that no score is scaled past 20x
 
 
-def _scores(steps: dict, share: float, theta_hat: np.ndarray) -> np.ndarray:
+@dataclass(frozen=True)
+class Pooled:
+    """The loop's estimate and its covariance (physical units, P entries)."""
+
+    value: np.ndarray  # (P,)
+    covariance: np.ndarray  # (P, P); NaN when no step was averaged
+
+
+def pool(steps: dict, pixels_per_step: int, start: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> Pooled:
+    """The estimate and its sandwich covariance from the n averaged steps' renders, stacked (see
+    :func:`glasspt.inverse.loop.run_loop`): ``count`` (n, K) 1 where the step drew the pixel,
+    ``r`` (n, K, C), ``jac`` (n, K, C, P) (0 where not drawn), ``theta`` (n, P) the step's
+    point and ``normal`` (n, P, P).
+
+    The estimate is ``start - A^-1 sum_p G_p(start)``: the least-squares solution of every
+    averaged step's residuals linearised along each pixel's mean Jacobian (``start``, physical,
+    is where they are moved to first: the mean of the steps' targets), kept inside [``lo``,
+    ``hi``]. A step's own target uses its own Jacobian, whose noise (ior's difference column
+    carries about as much noise as signal) enters each target times the step's residuals; the
+    mean Jacobian holds 1 / n of it. With no averaged step the value is ``start`` and the
+    covariance NaN."""
+    n, k = steps["count"].shape
+    start = np.asarray(start, np.float64)
+    if n == 0:  # the loop never settled: no averaged step to estimate the errors from
+        return Pooled(start, np.full((start.size, start.size), np.nan))
+    share = k / min(pixels_per_step, k)
+    a_inv = np.linalg.pinv(normal_matrix(steps, share))
+    value = start
+    for _ in range(2):  # the moves use the other steps' Jacobians, so one step is not exact
+        value = value - a_inv @ scores(steps, share, value).sum(axis=0)
+    span = np.asarray(hi, np.float64) - np.asarray(lo, np.float64)
+    value = np.clip(value, lo + 1e-6 * span, hi - 1e-6 * span)
+    g = scores(steps, share, value) / (1.0 - leverage(steps, a_inv))[:, None]
+    return Pooled(value, a_inv @ (g.T @ g) @ a_inv)
+
+
+def scores(steps: dict, share: float, theta_hat: np.ndarray) -> np.ndarray:
     """(K, P) each pixel's score G_p at ``theta_hat``: its mean Jacobian times its residuals
     summed over the steps that drew it, moved to ``theta_hat`` along the other steps' mean
     Jacobian of the pixel (its own where no other step drew it), times ``share / n``."""
@@ -57,68 +96,37 @@ def _scores(steps: dict, share: float, theta_hat: np.ndarray) -> np.ndarray:
     return np.einsum("kcp,kc->kp", jac_mean, moved.sum(axis=0)) * (share / n)
 
 
-def pooled_estimate(steps: dict, pixels_per_step: int, start: np.ndarray, lo: np.ndarray, hi: np.ndarray
-                    ) -> np.ndarray:
-    """(P,) the point whose scores sum to zero: ``start - A^-1 sum_p G_p(start)``, the
-    least-squares solution of every averaged step's residuals linearised along each pixel's
-    mean Jacobian (``start``, physical, is where they are moved to first: the mean of the
-    steps' targets), kept inside [``lo``, ``hi``]. It is the estimator whose covariance
-    :func:`sandwich_covariance` gives: a step's own target uses its own Jacobian, whose noise
-    (ior's difference column carries about as much noise as signal) enters each target times
-    the step's residuals; the mean Jacobian holds 1 / n of it. Returns ``start`` when no step
-    was averaged."""
-    n, k = steps["count"].shape
-    if n == 0:
-        return np.asarray(start, np.float64)
-    share = k / min(pixels_per_step, k)
-    a_inv = np.linalg.pinv(_normal_matrix(steps, share))
-    value = np.asarray(start, np.float64)
-    for _ in range(2):  # the moves use the other steps' Jacobians, so one step is not exact
-        value = value - a_inv @ _scores(steps, share, value).sum(axis=0)
-    span = np.asarray(hi, np.float64) - np.asarray(lo, np.float64)
-    return np.clip(value, lo + 1e-6 * span, hi - 1e-6 * span)
-
-
-def sandwich_covariance(steps: dict, pixels_per_step: int, theta_hat: np.ndarray) -> np.ndarray:
-    """(P, P) covariance of the loop's estimate ``theta_hat`` from its n averaged steps'
-    renders, stacked (see :func:`glasspt.inverse.loop.run_loop`; NaN when n = 0): ``count`` (n, K) 1 where
-    the step drew the pixel, ``r`` (n, K, C), ``jac`` (n, K, C, P) (0 where not drawn),
-    ``theta`` (n, P) the step's point and ``normal`` (n, P, P)."""
-    n, k = steps["count"].shape
-    if n == 0:  # the loop never settled: no averaged step to estimate the errors from
-        return np.full((theta_hat.size, theta_hat.size), np.nan)
-    share = k / min(pixels_per_step, k)
-    a_inv = np.linalg.pinv(_normal_matrix(steps, share))
-    g = _scores(steps, share, theta_hat) / (1.0 - leverage(steps, a_inv))[:, None]
-    return a_inv @ (g.T @ g) @ a_inv
-
-
 def leverage(steps: dict, a_inv: np.ndarray) -> np.ndarray:
-    """(K,) each pixel's leverage h_p = sum_c J_pc A^-1 J_pc^T, at most MAX_LEVERAGE. A pixel
-    drawn by two or more steps takes the mean of J_ip A^-1 J_jp^T over pairs of distinct steps
-    (unbiased for the noise-free leverage, as A is: the noise of a difference column would
-    raise a pixel's leverage, most where a firefly sits); a pixel drawn once, its own. The
-    leverages of all K pixels sum to about the number of entries."""
-    jac, count = steps["jac"], steps["count"]
-    drawn = count.sum(axis=0)
-    total = jac.sum(axis=0)
-    own = np.einsum("ikcp,pq,ikcq->k", jac, a_inv, jac)
-    whole = np.einsum("kcp,pq,kcq->k", total, a_inv, total)
-    pairs = (whole - own) / np.maximum(drawn * (drawn - 1.0), 1.0)
-    return np.clip(np.where(drawn >= 2, pairs, own), 0.0, MAX_LEVERAGE)
+    """(K,) each pixel's leverage h_p = sum_c J_pc A^-1 J_pc^T, at most MAX_LEVERAGE: the mean
+    over pairs of distinct steps where two or more drew the pixel (unbiased for the noise-free
+    leverage, as A is: the noise of a difference column would raise a pixel's leverage, most
+    where a firefly sits), its own where one did. The leverages of all K pixels sum to about
+    the number of entries."""
+    h = _distinct_pairs(steps, lambda x, y: np.einsum("...kcp,pq,...kcq->...k", x, a_inv, y))
+    own = np.einsum("ikcp,pq,ikcq->k", steps["jac"], a_inv, steps["jac"])
+    return np.clip(np.where(steps["count"].sum(axis=0) >= 2, h, own), 0.0, MAX_LEVERAGE)
 
 
-def _normal_matrix(steps: dict, share: float) -> np.ndarray:
-    """(P, P) noise-free estimate of J^T J over all K pixels (module docstring)."""
-    count, jac, normal = steps["count"], steps["jac"], steps["normal"]
-    n, k = count.shape
-    drawn = count.sum(axis=0)
+def normal_matrix(steps: dict, share: float) -> np.ndarray:
+    """(P, P) noise-free estimate of J^T J over all K pixels (module docstring): the mean over
+    pairs of distinct steps of every pixel drawn twice or more, scaled up to all K pixels; the
+    steps' own normal matrices times ``share`` where no pixel was drawn twice."""
+    drawn = steps["count"].sum(axis=0)
     twice = drawn >= 2
     if not twice.any():
-        return normal.mean(axis=0) * share
-    total = jac.sum(axis=0)[twice]  # (K2, C, P)
-    own = np.einsum("ikcp,ikcq->kpq", jac[:, twice], jac[:, twice])
-    pairs = np.einsum("kcp,kcq->kpq", total, total) - own
-    d = drawn[twice]
-    a = np.sum(pairs / (d * (d - 1.0))[:, None, None], axis=0)
-    return a * (k / twice.sum())
+        return steps["normal"].mean(axis=0) * share
+    pairs = _distinct_pairs(steps, lambda x, y: np.einsum("...kcp,...kcq->...kpq", x, y))
+    return pairs[twice].sum(axis=0) * (drawn.size / twice.sum())
+
+
+def _distinct_pairs(steps: dict, form: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> np.ndarray:
+    """Per pixel, the mean of ``form(J_i, J_j)`` over ordered pairs of distinct steps i != j
+    that drew it (the whole sum's form minus each step's own, over d (d - 1) pairs; 0 where
+    d < 2). ``form`` maps two (..., K, C, P) Jacobians to (..., K, ...) per pixel."""
+    jac, drawn = steps["jac"], steps["count"].sum(axis=0)
+    total = jac.sum(axis=0)
+    whole = form(total, total)
+    own = form(jac, jac).sum(axis=0)
+    pairs = np.maximum(drawn * (drawn - 1.0), 1.0)
+    return np.where(drawn.reshape((-1,) + (1,) * (whole.ndim - 1)) >= 2, whole - own, 0.0) / \
+        pairs.reshape((-1,) + (1,) * (whole.ndim - 1))

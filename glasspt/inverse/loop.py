@@ -27,7 +27,7 @@ import optimistix as optx
 
 from .config import FitConfig
 from .coords import Coordinates
-from .errors import pooled_estimate
+from .errors import pool
 from .pixels import PixelData, draw
 from .problem import GAIN_MIN, PixelModel
 from .seeds import Stream, rng_of, seed_of
@@ -51,6 +51,7 @@ class Iteration:
 @dataclass
 class LoopResult:
     value: np.ndarray  # (P,) physical: the averaged steps' pooled estimate (glasspt.inverse.errors)
+    covariance: np.ndarray  # (P, P) physical: its sandwich covariance (NaN when no step was averaged)
     steps: dict  # each averaged step's renders, stacked (see glasspt.inverse.errors)
     late_steps: int
     iterate_cov: np.ndarray  # (P, P) physical: the averaged steps' targets' covariance (render noise)
@@ -142,6 +143,6 @@ def run_loop(model: PixelModel, data: PixelData, coords: Coordinates, theta0: np
     spp, jac_spp = step_spp(model, config, config.ramp)
     n_steps = len(iterations)
     paths = sum(m * (step_spp(model, config, i)[0] + 4 * step_spp(model, config, i)[1]) for i in range(n_steps))
-    return LoopResult(value=pooled_estimate(steps, m, targets_mean, coords.lo, coords.hi), steps=steps,
-                      late_steps=late, iterate_cov=cov_y * np.outer(d, d), targets_mean=targets_mean,
-                      iterations=iterations, spp=spp, jacobian_spp=jac_spp, pixels=m, paths=paths)
+    pooled = pool(steps, m, targets_mean, coords.lo, coords.hi)
+    return LoopResult(value=pooled.value, covariance=pooled.covariance, steps=steps, late_steps=late,
+                      iterate_cov=cov_y * np.outer(d, d), targets_mean=targets_mean, iterations=iterations, spp=spp, jacobian_spp=jac_spp, pixels=m, paths=paths)

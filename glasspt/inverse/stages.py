@@ -19,7 +19,6 @@ from .basin import Scan
 from .bounds import GAIN_RANGE, ranges_for
 from .config import FitConfig
 from .coords import Coordinates
-from .errors import sandwich_covariance
 from .inputs import ALPHA_MASK, Target, alpha_mask, drop_saturated, load_mask, parse_inits, parse_ranges, target_of
 from .loop import LoopResult, run_loop, step_spp
 from .pixels import PixelData, draw
@@ -299,7 +298,7 @@ def summarise(setup: Setup, data: PixelData, start: np.ndarray, loop: LoopResult
     weighted pixels the loop ran on)."""
     model, r = setup.model, setup.renderer
     value = loop.value
-    cov = sandwich_covariance(loop.steps, model.pixels, value)
+    cov = loop.covariance
     stderr = np.sqrt(np.maximum(np.diag(cov), 0.0))
     is_kt = np.array([f == "Kt" for f in setup.coords.fields])
     sigma = np.where(is_kt, -np.log(np.maximum(value, 1e-30)), np.nan)
