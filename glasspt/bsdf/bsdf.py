@@ -82,7 +82,7 @@ class BsdfConfig(NamedTuple):
     ``"microfacet"`` draws the microfacet normal m first and then reflects with probability
     ``Ks F(v.m) / (Ks F(v.m) + 1 - F(v.m))`` (mean Ks), so f/pdf carries no Fresnel ratio;
     ``"macro"`` (the default: the more efficient of the two on scene1, scene2 and sky_glass, see
-    the README's Speed section) picks the lobe with weights from F at the macro normal
+    docs/results.md, Speed) picks the lobe with weights from F at the macro normal
     (transmission at least :data:`TRANSMIT_FLOOR`) before m is drawn.
 
     ``side_normal`` is the normal that decides which side of the surface a direction is on,
