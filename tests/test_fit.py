@@ -319,6 +319,34 @@ def test_global_step_without_noise_spends_the_least_spp():
     assert all(lv.spp == 32 for lv in levels)
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_profile_is_not_fooled_by_a_firefly_in_the_render_its_jacobian_shares(seed):
+    """Three candidates of a single-pixel level, 64 pixels, one profiled entry (sigma): the true
+    one (residuals of pure noise, s.d. 0.3), one off by 1 in every pixel (a ridge between two
+    basins) and one off by 0.5, one path of whose second render is a firefly: +40 in that
+    render's residual at pixel 7 and, being the same path, a spike of 80 in the forward-mode
+    Jacobian taken from that render. A step fitted to the mean of the two renders cancels pixel
+    7's mean and splits it into about -20 and +20: the wrong candidate's loss was about -197
+    against the truth's -0.3 to 0.7, and the level decided for it at a margin of about 50 times
+    its noise (measured with these seeds). With the step fitted to the first render alone the
+    firefly stays where it is, in the noise: the level prefers the truth or does not decide."""
+    rng = np.random.default_rng(seed)
+    data = PixelData(np.arange(64), np.zeros((64, 1)), np.ones((64, 1)))
+    coords = Coordinates(("ior", "Kt"), np.array([1.0, 0.0]), np.array([3.0, 1.0]))
+    scan = Scan(_ShiftModel(0.0), data, coords, width=64, config=FitConfig())
+    offset = np.array([0.0, 1.0, 0.5])[:, None, None]
+    mean_a = offset + 0.3 * rng.normal(size=(3, 64, 1))
+    mean_b = offset + 0.3 * rng.normal(size=(3, 64, 1))
+    mean_b[2, 7] += 40.0
+    mean_j = 1.0 + 0.1 * rng.normal(size=(3, 64, 1, 1))
+    mean_j[2, 7] = 80.0
+    loss, d_a, d_b, _ = scan._profile(np.array([1.5, 0.5]), [1], mean_a, mean_b, mean_j)
+    best = int(np.argmin(loss))
+    z, _, basin = margin(loss, d_a, d_b, best)
+    assert not (basin[0] and basin[2]), (loss, basin)  # the ridge parts two basins
+    assert best == 0 or z < FitConfig().scan_z, (loss, best, z)
+
+
 def _linear_fit(replicate: int, jacobian_noise: float, n_steps: int = 40):
     """The loop and its errors on a linear model with known noise: K = 300 pixels of one
     channel, r = X theta - y, y = X truth + target noise (s.d. 0.05, fixed per replicate) +

@@ -12,8 +12,15 @@ At every candidate the other non-ior entries are profiled: a linearised least-sq
 theirs (kept inside their ranges), from their Jacobian at that candidate, in the internal
 coordinates of :mod:`glasspt.inverse.coords`. (At fixed Kt the ior minimum moves with Kt's
 error.) The loss is the cross product 0.5 sum R_A . R_B of two independent renders, an
-unbiased estimate of the noise-free loss; every candidate of a level is rendered with the same
-two seeds (common random numbers), so their differences carry less noise than each loss.
+unbiased estimate of the noise-free loss, each render moved by the same step, fitted to R_A
+alone: that is R_A (I - P) R_B with P the projection onto the Jacobian's columns, unbiased for
+the profiled loss when R_A's noise is independent of the rest. (The Jacobian comes from R_B's
+own forward-mode render, so a firefly path spikes both at one pixel. A step fitted to the mean
+of the two renders cancels that pixel's mean and splits it into about +F/2 and -F/2: a loss
+of -F^2/4 that the two renders' same-seed losses, being equal, do not count as noise, so a
+wrong candidate won a fine level at a margin of many times its noise; docs/fit_results.md.)
+Every candidate of a level is rendered with the same two seeds (common random numbers), so
+their differences carry less noise than each loss.
 
 A level starts at ``scan_spp`` and doubles its samples (new seeds, averaged in) until every
 candidate of every other basin lies more than ``scan_z`` times its own margin's noise above the
@@ -246,8 +253,9 @@ class Scan:
             ra, rb = mean_a[j].reshape(-1), mean_b[j].reshape(-1)
             if f:
                 jac = mean_j[j].reshape(-1, f)
-                steps[j] = bounded_step(jac, 0.5 * (ra + rb), lo_s, hi_s)
-                ra, rb = ra + jac @ steps[j], rb + jac @ steps[j]
+                steps[j] = bounded_step(jac, 0.5 * (ra + rb), lo_s, hi_s)  # where the others go
+                move = jac @ bounded_step(jac, ra, lo_s, hi_s)  # what the loss sees (module docstring)
+                ra, rb = ra + move, rb + move
             loss[j] = 0.5 * float(ra @ rb)
             d_a[j] = 0.5 * np.sum(ra.reshape(units, -1) ** 2, axis=1)
             d_b[j] = 0.5 * np.sum(rb.reshape(units, -1) ** 2, axis=1)
