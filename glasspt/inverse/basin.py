@@ -37,6 +37,10 @@ renders: each gives a same-seed margin per block, D_A and D_B, whose difference 
 E[(D_A - D_B)^2] = 2 Var(D); the cross product's margin carries about half of Var(D) (its
 first-order noise is the mean of two independent ones), so Var(margin) ~ sum (D_A - D_B)^2 / 4
 over the blocks.
+
+A single-pixel level that cannot tell its basins apart at ``scan_max_spp`` ends the scan at its
+best candidate: a further level at the same scale and budget would only draw the same precision
+again.
 """
 
 from __future__ import annotations
@@ -178,6 +182,9 @@ class Scan:
                 continue
             if (block == 1 and spacing <= FINEST_SPACING + 1e-12) or len(levels) >= MAX_LEVELS:
                 return theta, levels
+            if block == 1 and level.margin_z < cfg.scan_z:
+                return theta, levels  # undecided at the finest scale on the whole budget: a next
+                # level would only draw the same precision again, over the same window
             # The next window: two steps either side of the best, and every candidate of another
             # basin that the noise leaves plausible, at half the spacing.
             a = min(grid[i] - 2.0 * spacing, grid[plausible].min() - spacing)
