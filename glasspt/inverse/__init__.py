@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -56,9 +56,10 @@ def fit(scene: Scene | str | Path, target: str | Path | np.ndarray | None, fit: 
     ``fit_gain`` fits each view's per-channel gain (exposure times white balance: the model
     image is gain times the render) with the materials. ``target_noise`` = (a, b) is the
     targets' own noise, variance a * value + b in the target's linear units (a camera's
-    Poisson-Gaussian model), added to each residual's render variance in its weight. ``config`` (or its fields as keywords, e.g.
-    ``seed=1``) holds every setting of the method (:class:`FitConfig`). ``devices`` (``"all"``,
-    a count, or None) are the local devices each render is split over. With ``out_dir`` the
+    Poisson-Gaussian model), added to each residual's render variance in its weight. ``config``
+    (or its fields as keywords, e.g. ``seed=1``) holds every setting of the method
+    (:class:`FitConfig`). ``devices`` (``"all"``, a count, or None) are the local devices each
+    render is split over. With ``out_dir`` the
     report of :mod:`glasspt.inverse.report` is written there; ``progress(line)`` receives a line
     per scan level and loop step.
     """
@@ -91,7 +92,8 @@ def fit(scene: Scene | str | Path, target: str | Path | np.ndarray | None, fit: 
     if out is not None:
         settings_out = {"scene": str(scene.path) if getattr(scene, "path", None) else None,
                         "targets": [t.path for t in setup.targets], "views": setup.view_names,
-                        "fit_gain": fit_gain, "target_noise": target_noise, "fit": list(fit), "width": setup.renderer.width,
+                        "fit_gain": fit_gain, "target_noise": target_noise, "fit": list(fit),
+                        "width": setup.renderer.width,
                         "height": setup.renderer.height, "max_depth": setup.renderer.max_depth,
                         "pixels_fitted": result.pixels_fitted, "config": dataclasses.asdict(config),
                         "ranges": {n: [float(setup.coords.lo[i]), float(setup.coords.hi[i])]

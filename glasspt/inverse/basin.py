@@ -45,8 +45,8 @@ again.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import jax.numpy as jnp
 import numpy as np
@@ -215,8 +215,8 @@ class Scan:
                 t = theta.copy()
                 t[k] = v
                 if others:
-                    r_a, jac, _, r_b = model.residual_jacobian(t, select, ids, target, w, (seeds[0], seeds[1], seeds[1]),
-                                                               spp, spp, tuple(others))
+                    r_a, jac, _, r_b = model.residual_jacobian(t, select, ids, target, w,
+                                                               (seeds[0], seeds[1], seeds[1]), spp, spp, tuple(others))
                     jac_u = jac[:, others] * np.asarray(self.coords.dtheta_du(
                         jnp.asarray(self.coords.to_internal(t), jnp.float32)), np.float64)[others]
                     sum_j[j] += spp * block_sums(jac_u.reshape(-1, c, f), unit, uniq.size)

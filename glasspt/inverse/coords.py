@@ -54,12 +54,12 @@ class Coordinates:
     def u_lo(self) -> np.ndarray:
         """Internal lower end of each entry (Kt's reverses: its upper end is sigma's lower)."""
         return np.array([_to_internal(f, h if f == "Kt" else lo_)
-                         for f, lo_, h in zip(self.fields, self.lo, self.hi)], np.float64)
+                         for f, lo_, h in zip(self.fields, self.lo, self.hi, strict=True)], np.float64)
 
     @property
     def u_hi(self) -> np.ndarray:
         return np.array([_to_internal(f, lo_ if f == "Kt" else h)
-                         for f, lo_, h in zip(self.fields, self.lo, self.hi)], np.float64)
+                         for f, lo_, h in zip(self.fields, self.lo, self.hi, strict=True)], np.float64)
 
     @property
     def scale(self) -> np.ndarray:
@@ -67,7 +67,8 @@ class Coordinates:
 
     def to_internal(self, theta: np.ndarray) -> np.ndarray:
         """(P,) internal coordinates of physical values inside their ranges."""
-        return np.array([_to_internal(f, x) for f, x in zip(self.fields, np.asarray(theta, np.float64))])
+        return np.array([_to_internal(f, x) for f, x in zip(self.fields, np.asarray(theta, np.float64),
+                                                                  strict=True)])
 
     def fold(self, u: Array) -> tuple[Array, Array]:
         """``u`` reflected into each entry's internal range, and d(folded)/du (+-1)."""

@@ -36,8 +36,8 @@ cross products, scaled by K / M.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 

@@ -16,8 +16,8 @@ pure function of (point, step): the same step gives the same draw.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import equinox as eqx
 import jax
@@ -145,4 +145,5 @@ def run_loop(model: PixelModel, data: PixelData, coords: Coordinates, theta0: np
     paths = sum(m * (step_spp(model, config, i)[0] + 4 * step_spp(model, config, i)[1]) for i in range(n_steps))
     pooled = pool(steps, m, targets_mean, coords.lo, coords.hi)
     return LoopResult(value=pooled.value, covariance=pooled.covariance, steps=steps, late_steps=late,
-                      iterate_cov=cov_y * np.outer(d, d), targets_mean=targets_mean, iterations=iterations, spp=spp, jacobian_spp=jac_spp, pixels=m, paths=paths)
+                      iterate_cov=cov_y * np.outer(d, d), targets_mean=targets_mean, iterations=iterations,
+                      spp=spp, jacobian_spp=jac_spp, pixels=m, paths=paths)

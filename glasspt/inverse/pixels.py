@@ -32,7 +32,7 @@ class PixelData:
     def count(self) -> int:
         return int(self.ids.size)
 
-    def with_weights(self, noise_weights: np.ndarray) -> "PixelData":
+    def with_weights(self, noise_weights: np.ndarray) -> PixelData:
         """A copy whose weights are multiplied by ``noise_weights`` (K, C) (the squared weights)."""
         return PixelData(self.ids, self.target, self.w * np.sqrt(noise_weights).astype(np.float32), self.target_var)
 

@@ -164,7 +164,7 @@ class PixelModel:
         channel = jnp.arange(r.shape[0]) % target.shape[-1]
         r_jac = None  # the residuals at jac_seed, a by-product of forward mode
         offsets = np.cumsum([0] + [q.size for q in self.params])
-        for param, lo in zip(self.params, offsets[:-1]):
+        for param, lo in zip(self.params, offsets[:-1], strict=True):
             cols = [k for k in range(lo, lo + param.size) if k in wanted and k not in self.fd_steps]
             if not cols:
                 continue

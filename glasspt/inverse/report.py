@@ -127,7 +127,7 @@ def write_report(out: Path, result: FitResult, settings: dict) -> list[Path]:
     written.append(out / "convergence.png")
 
     several = len(result.fitted_images) > 1
-    for v, (film, res) in enumerate(zip(result.fitted_images, result.residual_images)):
+    for v, (film, res) in enumerate(zip(result.fitted_images, result.residual_images, strict=True)):
         tag = f"_{result.view_names[v]}" if several else ""
         write_exr(out / f"fitted{tag}.exr", film)
         write_png(out / f"fitted{tag}.png", film)

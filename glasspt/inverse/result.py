@@ -59,7 +59,7 @@ class FitResult:
         (what :mod:`glasspt.scene.export` writes into a scene file)."""
         out: dict[str, dict[str, list[float]]] = {}
         material_entries = len(self.names) - self.gain_entries
-        for name, v in zip(self.names[:material_entries], self.value[:material_entries]):
+        for name, v in zip(self.names[:material_entries], self.value[:material_entries], strict=True):
             material, field = name.rsplit(".", 1)
             out.setdefault(material, {}).setdefault(field.split("[")[0], []).append(float(v))
         return {m: {f: (v[0] if len(v) == 1 else v) for f, v in fs.items()} for m, fs in out.items()}

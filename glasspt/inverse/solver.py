@@ -28,7 +28,8 @@ Run it with ``optimistix.least_squares(fn, solver, y0, args, has_aux=True, max_s
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import equinox as eqx
 import jax

@@ -4,9 +4,10 @@ find each free ior's basin, weight the pixels, run the loop, and summarise."""
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, Mapping
+from typing import TYPE_CHECKING
 
 import jax.numpy as jnp
 import numpy as np
@@ -100,8 +101,9 @@ def _view_pixels(renderer: Renderer, params: list[Param], target: Target, weight
                  config: FitConfig, view: int, context: int, label: str
                  ) -> tuple[np.ndarray, np.ndarray, str, np.ndarray | None]:
     """One view's fitted pixels: flat ids (K,), their mask weights (K,), how they were chosen,
-    and the pilot's touch fraction of the fitted materials (H * W,) (None with a mask); without a mask, up to ``context`` pixels that no fitted material reaches are added
-    (drawn evenly over them: a gain's context). Pixels the target has saturated are left out
+    and the pilot's touch fraction of the fitted materials (H * W,) (None with a mask); without
+    a mask, up to ``context`` pixels that no fitted material reaches are added (drawn evenly
+    over them: a gain's context). Pixels the target has saturated are left out
     (a clipped value is unknown). ``label`` names the view in errors."""
     frac = None
     if weights is None:
@@ -161,7 +163,8 @@ def prepare(scene: Scene, views: list[View], fit: list[str], init: Mapping | Non
                     devices=devices)
     cameras, view_names = resolve_cameras(views, scene)
     check_sizes(cameras, view_names, base.width, base.height)
-    view_renderers = [base if v.camera is None else base.with_cameras([c]) for v, c in zip(views, cameras)]
+    view_renderers = [base if v.camera is None else base.with_cameras([c]) for v, c in
+                      zip(views, cameras, strict=True)]
     targets = [_target_of(v.target, base.width, base.height, config) for v in views]
     channels = {t.pixels.shape[-1] for t in targets}
     if len(channels) > 1:
@@ -181,7 +184,7 @@ def prepare(scene: Scene, views: list[View], fit: list[str], init: Mapping | Non
     npix = base.npix
     ids_all, target_rows, w_rows = [], [], []
     pilot_fracs: list[np.ndarray | None] = []
-    for v, (rv, tgt, view) in enumerate(zip(view_renderers, targets, views)):
+    for v, (rv, tgt, view) in enumerate(zip(view_renderers, targets, views, strict=True)):
         where = f" of view {view_names[v]}" if len(views) > 1 else ""
         weights = _mask_of(view.mask, base.width, base.height, tgt)
         ids, mask_w, how, frac = _view_pixels(rv, params, tgt, weights, config, v,
@@ -282,7 +285,7 @@ def _view_films(setup: Setup, value: np.ndarray, seed: int) -> tuple[list[np.nda
     mats = set_vector(r.materials, setup.params, jnp.asarray(value, jnp.float32))
     gains = value[value.size - setup.gain_entries:].reshape(-1, 3) if setup.gain_entries else None
     films, residuals = [], []
-    for v, (rv, tgt) in enumerate(zip(setup.view_renderers, setup.targets)):
+    for v, (rv, tgt) in enumerate(zip(setup.view_renderers, setup.targets, strict=True)):
         film, _ = rv.render(FILM_SPP, seed=seed_of(seed, Stream.CHECK, v), materials=mats)
         if gains is not None:
             film = (film * gains[v]).astype(np.float32)
