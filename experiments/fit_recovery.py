@@ -13,8 +13,9 @@ entries). Each start gives every fitted material's ior and Kt with ``--init``: (
 (in at least 20% of 64 pilot paths) are rendered again at ``--roi-target-spp``, so that the
 target's own noise is small next to the fit's (:func:`make_target`; cached under
 experiments/.cache). ``--noise`` adds Gaussian noise of that fraction of the target's mean
-(the acceptance's 5% target). Writes results/fit_recovery_SCENE[_noisy].json and prints the
-README table.
+(the acceptance's 5% target). Every progress line of a fit (scan levels, loop steps) is
+printed behind the seconds since that fit began, so one run also times the fit step by step.
+Writes results/fit_recovery_SCENE[_noisy].json and prints the README table.
 """
 
 from __future__ import annotations
@@ -104,7 +105,8 @@ def main() -> None:
         init = start_init(mats, s)
         t0 = time.perf_counter()
         res = glasspt.fit(scene, target, fit, init=init, seed=args.seed, width=args.size, height=args.size,
-                          progress=lambda line: print("  " + line, flush=True))
+                          progress=lambda line, t0=t0: print(f"  [{time.perf_counter() - t0:7.1f} s] {line}",
+                                                             flush=True))
         row = {"start": [ior0, kt0], "names": res.names, "value": res.value.tolist(), "stderr": res.stderr.tolist(),
                "error": (res.value - truth).tolist(), "z": ((res.value - truth) / res.stderr).tolist(),
                "stderr_iterates": res.extra["stderr_iterates"], "loop_start": res.start.tolist(),

@@ -23,8 +23,9 @@ def _blocks(lang: str) -> list[str]:
 def test_minimal_scene_loads_and_shows_red_glass(tmp_path):
     """The minimal scene's sphere has Kt = (0.9, 0.3, 0.3) over a chord of about 0.8 units, so
     what is seen through it keeps about 0.92 of its red and 0.38 of its green: the film's
-    centre, averaged over 16 pixels of 32 paths each, is redder than green by far more than its
-    noise (the scene is lit mostly by a smooth constant sky)."""
+    centre, averaged over 16 pixels of 32 paths each, has red / green 1.83 to 1.91 over seeds 0
+    to 3 (a spread of about 0.03), where clear glass would show at most about 1 (the sky's
+    0.5 / 0.6, the grey floor's 1). The bound 1.5 lies far outside that noise on both sides."""
     (toml,) = _blocks("toml")
     path = tmp_path / "minimal.toml"
     path.write_text(toml)

@@ -180,11 +180,11 @@ class Scan:
                 shifts += 1
                 grid = np.clip(grid + (grid[i] - grid[grid.size // 2]), lo, hi)
                 continue
-            if (block == 1 and spacing <= FINEST_SPACING + 1e-12) or len(levels) >= MAX_LEVELS:
+            # At single pixels the scan ends once the candidates are finely spaced, or when the
+            # whole budget left it undecided: a next level would draw the same precision again.
+            if (block == 1 and (spacing <= FINEST_SPACING + 1e-12 or level.margin_z < cfg.scan_z)) \
+                    or len(levels) >= MAX_LEVELS:
                 return theta, levels
-            if block == 1 and level.margin_z < cfg.scan_z:
-                return theta, levels  # undecided at the finest scale on the whole budget: a next
-                # level would only draw the same precision again, over the same window
             # The next window: two steps either side of the best, and every candidate of another
             # basin that the noise leaves plausible, at half the spacing.
             a = min(grid[i] - 2.0 * spacing, grid[plausible].min() - spacing)

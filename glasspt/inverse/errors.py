@@ -103,8 +103,7 @@ def leverage(steps: dict, a_inv: np.ndarray) -> np.ndarray:
     where a firefly sits), its own where one did. The leverages of all K pixels sum to about
     the number of entries."""
     h = _distinct_pairs(steps, lambda x, y: np.einsum("...kcp,pq,...kcq->...k", x, a_inv, y))
-    own = np.einsum("ikcp,pq,ikcq->k", steps["jac"], a_inv, steps["jac"])
-    return np.clip(np.where(steps["count"].sum(axis=0) >= 2, h, own), 0.0, MAX_LEVERAGE)
+    return np.clip(h, 0.0, MAX_LEVERAGE)
 
 
 def normal_matrix(steps: dict, share: float) -> np.ndarray:
@@ -121,12 +120,12 @@ def normal_matrix(steps: dict, share: float) -> np.ndarray:
 
 def _distinct_pairs(steps: dict, form: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> np.ndarray:
     """Per pixel, the mean of ``form(J_i, J_j)`` over ordered pairs of distinct steps i != j
-    that drew it (the whole sum's form minus each step's own, over d (d - 1) pairs; 0 where
-    d < 2). ``form`` maps two (..., K, C, P) Jacobians to (..., K, ...) per pixel."""
+    that drew it (the whole sum's form minus each step's own, over d (d - 1) pairs); where one
+    step drew it, that step's own form (0 where none did). ``form`` maps two (..., K, C, P)
+    Jacobians to (..., K, ...) per pixel."""
     jac, drawn = steps["jac"], steps["count"].sum(axis=0)
     total = jac.sum(axis=0)
     whole = form(total, total)
     own = form(jac, jac).sum(axis=0)
-    pairs = np.maximum(drawn * (drawn - 1.0), 1.0)
-    return np.where(drawn.reshape((-1,) + (1,) * (whole.ndim - 1)) >= 2, whole - own, 0.0) / \
-        pairs.reshape((-1,) + (1,) * (whole.ndim - 1))
+    d = drawn.reshape((-1,) + (1,) * (whole.ndim - 1))
+    return np.where(d >= 2, (whole - own) / np.maximum(d * (d - 1.0), 1.0), own)
