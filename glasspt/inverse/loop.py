@@ -8,9 +8,12 @@ attenuation gain (:mod:`glasspt.inverse.problem`), so a step is a full Gauss-New
 solver (:class:`glasspt.inverse.solver.StochasticGaussNewton`) works in the internal
 coordinates of :mod:`glasspt.inverse.coords`, divided by each entry's step scale.
 
-The renders run in a host callback of the fit's compiled functions (:class:`PixelModel`), so
-the solver's loop compiles in a moment and shares the one compiled render. The callback is a
-pure function of (point, step): the same step gives the same draw.
+The loop drives the solver through optimistix's ``init``/``step``/``terminate`` interface:
+before each step it renders at the solver's point, and the step's ``args`` (:class:`Draw`)
+hold those renders, so the objective is a pure function of (point, draw). The renders run
+between the compiled steps, not in a host callback inside them: XLA's CPU runtime runs the
+computations that a callback launches on one thread (measured on scene1: a step's renders took
+12 s at 1.0 cores in a callback, 6 s at 1.9 cores outside).
 """
 
 from __future__ import annotations
@@ -34,8 +37,18 @@ from .seeds import Stream, rng_of, seed_of
 from .solver import StepCap, StochasticGaussNewton
 
 
-class StepArgs(eqx.Module):
+class Draw(eqx.Module):
+    """One step's renders at the internal point ``y`` (the solver's ``args``): pixel rows
+    ``pos`` (M,) and their validity, residuals (M * C,), Jacobian (M * C, P) in physical units
+    and each column's noise-free squared norm (P,) (:meth:`PixelModel.residual_jacobian`)."""
+
     step: jax.Array
+    y: jax.Array
+    pos: jax.Array
+    valid: jax.Array
+    r: jax.Array
+    jac: jax.Array
+    cross: jax.Array
 
 
 @dataclass
@@ -82,38 +95,33 @@ def run_loop(model: PixelModel, data: PixelData, coords: Coordinates, theta0: np
     scale = jnp.asarray(coords.scale, jnp.float32)
     t_start = time.perf_counter()
 
-    def host(theta, step):
-        step = int(step)
+    def render(y: jax.Array, step: int) -> Draw:
+        theta = np.asarray(coords.to_theta(y * scale), np.float64)
         spp, jac_spp = step_spp(model, config, step)
         pos, valid = draw(positions, m, rng_of(config.seed, Stream.SUBSET, step) if k_pix > m else None)
         w = data.w[pos] * valid[:, None]
-        seeds = tuple(seed_of(config.seed, s, step) for s in (Stream.RESIDUAL, Stream.JACOBIAN, Stream.JACOBIAN_2))
-        th = np.asarray(theta, np.float64)
-        r, jac, cross, _ = model.residual_jacobian(th, model.select_table(th), data.ids[pos], data.target[pos], w,
-                                                seeds, spp, jac_spp)
-        return (pos.astype(np.int32), valid.astype(np.float32), r.astype(np.float32), jac.astype(np.float32),
-                cross.astype(np.float32))
+        seeds = (seed_of(config.seed, Stream.RESIDUAL, step), seed_of(config.seed, Stream.JACOBIAN, step),
+                 seed_of(config.seed, Stream.JACOBIAN_2, step))
+        r, jac, cross, _ = model.residual_jacobian(theta, model.select_table(theta), data.ids[pos], data.target[pos],
+                                                   w, seeds, spp, jac_spp)
+        return Draw(jnp.int32(step), y, jnp.asarray(pos, jnp.int32), jnp.asarray(valid, jnp.float32),
+                    jnp.asarray(r, jnp.float32), jnp.asarray(jac, jnp.float32), jnp.asarray(cross, jnp.float32))
 
-    shapes = (jax.ShapeDtypeStruct((m,), jnp.int32), jax.ShapeDtypeStruct((m,), jnp.float32),
-              jax.ShapeDtypeStruct((m * c,), jnp.float32), jax.ShapeDtypeStruct((m * c, p), jnp.float32),
-              jax.ShapeDtypeStruct((p,), jnp.float32))
     fd_mask = jnp.asarray(fd)
 
-    def fn(y, args):
-        y_fixed = jax.lax.stop_gradient(y)
-        u = y_fixed * scale
+    def fn(y, args: Draw):
+        u = args.y * scale
         theta = coords.to_theta(u)
-        pos, valid, r, jac, cross = jax.pure_callback(host, shapes, theta, args.step)
-        norm2 = jnp.sum(jac * jac, axis=0)
-        gain = jnp.where(fd_mask & (norm2 > 0), jnp.clip(cross / jnp.maximum(norm2, 1e-30), GAIN_MIN, 1.0), 1.0)
-        jac_y = jac * (gain * coords.dtheta_du(u) * scale)[None, :]
-        a = jac.T @ jac
-        a = jnp.where(jnp.diag(fd_mask), jnp.diag(cross), a)  # a difference column's noise-free |J_k|^2
-        aux = {"count": jnp.zeros(k_pix).at[pos].add(valid),
-               "r": jnp.zeros((k_pix, c)).at[pos].add(r.reshape(m, c)),
-               "jac": jnp.zeros((k_pix, c, p)).at[pos].add(jac.reshape(m, c, p)),
+        norm2 = jnp.sum(args.jac * args.jac, axis=0)
+        gain = jnp.where(fd_mask & (norm2 > 0), jnp.clip(args.cross / jnp.maximum(norm2, 1e-30), GAIN_MIN, 1.0), 1.0)
+        jac_y = args.jac * (gain * coords.dtheta_du(u) * scale)[None, :]
+        a = args.jac.T @ args.jac
+        a = jnp.where(jnp.diag(fd_mask), jnp.diag(args.cross), a)  # a difference column's noise-free |J_k|^2
+        aux = {"count": jnp.zeros(k_pix).at[args.pos].add(args.valid),
+               "r": jnp.zeros((k_pix, c)).at[args.pos].add(args.r.reshape(m, c)),
+               "jac": jnp.zeros((k_pix, c, p)).at[args.pos].add(args.jac.reshape(m, c, p)),
                "theta": theta, "normal": a}
-        return r + jac_y @ (y - y_fixed), aux
+        return args.r + jac_y @ (y - args.y), aux
 
     iterations: list[Iteration] = []
 
@@ -131,15 +139,26 @@ def run_loop(model: PixelModel, data: PixelData, coords: Coordinates, theta0: np
 
     solver = StochasticGaussNewton(average=config.average, burn_in=config.burn_in, settle=config.settle,
                                    search=StepCap(config.max_step), report=report)
-    y0 = jnp.asarray(coords.to_internal(theta0) / coords.scale, jnp.float32)
-    sol: optx.Solution = optx.least_squares(fn, solver, y0, StepArgs(jnp.int32(0)), has_aux=True,
-                                            max_steps=config.max_steps, throw=False)
-    mean_u = np.asarray(sol.value, np.float64) * coords.scale
+    y = jnp.asarray(coords.to_internal(theta0) / coords.scale, jnp.float32)
+    args = render(y, 0)
+    options: dict = {}
+    tags: frozenset = frozenset()
+    f_struct, aux_struct = eqx.filter_eval_shape(fn, y, args)
+    state = solver.init(fn, y, args, options, f_struct, aux_struct, tags)
+    step = eqx.filter_jit(lambda y, state, args: solver.step(fn, y, args, options, state, tags))
+    for i in range(config.max_steps):
+        if i > 0:
+            args = render(y, i)
+        y, state, aux = step(y, state, args)
+        if bool(solver.terminate(fn, y, args, options, state, tags)[0]):
+            break
+    value, _, stats = solver.postprocess(fn, y, aux, args, options, state, tags, optx.RESULTS.successful)
+    mean_u = np.asarray(value, np.float64) * coords.scale
     targets_mean = np.asarray(coords.to_theta(jnp.asarray(mean_u, jnp.float32)), np.float64)
     d = np.asarray(coords.dtheta_du(jnp.asarray(mean_u, jnp.float32)), np.float64) * coords.scale
-    cov_y = np.asarray(sol.stats["late_cov"], np.float64)
-    late = int(sol.stats["late_steps"])
-    steps = {k: np.asarray(v, np.float64)[:late] for k, v in sol.stats["late_aux"].items()}
+    cov_y = np.asarray(stats["late_cov"], np.float64)
+    late = int(stats["late_steps"])
+    steps = {k: np.asarray(v, np.float64)[:late] for k, v in stats["late_aux"].items()}
     spp, jac_spp = step_spp(model, config, config.ramp)
     n_steps = len(iterations)
     paths = sum(m * (step_spp(model, config, i)[0] + 4 * step_spp(model, config, i)[1]) for i in range(n_steps))

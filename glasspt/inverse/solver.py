@@ -23,7 +23,10 @@ anything, and the answer is the mean of the late iterates, not the last one. So 
 - stops when ``average`` iterates are in (or at ``max_steps``, with ``sol.stats["late_steps"]``
   telling how many were).
 
-Run it with ``optimistix.least_squares(fn, solver, y0, args, has_aux=True, max_steps=...)``.
+Run it with ``optimistix.least_squares(fn, solver, y0, args, has_aux=True, max_steps=...)`` when
+``fn`` draws its own random numbers in JAX. When the draw is made outside JAX (the fit's renders,
+:mod:`glasspt.inverse.loop`), run it through the ``init``/``step``/``terminate``/``postprocess``
+interface, each step's ``args`` holding the draw made at that step's ``y``.
 """
 
 from __future__ import annotations
