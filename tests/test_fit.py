@@ -511,6 +511,28 @@ def test_ior_column_is_the_mean_of_two_independent_differences(scene_file):
     np.testing.assert_allclose(jac[:, 1], kt_fd, rtol=2e-2, atol=2e-2 * np.abs(kt_fd).max())
 
 
+def test_difference_column_gain_is_pooled_over_the_last_steps_at_one_spp():
+    """A step whose own cross product is below 0 (noise) would get the gain's floor and a
+    step 1 / GAIN_MIN times too long; pooled with the steps before it at its Jacobian spp
+    (ratio of the sums over the window), its gain stays near theirs. A step at another spp
+    (the ramp's) and steps past the window are left out."""
+    from glasspt.inverse.loop import GAIN_WINDOW, pooled_gain
+    from glasspt.inverse.problem import GAIN_MIN, attenuation_gain
+
+    n2 = np.array([200.0, 4.0])
+    lone = [(576, np.array([-10.0, 4.0]), n2)]
+    assert pooled_gain(lone)[0] == GAIN_MIN
+    history = [(192, np.array([190.0, 4.0]), n2)] + [(576, np.array([c, 4.0]), n2) for c in (500.0, 60.0, 40.0, 50.0)]
+    history += lone
+    window = history[-GAIN_WINDOW:]
+    want = attenuation_gain(sum(h[1] for h in window), sum(h[2] for h in window))
+    np.testing.assert_allclose(pooled_gain(history), want)
+    assert pooled_gain(history)[0] == pytest.approx((60 + 40 + 50 - 10) / 800)
+    assert pooled_gain(history)[1] == 1.0
+    ramp = [(192, np.array([190.0, 4.0]), n2), (576, np.array([40.0, 4.0]), n2)]
+    assert pooled_gain(ramp)[0] == pytest.approx(40 / 200)
+
+
 @pytest.mark.slow
 def test_small_fit_recovers_ior_and_kt(scene_file, tmp_path):
     """32x32, a smooth glass sphere before a red/blue backdrop. Target: 4096 spp at the scene's

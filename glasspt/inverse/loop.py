@@ -4,7 +4,10 @@ Each step renders the residuals of ``max_pixels`` fitted pixels (all of them, or
 stratified draw) at ``step_paths / pixels`` spp and their Jacobian at a ``jacobian_fraction``
 of that, from seeds of the step's own named streams (:mod:`glasspt.inverse.seeds`), and the
 lobe choices are made at the step's point. Difference columns (ior) are scaled by their
-attenuation gain (:mod:`glasspt.inverse.problem`), so a step is a full Gauss-Newton step. The
+attenuation gain (:mod:`glasspt.inverse.problem`), so a step is a full Gauss-Newton step. One
+step's gain is noisy (its cross product can be near 0 or below it, and the gain's floor then
+makes a step 1 / GAIN_MIN times too long), so it is pooled over the last ``GAIN_WINDOW`` steps
+rendered at the same Jacobian spp. The
 solver (:class:`glasspt.inverse.solver.StochasticGaussNewton`) works in the internal
 coordinates of :mod:`glasspt.inverse.coords`, divided by each entry's step scale.
 
@@ -32,15 +35,18 @@ from .config import FitConfig
 from .coords import Coordinates
 from .errors import pool
 from .pixels import PixelData, draw
-from .problem import GAIN_MIN, PixelModel
+from .problem import PixelModel, attenuation_gain
 from .seeds import Stream, rng_of, seed_of
 from .solver import StepCap, StochasticGaussNewton
+
+GAIN_WINDOW = 4  # steps whose difference columns' cross products and norms are pooled into a gain
 
 
 class Draw(eqx.Module):
     """One step's renders at the internal point ``y`` (the solver's ``args``): pixel rows
-    ``pos`` (M,) and their validity, residuals (M * C,), Jacobian (M * C, P) in physical units
-    and each column's noise-free squared norm (P,) (:meth:`PixelModel.residual_jacobian`)."""
+    ``pos`` (M,) and their validity, residuals (M * C,), Jacobian (M * C, P) in physical units,
+    each column's noise-free squared norm (P,) (:meth:`PixelModel.residual_jacobian`) and
+    the columns' attenuation gains (P,)."""
 
     step: jax.Array
     y: jax.Array
@@ -49,6 +55,7 @@ class Draw(eqx.Module):
     r: jax.Array
     jac: jax.Array
     cross: jax.Array
+    gain: jax.Array
 
 
 @dataclass
@@ -74,6 +81,13 @@ class LoopResult:
     jacobian_spp: int = 0
     pixels: int = 0
     paths: int = 0  # paths traced: per step the residuals', forward mode's (once) and ior's 3 differences' renders
+
+
+def pooled_gain(history: list[tuple[int, np.ndarray, np.ndarray]]) -> np.ndarray:
+    """(P,) the attenuation gain of the last step of ``history`` (each step's (Jacobian spp,
+    cross (P,), |J_k|^2 (P,))), pooled over the last ``GAIN_WINDOW`` steps at its spp."""
+    same = [h for h in history[-GAIN_WINDOW:] if h[0] == history[-1][0]]
+    return attenuation_gain(np.sum([h[1] for h in same], 0), np.sum([h[2] for h in same], 0))
 
 
 def step_spp(model: PixelModel, config: FitConfig, step: int) -> tuple[int, int]:
@@ -104,17 +118,19 @@ def run_loop(model: PixelModel, data: PixelData, coords: Coordinates, theta0: np
                  seed_of(config.seed, Stream.JACOBIAN_2, step))
         r, jac, cross, _ = model.residual_jacobian(theta, model.select_table(theta), data.ids[pos], data.target[pos],
                                                    w, seeds, spp, jac_spp)
+        history.append((jac_spp, cross, np.einsum("np,np->p", jac, jac)))
+        gain = np.where(fd, pooled_gain(history), 1.0)
         return Draw(jnp.int32(step), y, jnp.asarray(pos, jnp.int32), jnp.asarray(valid, jnp.float32),
-                    jnp.asarray(r, jnp.float32), jnp.asarray(jac, jnp.float32), jnp.asarray(cross, jnp.float32))
+                    jnp.asarray(r, jnp.float32), jnp.asarray(jac, jnp.float32), jnp.asarray(cross, jnp.float32),
+                    jnp.asarray(gain, jnp.float32))
 
+    history: list[tuple[int, np.ndarray, np.ndarray]] = []  # each step's (Jacobian spp, cross, |J_k|^2)
     fd_mask = jnp.asarray(fd)
 
     def fn(y, args: Draw):
         u = args.y * scale
         theta = coords.to_theta(u)
-        norm2 = jnp.sum(args.jac * args.jac, axis=0)
-        gain = jnp.where(fd_mask & (norm2 > 0), jnp.clip(args.cross / jnp.maximum(norm2, 1e-30), GAIN_MIN, 1.0), 1.0)
-        jac_y = args.jac * (gain * coords.dtheta_du(u) * scale)[None, :]
+        jac_y = args.jac * (args.gain * coords.dtheta_du(u) * scale)[None, :]
         a = args.jac.T @ args.jac
         a = jnp.where(jnp.diag(fd_mask), jnp.diag(args.cross), a)  # a difference column's noise-free |J_k|^2
         aux = {"count": jnp.zeros(k_pix).at[args.pos].add(args.valid),

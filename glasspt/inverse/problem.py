@@ -54,10 +54,10 @@ FIT_RR_DEPTH = 5
 CPU_FIT_LANES = 4096
 
 
-def attenuation_gain(cross: np.ndarray, jac: np.ndarray) -> np.ndarray:
+def attenuation_gain(cross: np.ndarray, norm2: np.ndarray) -> np.ndarray:
     """(P,) the factor that removes a column's noise from its squared norm:
-    ``clip(cross / |J_k|^2, GAIN_MIN, 1)`` (1 for a column of zeros)."""
-    norm2 = np.einsum("np,np->p", jac, jac)
+    ``clip(cross / norm2, GAIN_MIN, 1)`` (1 for a column of zeros). Given sums of several
+    steps' ``cross`` and ``norm2`` (each column's |J_k|^2), it is their pooled factor."""
     return np.where(norm2 > 0, np.clip(cross / np.maximum(norm2, 1e-30), GAIN_MIN, 1.0), 1.0)
 
 
