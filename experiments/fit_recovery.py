@@ -13,8 +13,9 @@ entries). Each start gives every fitted material's ior and Kt with ``--init``: (
 (in at least 20% of 64 pilot paths) are rendered again at ``--roi-target-spp``, so that the
 target's own noise is small next to the fit's (:func:`make_target`; cached under
 experiments/.cache). ``--noise`` adds Gaussian noise of that fraction of the target's mean
-(the acceptance's 5% target). Every progress line of a fit (scan levels, loop steps) is
-printed behind the seconds since that fit began, so one run also times the fit step by step.
+(the acceptance's 5% target), passed to the fit as its ``target_noise``. Every progress line
+of a fit (scan levels, loop steps) is printed behind the seconds since that fit began, so one
+run also times the fit step by step.
 Writes results/fit_recovery_SCENE[_noisy].json and prints the README table.
 """
 
@@ -95,16 +96,19 @@ def main() -> None:
     enable_compilation_cache()
 
     scene, mats, truth, target, fit = recovery_case(args.scene, args.size, args.target_spp, args.roi_target_spp)
+    target_noise = None
     if args.noise > 0:
         rng = np.random.default_rng(1)
-        target = np.maximum(target + rng.normal(0.0, args.noise * float(target.mean()), target.shape), 0.0)
-        target = target.astype(np.float32)
+        sd = args.noise * float(target.mean())
+        target = np.maximum(target + rng.normal(0.0, sd, target.shape), 0.0).astype(np.float32)
+        target_noise = (0.0, sd * sd)  # known to the fit, as a camera's noise model would be
     rows = []
     for s in (int(x) for x in args.starts.split(",")):
         ior0, kt0 = STARTS[s]
         init = start_init(mats, s)
         t0 = time.perf_counter()
         res = glasspt.fit(scene, target, fit, init=init, seed=args.seed, width=args.size, height=args.size,
+                          target_noise=target_noise,
                           progress=lambda line, t0=t0: print(f"  [{time.perf_counter() - t0:7.1f} s] {line}",
                                                              flush=True))
         row = {"start": [ior0, kt0], "names": res.names, "value": res.value.tolist(), "stderr": res.stderr.tolist(),

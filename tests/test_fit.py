@@ -347,14 +347,15 @@ def test_profile_is_not_fooled_by_a_firefly_in_the_render_its_jacobian_shares(se
     assert best == 0 or z < FitConfig().scan_z, (loss, best, z)
 
 
-def _linear_fit(replicate: int, jacobian_noise: float, n_steps: int = 40):
+def _linear_fit(replicate: int, jacobian_noise: float, n_steps: int = 40, drawn: int = 300):
     """The loop and its errors on a linear model with known noise: K = 300 pixels of one
     channel, r = X theta - y, y = X truth + target noise (s.d. 0.05, fixed per replicate) +
     render noise (s.d. 0.1, fresh per step), and a Jacobian with its own noise (s.d.
     ``jacobian_noise`` per entry against X's 1, fresh per step: the difference column's kind),
     whose columns the step rescales to their noise-free norm (as the loop's attenuation gain
-    does). Returns the pooled estimate, the mean of the steps' targets, the sandwich
-    covariance at the pooled estimate, and the truth."""
+    does). Each step renders a fresh random ``drawn`` of the K pixels. Returns the pooled
+    estimate, the mean of the steps' targets, the sandwich covariance at the pooled estimate,
+    and the truth."""
     import equinox as eqx
     import jax
     import jax.numpy as jnp
@@ -376,14 +377,15 @@ def _linear_fit(replicate: int, jacobian_noise: float, n_steps: int = 40):
 
     def fn(theta, args):
         key = jax.random.fold_in(args.key, args.step)
-        k1, k2 = jax.random.split(key)
+        k1, k2, k3 = jax.random.split(key, 3)
+        mask = jnp.zeros(k).at[jax.random.permutation(k3, k)[:drawn]].set(1.0)
         fixed = jax.lax.stop_gradient(theta)
         x, y = args.x, args.y
-        r = x @ fixed - y + 0.1 * jax.random.normal(k1, (k,))
-        jac = x + jacobian_noise * jax.random.normal(k2, (k, p))
-        gain = jnp.sum(x * x, axis=0) / jnp.sum(jac * jac, axis=0)
-        aux = {"count": jnp.ones(k), "r": r[:, None], "jac": jac[:, None, :], "theta": fixed,
-               "normal": jac.T @ jac - k * jacobian_noise**2 * jnp.eye(p)}
+        r = (x @ fixed - y + 0.1 * jax.random.normal(k1, (k,))) * mask
+        jac = (x + jacobian_noise * jax.random.normal(k2, (k, p))) * mask[:, None]
+        gain = jnp.sum(x * x * mask[:, None], axis=0) / jnp.sum(jac * jac, axis=0)
+        aux = {"count": mask, "r": r[:, None], "jac": jac[:, None, :], "theta": fixed,
+               "normal": jac.T @ jac - drawn * jacobian_noise**2 * jnp.eye(p)}
         return r + (jac * gain) @ (theta - fixed), aux
 
     solver = StochasticGaussNewton(average=n_steps, burn_in=2, settle=1, search=StepCap(10.0))
@@ -391,28 +393,38 @@ def _linear_fit(replicate: int, jacobian_noise: float, n_steps: int = 40):
                              has_aux=True, max_steps=n_steps + 10, throw=False)
     steps = {key: np.asarray(v, np.float64) for key, v in sol.stats["late_aux"].items()}
     targets_mean = np.asarray(sol.value, np.float64)
-    pooled = pool(steps, k, targets_mean, np.full(p, -10.0), np.full(p, 10.0))
+    pooled = pool(steps, drawn, targets_mean, np.full(p, -10.0), np.full(p, 10.0))
     return pooled.value, targets_mean, pooled.covariance, np.asarray(truth, np.float64)
 
 
-@pytest.mark.parametrize("jacobian_noise", [0.3, 1.0])
-def test_loop_estimate_and_errors_on_a_linear_model(jacobian_noise):
+@pytest.mark.parametrize("jacobian_noise, drawn", [(0.3, 300), (1.0, 300), (3.0, 90)])
+def test_loop_estimate_and_errors_on_a_linear_model(jacobian_noise, drawn):
     """Over 40 replicates (fixed seeds), the pooled estimate is unbiased and its sandwich
     errors are calibrated: the mean z^2 over 40 x 2 entries (each chi^2_1 for calibrated
     errors) has standard deviation sqrt(2 / 80) = 0.16, so [0.6, 1.5] is a 2.5-sigma band; the
     mean error is within 4 standard errors of 0. The pooled estimate differs from the mean of
-    the steps' targets by less than one standard error (the same estimate to first order)."""
-    z2, errs, gaps = [], [], []
+    the steps' targets by less than one standard error (the same estimate to first order).
+    The last case draws 90 of the 300 pixels per step with a Jacobian mostly noise (9 times
+    its signal's power per entry), as the bunny's ior column: residuals moved along the other
+    steps' Jacobians (the estimate before) gave a slope of the scores about 1.75 times A and
+    errors 2.7 times the sandwich's (mean z^2 4.8); moved along each pixel's noise-free
+    curvature, the estimate's rms error is 0.006 against a mean s.e. of 0.0056, and below the
+    mean of the steps' targets' (0.007 and 0.010; 12 replicates)."""
+    z2, errs, gaps, sq = [], [], [], []
     for rep in range(40):
-        value, targets_mean, cov, truth = _linear_fit(rep, jacobian_noise)
+        value, targets_mean, cov, truth = _linear_fit(rep, jacobian_noise, drawn=drawn)
         se = np.sqrt(np.diag(cov))
         z2.append(((value - truth) / se) ** 2)
         errs.append((value - truth) / se)
         gaps.append(np.abs(value - targets_mean) / se)
+        sq.append([np.sum((value - truth) ** 2), np.sum((targets_mean - truth) ** 2)])
     z2 = np.array(z2)
     assert 0.6 < z2.mean() < 1.5, z2.mean(axis=0)
     assert np.all(np.abs(np.mean(errs, axis=0)) < 4.0 / np.sqrt(40))
-    assert np.max(gaps) < 1.0, np.max(gaps)
+    if drawn == 300:
+        assert np.max(gaps) < 1.0, np.max(gaps)
+    else:  # the targets' own Jacobians' noise is no longer small: the pooled estimate is better
+        assert np.mean(sq, axis=0)[0] < np.mean(sq, axis=0)[1], np.mean(sq, axis=0)
 
 
 def test_sandwich_corrects_for_a_pixel_of_high_leverage():

@@ -1,13 +1,22 @@
 """The loop's estimate and its standard errors, from the averaged steps' own renders.
 
 Each of the n averaged steps renders M of the K fitted pixels at its own point theta_i. The
-estimate (:func:`pool`) is the point where the scores sum to zero: with G_p =
-Jbar_p^T sum_i r_ip, the sum over the steps i that drew pixel p of its residuals (moved from
-the step's point to the estimate along the pixel's Jacobian), times its mean Jacobian over
-those steps, it is theta - A^-1 (K / (n M)) sum_p G_p, with A the noise-free normal matrix of
-all K pixels. (The mean of the steps' own targets, where the loop's point goes, is the same
-to first order but with each step's own Jacobian, whose noise enters times that step's
-residuals.) Pixels carry independent noise (the target's and each step's render noise;
+estimate (:func:`pool`) is where the scores sum to zero. Pixel p's score is G_p = (K / (n M))
+(Jbar_p^T sum_i r_ip + P_p sum_i (theta - theta_i)), over the d_p steps i that drew it: its
+mean Jacobian over those steps times its residuals, each moved from its step's point to theta
+along P_p, the pixel's noise-free J_p^T J_p (:func:`pixel_normals`: cross products of
+distinct steps' Jacobians). The scores are linear in theta, with slope A = sum_p (K / (n M))
+d_p P_p (the noise-free normal matrix of all K pixels where every step draws every pixel), so
+the estimate is one step theta_0 - A^-1 sum_p G_p(theta_0) from the mean of the steps'
+targets theta_0. Moving the
+residuals along the other steps' Jacobians instead makes the slope Jbar_p times those
+Jacobians, which squares their noise. Where a step draws a share of the pixels, each is drawn
+by few steps, and ior's difference column is mostly noise, that slope's ior entry was 6.9
+times A's on the bunny (1118 pixels drawn 512 at a time over 10 steps): the step overshot, and
+iterating it diverged (0.024 off in ior where theta_0 was 0.001 off). (theta_0 itself is the
+same estimate to first order but with each step's own Jacobian, whose noise enters times that
+step's residuals.)
+Pixels carry independent noise (the target's and each step's render noise;
 a pixel's channels share their paths, so the pixel is the unit), so the covariance is the
 sandwich
 
@@ -18,8 +27,7 @@ target's noise, the model's misfit) in full. Scores are made with the mean Jacob
 step's: ior's difference column has heavy-tailed per-pixel noise (a few paths that change
 structure across the difference step), and scores of single steps made the sandwich's own
 scatter over seeds larger than the errors it estimates (measured on the tests' small scene:
-ior s.e. from 0.004 to 0.046 over 8 seeds). The move to the estimate uses the mean of the
-*other* steps' Jacobians of the pixel, so that no column's noise is squared. h_p is the pixel's
+ior s.e. from 0.004 to 0.046 over 8 seeds). h_p is the pixel's
 leverage (:func:`leverage`): a pixel that holds much of an entry's information pulls the
 estimate towards itself, so its residual at the estimate understates its noise (the HC3
 correction of a least-squares sandwich; on scene1's coverage targets the largest leverage of
@@ -29,9 +37,10 @@ A must be the noise-free normal matrix: a column's own squared norm holds its no
 ior's difference column about as much as its signal). Each pixel drawn by two or more steps
 contributes the mean of the cross products J_ip^T J_jp over pairs of distinct steps (each
 unbiased; the steps' renders are independent); the sum over those pixels is scaled up to
-all K (they are a random share of them). When no pixel was drawn twice (an object far larger than a step's
-draw), the steps' own normal matrices are used, their difference diagonals from the halves'
-cross products, scaled by K / M.
+all K (they are a random share of them). When no pixel was drawn twice (an object far larger
+than a step's draw), the steps' own normal matrices are used, their difference diagonals from
+the halves' cross products, scaled by K / M. A pixel drawn once moves its residual along its
+own J_p^T J_p, noise included: the moves are short (the points lie close to theta_0).
 """
 
 from __future__ import annotations
@@ -58,42 +67,32 @@ def pool(steps: dict, pixels_per_step: int, start: np.ndarray, lo: np.ndarray, h
     ``r`` (n, K, C), ``jac`` (n, K, C, P) (0 where not drawn), ``theta`` (n, P) the step's
     point and ``normal`` (n, P, P).
 
-    The estimate is ``start - A^-1 sum_p G_p(start)``: the least-squares solution of every
-    averaged step's residuals linearised along each pixel's mean Jacobian (``start``, physical,
-    is where they are moved to first: the mean of the steps' targets), kept inside [``lo``,
-    ``hi``]. A step's own target uses its own Jacobian, whose noise (ior's difference column
-    carries about as much noise as signal) enters each target times the step's residuals; the
-    mean Jacobian holds 1 / n of it. With no averaged step the value is ``start`` and the
-    covariance NaN."""
+    The estimate is ``start - A^-1 sum_p G_p(start)`` (module docstring; ``start``, physical,
+    is the mean of the steps' targets), kept inside [``lo``, ``hi``]. With no averaged step the
+    value is ``start`` and the covariance NaN."""
     n, k = steps["count"].shape
     start = np.asarray(start, np.float64)
     if n == 0:  # the loop never settled: no averaged step to estimate the errors from
         return Pooled(start, np.full((start.size, start.size), np.nan))
     share = k / min(pixels_per_step, k)
     a_inv = np.linalg.pinv(normal_matrix(steps, share))
-    value = start
-    for _ in range(2):  # the moves use the other steps' Jacobians, so one step is not exact
-        value = value - a_inv @ scores(steps, share, value).sum(axis=0)
     span = np.asarray(hi, np.float64) - np.asarray(lo, np.float64)
-    value = np.clip(value, lo + 1e-6 * span, hi - 1e-6 * span)
+    value = np.clip(start - a_inv @ scores(steps, share, start).sum(axis=0), lo + 1e-6 * span, hi - 1e-6 * span)
     g = scores(steps, share, value) / (1.0 - leverage(steps, a_inv))[:, None]
     return Pooled(value, a_inv @ (g.T @ g) @ a_inv)
 
 
 def scores(steps: dict, share: float, theta_hat: np.ndarray) -> np.ndarray:
     """(K, P) each pixel's score G_p at ``theta_hat``: its mean Jacobian times its residuals
-    summed over the steps that drew it, moved to ``theta_hat`` along the other steps' mean
-    Jacobian of the pixel (its own where no other step drew it), times ``share / n``."""
+    summed over the steps that drew it, each moved from its step's point to ``theta_hat``
+    along the pixel's noise-free curvature (:func:`pixel_normals`), times ``share / n``."""
     count, r, jac = steps["count"], steps["r"], steps["jac"]
     n = count.shape[0]
     drawn = count.sum(axis=0)
-    others = np.maximum(drawn[None, :] - count, 1.0)
-    jac_others = (jac.sum(axis=0)[None] - jac) / others[..., None, None]  # (n, K, C, P)
-    lone = (drawn[None, :] - count) < 1  # a pixel no other step drew: its own Jacobian
-    jac_move = np.where(lone[..., None, None], jac, jac_others)
-    moved = r + np.einsum("ikcp,ip->ikc", jac_move, theta_hat[None, :] - steps["theta"]) * count[..., None]
     jac_mean = jac.sum(axis=0) / np.maximum(drawn, 1.0)[:, None, None]
-    return np.einsum("kcp,kc->kp", jac_mean, moved.sum(axis=0)) * (share / n)
+    moves = drawn[:, None] * theta_hat[None, :] - np.einsum("ik,ip->kp", count, steps["theta"])  # sum_i theta - theta_i
+    g = np.einsum("kcp,kc->kp", jac_mean, r.sum(axis=0)) + np.einsum("kpq,kq->kp", pixel_normals(steps), moves)
+    return g * (share / n)
 
 
 def leverage(steps: dict, a_inv: np.ndarray) -> np.ndarray:
@@ -106,16 +105,24 @@ def leverage(steps: dict, a_inv: np.ndarray) -> np.ndarray:
     return np.clip(h, 0.0, MAX_LEVERAGE)
 
 
+def pixel_normals(steps: dict) -> np.ndarray:
+    """(K, P, P) each pixel's noise-free J_p^T J_p over its channels: the mean over pairs of
+    distinct steps that drew it (its own where one did, 0 where none did)."""
+    return _distinct_pairs(steps, lambda x, y: np.einsum("...kcp,...kcq->...kpq", x, y))
+
+
 def normal_matrix(steps: dict, share: float) -> np.ndarray:
-    """(P, P) noise-free estimate of J^T J over all K pixels (module docstring): the mean over
-    pairs of distinct steps of every pixel drawn twice or more, scaled up to all K pixels; the
-    steps' own normal matrices times ``share`` where no pixel was drawn twice."""
+    """(P, P) the scores' noise-free slope in theta, an estimate of J^T J over all K pixels
+    (module docstring): sum_p (share / n) d_p P_p over the pixels drawn twice or more, scaled
+    up to all draws (A itself where every step draws every pixel); the steps' own normal
+    matrices times ``share`` where no pixel was drawn twice."""
+    n = steps["count"].shape[0]
     drawn = steps["count"].sum(axis=0)
     twice = drawn >= 2
     if not twice.any():
         return steps["normal"].mean(axis=0) * share
-    pairs = _distinct_pairs(steps, lambda x, y: np.einsum("...kcp,...kcq->...kpq", x, y))
-    return pairs[twice].sum(axis=0) * (drawn.size / twice.sum())
+    weight = drawn[twice] * (share / n)
+    return np.einsum("k,kpq->pq", weight, pixel_normals(steps)[twice]) * (drawn.sum() / drawn[twice].sum())
 
 
 def _distinct_pairs(steps: dict, form: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> np.ndarray:
