@@ -52,6 +52,10 @@ FIT_RR_DEPTH = 5
 # on CPU 4096 lanes trace as fast as 32k at 2048 spp (docs/fit.md). Other platforms keep the
 # renderer's lane count.
 CPU_FIT_LANES = 4096
+# With Embree a mesh is traced on the host, one callback per bounce of all lanes, and more lanes
+# share that call's fixed cost: on the bunny's 512 pixels a loop step took 28 s with 16k lanes
+# against 36 s with 4096, a 64-spp scan render the same (experiments/fit_lanes.py).
+CPU_FIT_LANES_HOST_MESH = 16384
 
 
 def attenuation_gain(cross: np.ndarray, norm2: np.ndarray) -> np.ndarray:
@@ -83,7 +87,8 @@ class PixelModel:
         self.refill = len(renderer.device_plan.devices) == 1 if refill is None else bool(refill)
         self.refill_cfg = renderer.cfg._replace(rr_depth=int(rr_depth), roulette="albedo")
         on_cpu = all(d.platform == "cpu" for d in renderer.device_plan.devices)
-        self.lanes = int(lanes or (CPU_FIT_LANES if on_cpu else max(renderer.lanes, CPU_FIT_LANES)))
+        cpu_lanes = CPU_FIT_LANES_HOST_MESH if renderer.backend_name == "embree" else CPU_FIT_LANES
+        self.lanes = int(lanes or (cpu_lanes if on_cpu else max(renderer.lanes, CPU_FIT_LANES)))
         self.params = list(params)
         self.fd_steps = dict(fd_steps)
         self.luminance_only = luminance_only
