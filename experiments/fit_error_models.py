@@ -28,17 +28,16 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def mixed_scores(steps: dict, value: np.ndarray, per_step: np.ndarray) -> np.ndarray:
     """(K, P) per-pixel scores: each step's own Jacobian for the entries ``per_step``, the
-    pixel's mean Jacobian for the others (residuals moved to ``value`` along the other steps'
-    Jacobians, as in glasspt.inverse.errors)."""
+    pixel's mean Jacobian for the others (residuals moved to ``value`` along the pixel's
+    noise-free curvature, as in glasspt.inverse.errors)."""
     count, r, jac = steps["count"], steps["r"], steps["jac"]
     n = count.shape[0]
     drawn = count.sum(axis=0)
-    others = np.maximum(drawn[None, :] - count, 1.0)
-    jac_others = (jac.sum(axis=0)[None] - jac) / others[..., None, None]
-    moved = r + np.einsum("ikcp,ip->ikc", jac_others, value[None] - steps["theta"]) * count[..., None]
+    moves = drawn[:, None] * value[None, :] - np.einsum("ik,ip->kp", count, steps["theta"])
+    curve = np.einsum("kpq,kq->kp", errors.pixel_normals(steps), moves)
     jac_mean = jac.sum(axis=0) / np.maximum(drawn, 1.0)[:, None, None]
-    g_mean = np.einsum("kcp,kc->kp", jac_mean, moved.sum(axis=0)) / n
-    g_step = np.einsum("ikcp,ikc->kp", jac, moved) / n
+    g_mean = (np.einsum("kcp,kc->kp", jac_mean, r.sum(axis=0)) + curve) / n
+    g_step = (np.einsum("ikcp,ikc->kp", jac, r) + curve) / n
     return np.where(per_step[None, :], g_step, g_mean)
 
 
@@ -59,7 +58,9 @@ def main() -> None:
     x_err, t_err = [], []
     for t, row in enumerate(res["rows"]):
         steps = {k: data[f"target{t}_{k}"] for k in ("count", "r", "jac", "theta", "normal")}
-        value = np.array(row["value"])
+        targets_mean = truth + np.array(row["error_targets_mean"])
+        wide = np.full(truth.size, 1e6)
+        value = errors.pool(steps, steps["count"].shape[1], targets_mean, -wide, wide).value
         err = value - truth
         errs.append(err)
         a_inv = np.linalg.pinv(errors.normal_matrix(steps, 1.0))
@@ -72,7 +73,6 @@ def main() -> None:
         for name, cov in covs.items():
             z[name].append(err / np.sqrt(np.diag(cov)))
             var[name].append(np.diag(cov))
-        targets_mean = truth + np.array(row["error_targets_mean"])
         th = steps["theta"]
         n = len(th)
         targets = np.array([th[j] + (j + 1) * (th[j + 1] - th[j]) for j in range(n - 1)])

@@ -16,7 +16,7 @@ before each step it renders at the solver's point, and the step's ``args`` (:cla
 hold those renders, so the objective is a pure function of (point, draw). The renders run
 between the compiled steps, not in a host callback inside them: XLA's CPU runtime runs the
 computations that a callback launches on one thread (measured on scene1: a step's renders took
-12 s at 1.0 cores in a callback, 6 s at 1.9 cores outside).
+12 s at 1.0 cores in a callback, 7 to 9 s at 1.9 cores outside).
 """
 
 from __future__ import annotations
@@ -169,15 +169,21 @@ def run_loop(model: PixelModel, data: PixelData, coords: Coordinates, theta0: np
         if bool(solver.terminate(fn, y, args, options, state, tags)[0]):
             break
     value, _, stats = solver.postprocess(fn, y, aux, args, options, state, tags, optx.RESULTS.successful)
-    mean_u = np.asarray(value, np.float64) * coords.scale
-    targets_mean = np.asarray(coords.to_theta(jnp.asarray(mean_u, jnp.float32)), np.float64)
-    d = np.asarray(coords.dtheta_du(jnp.asarray(mean_u, jnp.float32)), np.float64) * coords.scale
+    return _result(model, coords, config, np.asarray(value, np.float64), stats, iterations)
+
+
+def _result(model: PixelModel, coords: Coordinates, config: FitConfig, mean_y: np.ndarray, stats: dict,
+            iterations: list[Iteration]) -> LoopResult:
+    """The loop's result from the solver's mean of targets ``mean_y`` (internal, scaled) and stats."""
+    m = model.pixels
+    mean_u = jnp.asarray(mean_y * coords.scale, jnp.float32)
+    targets_mean = np.asarray(coords.to_theta(mean_u), np.float64)
+    d = np.asarray(coords.dtheta_du(mean_u), np.float64) * coords.scale
     cov_y = np.asarray(stats["late_cov"], np.float64)
     late = int(stats["late_steps"])
     steps = {k: np.asarray(v, np.float64)[:late] for k, v in stats["late_aux"].items()}
     spp, jac_spp = step_spp(model, config, config.ramp)
-    n_steps = len(iterations)
-    paths = sum(m * (step_spp(model, config, i)[0] + 4 * step_spp(model, config, i)[1]) for i in range(n_steps))
+    paths = sum(m * (step_spp(model, config, i)[0] + 4 * step_spp(model, config, i)[1]) for i in range(len(iterations)))
     pooled = pool(steps, m, targets_mean, coords.lo, coords.hi)
     return LoopResult(value=pooled.value, covariance=pooled.covariance, steps=steps, late_steps=late,
                       iterate_cov=cov_y * np.outer(d, d), targets_mean=targets_mean, iterations=iterations,
