@@ -28,16 +28,14 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def mixed_scores(steps: dict, value: np.ndarray, per_step: np.ndarray) -> np.ndarray:
     """(K, P) per-pixel scores: each step's own Jacobian for the entries ``per_step``, the
-    pixel's mean Jacobian for the others (residuals moved to ``value`` along the pixel's
-    noise-free curvature, as in glasspt.inverse.errors)."""
+    pixel's mean Jacobian for the others (glasspt.inverse.errors.scores, whose residuals move
+    to ``value`` along the pixel's noise-free curvature either way)."""
     count, r, jac = steps["count"], steps["r"], steps["jac"]
     n = count.shape[0]
-    drawn = count.sum(axis=0)
-    moves = drawn[:, None] * value[None, :] - np.einsum("ik,ip->kp", count, steps["theta"])
-    curve = np.einsum("kpq,kq->kp", errors.pixel_normals(steps), moves)
-    jac_mean = jac.sum(axis=0) / np.maximum(drawn, 1.0)[:, None, None]
-    g_mean = (np.einsum("kcp,kc->kp", jac_mean, r.sum(axis=0)) + curve) / n
-    g_step = (np.einsum("ikcp,ikc->kp", jac, r) + curve) / n
+    jac_mean = jac.sum(axis=0) / np.maximum(count.sum(axis=0), 1.0)[:, None, None]
+    g_mean = errors.scores(steps, 1.0, value)
+    own = np.einsum("ikcp,ikc->kp", jac, r) - np.einsum("kcp,kc->kp", jac_mean, r.sum(axis=0))
+    g_step = g_mean + own / n
     return np.where(per_step[None, :], g_step, g_mean)
 
 

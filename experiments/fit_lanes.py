@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from fit_recovery import MATERIALS
 
 import glasspt
 from glasspt.integrator.render import enable_compilation_cache
@@ -26,22 +27,20 @@ from glasspt.inverse.stages import prepare
 from glasspt.inverse.views import View
 
 ROOT = Path(__file__).resolve().parent.parent
-MATERIAL = {"scene1": "glass_red", "scene2": "glass_pink"}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scene", choices=sorted(MATERIAL), default="scene2")
+    ap.add_argument("--scene", choices=sorted(MATERIALS), default="scene2")
     ap.add_argument("--lanes", default="4096,16384,32768")
     ap.add_argument("--rounds", type=int, default=2)
     args = ap.parse_args()
     enable_compilation_cache()
     scene = glasspt.load_scene(ROOT / "scenes" / f"{args.scene}.toml")
-    mat = MATERIAL[args.scene]
     config = FitConfig()
     blank = np.zeros((128, 128, 3), np.float32)
-    setup = prepare(scene, [View(None, blank)], [f"{mat}.ior", f"{mat}.Kt"], None, None, config, 128, 128,
-                    None, None, None, print)
+    names = [f"{m}.{k}" for m in MATERIALS[args.scene] for k in ("ior", "Kt")]
+    setup = prepare(scene, [View(None, blank)], names, None, None, config, 128, 128, None, None, None, print)
     base, theta = setup.model, setup.theta0
     ids = setup.data.ids[:base.pixels]
     spp, jac_spp = step_spp(base, config, config.ramp)
@@ -51,7 +50,7 @@ def main() -> None:
     target = np.zeros((ids.size, 3), np.float32)
     w = np.ones_like(target)
     select = base.select_table(theta)
-    kt = (1, 2, 3)
+    kt = tuple(k for k in range(theta.size) if k not in base.fd_steps)
     for m in models.values():
         m.residual_jacobian(theta, select, ids, target, w, (1, 2, 3), 64, 64, kt)
         m.residual_jacobian(theta, select, ids, target, w, (1, 2, 3), 64, 64)

@@ -347,15 +347,15 @@ def test_profile_is_not_fooled_by_a_firefly_in_the_render_its_jacobian_shares(se
     assert best == 0 or z < FitConfig().scan_z, (loss, best, z)
 
 
-def _linear_fit(replicate: int, jacobian_noise: float, n_steps: int = 40, drawn: int = 300):
+def _linear_fits(jacobian_noise: float, drawn: int, replicates: int = 40, n_steps: int = 40):
     """The loop and its errors on a linear model with known noise: K = 300 pixels of one
     channel, r = X theta - y, y = X truth + target noise (s.d. 0.05, fixed per replicate) +
     render noise (s.d. 0.1, fresh per step), and a Jacobian with its own noise (s.d.
     ``jacobian_noise`` per entry against X's 1, fresh per step: the difference column's kind),
     whose columns the step rescales to their noise-free norm (as the loop's attenuation gain
-    does). Each step renders a fresh random ``drawn`` of the K pixels. Returns the pooled
-    estimate, the mean of the steps' targets, the sandwich covariance at the pooled estimate,
-    and the truth."""
+    does). Each step renders a fresh random ``drawn`` of the K pixels. One compiled solve,
+    vmapped over the replicates. Returns, per replicate, the pooled estimate, the mean of the
+    steps' targets and the sandwich covariance at the pooled estimate, and the truth."""
     import equinox as eqx
     import jax
     import jax.numpy as jnp
@@ -364,10 +364,12 @@ def _linear_fit(replicate: int, jacobian_noise: float, n_steps: int = 40, drawn:
     from glasspt.inverse.solver import StepCap, StochasticGaussNewton
 
     k, p = 300, 2
-    rng = np.random.default_rng(1000 + replicate)
-    x = jnp.asarray(rng.normal(size=(k, p)), jnp.float32)
-    truth = jnp.asarray([0.4, -0.7], jnp.float32)
-    y = x @ truth + jnp.asarray(0.05 * rng.normal(size=k), jnp.float32)
+    truth = np.array([0.4, -0.7])
+    xs, ys = [], []
+    for rep in range(replicates):
+        rng = np.random.default_rng(1000 + rep)
+        xs.append(rng.normal(size=(k, p)))
+        ys.append(xs[-1] @ truth + 0.05 * rng.normal(size=k))
 
     class Args(eqx.Module):
         step: jax.Array
@@ -389,12 +391,22 @@ def _linear_fit(replicate: int, jacobian_noise: float, n_steps: int = 40, drawn:
         return r + (jac * gain) @ (theta - fixed), aux
 
     solver = StochasticGaussNewton(average=n_steps, burn_in=2, settle=1, search=StepCap(10.0))
-    sol = optx.least_squares(fn, solver, jnp.zeros(p), Args(jnp.int32(0), jax.random.key(replicate), x, y),
-                             has_aux=True, max_steps=n_steps + 10, throw=False)
-    steps = {key: np.asarray(v, np.float64) for key, v in sol.stats["late_aux"].items()}
-    targets_mean = np.asarray(sol.value, np.float64)
-    pooled = pool(steps, drawn, targets_mean, np.full(p, -10.0), np.full(p, 10.0))
-    return pooled.value, targets_mean, pooled.covariance, np.asarray(truth, np.float64)
+
+    def solve(key, x, y):
+        sol = optx.least_squares(fn, solver, jnp.zeros(p), Args(jnp.int32(0), key, x, y), has_aux=True,
+                                 max_steps=n_steps + 10, throw=False)
+        return sol.value, sol.stats["late_aux"]
+
+    keys = jax.vmap(jax.random.key)(jnp.arange(replicates))
+    values, late_aux = jax.jit(jax.vmap(solve))(keys, jnp.asarray(np.array(xs), jnp.float32),
+                                                jnp.asarray(np.array(ys), jnp.float32))
+    out = []
+    for rep in range(replicates):
+        steps = {key: np.asarray(v[rep], np.float64) for key, v in late_aux.items()}
+        targets_mean = np.asarray(values[rep], np.float64)
+        pooled = pool(steps, drawn, targets_mean, np.full(p, -10.0), np.full(p, 10.0))
+        out.append((pooled.value, targets_mean, pooled.covariance))
+    return out, truth
 
 
 @pytest.mark.parametrize("jacobian_noise, drawn", [(0.3, 300), (1.0, 300), (3.0, 90)])
@@ -405,14 +417,15 @@ def test_loop_estimate_and_errors_on_a_linear_model(jacobian_noise, drawn):
     mean error is within 4 standard errors of 0. The pooled estimate differs from the mean of
     the steps' targets by less than one standard error (the same estimate to first order).
     The last case draws 90 of the 300 pixels per step with a Jacobian mostly noise (9 times
-    its signal's power per entry), as the bunny's ior column: residuals moved along the other
-    steps' Jacobians (the estimate before) gave a slope of the scores about 1.75 times A and
-    errors 2.7 times the sandwich's (mean z^2 4.8); moved along each pixel's noise-free
-    curvature, the estimate's rms error is 0.006 against a mean s.e. of 0.0056, and below the
-    mean of the steps' targets' (0.007 and 0.010; 12 replicates)."""
+    its signal's power per entry), as the bunny's ior column. Measured on these 40 replicates:
+    residuals moved along the other steps' Jacobians (the estimate before) gave a slope of the
+    scores 1.77 times A on the diagonal, and a mean z^2 of 2.45 (rms error 0.0084 against a
+    mean s.e. of 0.0052); moved along each pixel's noise-free curvature, the mean z^2 is 1.00,
+    and the rms error 0.0054 against a mean s.e. of 0.0052, below the mean of the steps'
+    targets' 0.0088."""
     z2, errs, gaps, sq = [], [], [], []
-    for rep in range(40):
-        value, targets_mean, cov, truth = _linear_fit(rep, jacobian_noise, drawn=drawn)
+    fits, truth = _linear_fits(jacobian_noise, drawn)
+    for value, targets_mean, cov in fits:
         se = np.sqrt(np.diag(cov))
         z2.append(((value - truth) / se) ** 2)
         errs.append((value - truth) / se)

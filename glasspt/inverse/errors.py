@@ -75,23 +75,27 @@ def pool(steps: dict, pixels_per_step: int, start: np.ndarray, lo: np.ndarray, h
     if n == 0:  # the loop never settled: no averaged step to estimate the errors from
         return Pooled(start, np.full((start.size, start.size), np.nan))
     share = k / min(pixels_per_step, k)
-    a_inv = np.linalg.pinv(normal_matrix(steps, share))
+    normals = pixel_normals(steps)
+    a_inv = np.linalg.pinv(normal_matrix(steps, share, normals))
     span = np.asarray(hi, np.float64) - np.asarray(lo, np.float64)
-    value = np.clip(start - a_inv @ scores(steps, share, start).sum(axis=0), lo + 1e-6 * span, hi - 1e-6 * span)
-    g = scores(steps, share, value) / (1.0 - leverage(steps, a_inv))[:, None]
+    step = a_inv @ scores(steps, share, start, normals).sum(axis=0)
+    value = np.clip(start - step, lo + 1e-6 * span, hi - 1e-6 * span)
+    g = scores(steps, share, value, normals) / (1.0 - leverage(steps, a_inv))[:, None]
     return Pooled(value, a_inv @ (g.T @ g) @ a_inv)
 
 
-def scores(steps: dict, share: float, theta_hat: np.ndarray) -> np.ndarray:
+def scores(steps: dict, share: float, theta_hat: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
     """(K, P) each pixel's score G_p at ``theta_hat``: its mean Jacobian times its residuals
     summed over the steps that drew it, each moved from its step's point to ``theta_hat``
-    along the pixel's noise-free curvature (:func:`pixel_normals`), times ``share / n``."""
+    along the pixel's noise-free curvature ``normals`` ((K, P, P), :func:`pixel_normals` of
+    ``steps`` when not given), times ``share / n``."""
     count, r, jac = steps["count"], steps["r"], steps["jac"]
     n = count.shape[0]
     drawn = count.sum(axis=0)
     jac_mean = jac.sum(axis=0) / np.maximum(drawn, 1.0)[:, None, None]
     moves = drawn[:, None] * theta_hat[None, :] - np.einsum("ik,ip->kp", count, steps["theta"])  # sum_i theta - theta_i
-    g = np.einsum("kcp,kc->kp", jac_mean, r.sum(axis=0)) + np.einsum("kpq,kq->kp", pixel_normals(steps), moves)
+    normals = pixel_normals(steps) if normals is None else normals
+    g = np.einsum("kcp,kc->kp", jac_mean, r.sum(axis=0)) + np.einsum("kpq,kq->kp", normals, moves)
     return g * (share / n)
 
 
@@ -111,18 +115,20 @@ def pixel_normals(steps: dict) -> np.ndarray:
     return _distinct_pairs(steps, lambda x, y: np.einsum("...kcp,...kcq->...kpq", x, y))
 
 
-def normal_matrix(steps: dict, share: float) -> np.ndarray:
+def normal_matrix(steps: dict, share: float, normals: np.ndarray | None = None) -> np.ndarray:
     """(P, P) the scores' noise-free slope in theta, an estimate of J^T J over all K pixels
     (module docstring): sum_p (share / n) d_p P_p over the pixels drawn twice or more, scaled
     up to all draws (A itself where every step draws every pixel); the steps' own normal
-    matrices times ``share`` where no pixel was drawn twice."""
+    matrices times ``share`` where no pixel was drawn twice. ``normals`` is
+    :func:`pixel_normals` of ``steps``, computed when not given."""
     n = steps["count"].shape[0]
     drawn = steps["count"].sum(axis=0)
     twice = drawn >= 2
     if not twice.any():
         return steps["normal"].mean(axis=0) * share
     weight = drawn[twice] * (share / n)
-    return np.einsum("k,kpq->pq", weight, pixel_normals(steps)[twice]) * (drawn.sum() / drawn[twice].sum())
+    normals = pixel_normals(steps) if normals is None else normals
+    return np.einsum("k,kpq->pq", weight, normals[twice]) * (drawn.sum() / drawn[twice].sum())
 
 
 def _distinct_pairs(steps: dict, form: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> np.ndarray:

@@ -108,6 +108,7 @@ def run_loop(model: PixelModel, data: PixelData, coords: Coordinates, theta0: np
     positions = np.arange(k_pix)
     scale = jnp.asarray(coords.scale, jnp.float32)
     t_start = time.perf_counter()
+    history: list[tuple[int, np.ndarray, np.ndarray]] = []  # each step's (Jacobian spp, cross, |J_k|^2)
 
     def render(y: jax.Array, step: int) -> Draw:
         theta = np.asarray(coords.to_theta(y * scale), np.float64)
@@ -124,7 +125,6 @@ def run_loop(model: PixelModel, data: PixelData, coords: Coordinates, theta0: np
                     jnp.asarray(r, jnp.float32), jnp.asarray(jac, jnp.float32), jnp.asarray(cross, jnp.float32),
                     jnp.asarray(gain, jnp.float32))
 
-    history: list[tuple[int, np.ndarray, np.ndarray]] = []  # each step's (Jacobian spp, cross, |J_k|^2)
     fd_mask = jnp.asarray(fd)
 
     def fn(y, args: Draw):
@@ -183,7 +183,7 @@ def _result(model: PixelModel, coords: Coordinates, config: FitConfig, mean_y: n
     late = int(stats["late_steps"])
     steps = {k: np.asarray(v, np.float64)[:late] for k, v in stats["late_aux"].items()}
     spp, jac_spp = step_spp(model, config, config.ramp)
-    paths = sum(m * (step_spp(model, config, i)[0] + 4 * step_spp(model, config, i)[1]) for i in range(len(iterations)))
+    paths = sum(m * (s + 4 * j) for s, j in (step_spp(model, config, i) for i in range(len(iterations))))
     pooled = pool(steps, m, targets_mean, coords.lo, coords.hi)
     return LoopResult(value=pooled.value, covariance=pooled.covariance, steps=steps, late_steps=late,
                       iterate_cov=cov_y * np.outer(d, d), targets_mean=targets_mean, iterations=iterations,
