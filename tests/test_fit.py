@@ -440,6 +440,55 @@ def test_loop_estimate_and_errors_on_a_linear_model(jacobian_noise, drawn):
         assert np.mean(sq, axis=0)[0] < np.mean(sq, axis=0)[1], np.mean(sq, axis=0)
 
 
+class _LinearPixels:
+    """A stand-in for the fit's renders: 60 pixels of 3 channels, r = X theta - y + noise (s.d.
+    0.01, from the step's residual seed), Jacobian X (no difference columns)."""
+
+    pixels = 60
+    fd_steps: dict = {}
+
+    def __init__(self):
+        rng = np.random.default_rng(3)
+        self.x = rng.normal(size=(60 * 3, 2))
+        self.y = self.x @ np.array([1.4, 0.6])
+
+    def spp_of(self, spp):
+        return int(spp)
+
+    def select_table(self, theta):
+        return None
+
+    def residual_jacobian(self, theta, select, ids, target, w, seeds, spp, jac_spp):
+        rows = (3 * ids[:, None] + np.arange(3)).ravel()
+        noise = 0.01 * np.random.default_rng(seeds[0]).normal(size=rows.size)
+        jac = self.x[rows]
+        return jac @ theta - self.y[rows] + noise, jac, np.sum(jac * jac, axis=0), None
+
+
+def test_fits_of_one_shape_share_one_compiled_solver_step(caplog):
+    """Every fit builds its own objective and solver; both hold only sizes and settings, so a
+    second fit of the same shape compiles nothing (the stand-in renders in numpy; a compile per
+    fit costs its time and keeps its executable's memory maps for the process's life). Each loop also lands on the
+    linear model's solution (1.4, 0.6) within 0.01 (the residual noise gives it about 1e-3)."""
+    import logging
+
+    import jax
+
+    from glasspt.inverse.loop import run_loop
+
+    data = PixelData(np.arange(60), np.zeros((60, 3)), np.ones((60, 3)))
+    coords = Coordinates(("ior", "ior"), np.array([1.0, 0.0]), np.array([3.0, 2.0]))
+    compiles = []
+    for seed in (0, 1):
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="jax"), jax.log_compiles():
+            res = run_loop(_LinearPixels(), data, coords, np.array([1.2, 0.8]),
+                           FitConfig(seed=seed, step_paths=60 * 16, average=4, max_steps=12))
+        compiles.append([r.getMessage().split()[1] for r in caplog.records if r.getMessage().startswith("Compiling")])
+        np.testing.assert_allclose(res.value, [1.4, 0.6], atol=0.01)
+    assert compiles[0].count("jit(_solver_step)") == 1 and compiles[1] == [], compiles
+
+
 def test_sandwich_corrects_for_a_pixel_of_high_leverage():
     """Least squares on 40 pixels, one of which holds half of entry 0's information (x = (6, 0),
     leverage 0.47): its residual at the estimate understates its noise, and the plain sandwich's

@@ -16,7 +16,9 @@ before each step it renders at the solver's point, and the step's ``args`` (:cla
 hold those renders, so the objective is a pure function of (point, draw). The renders run
 between the compiled steps, not in a host callback inside them: XLA's CPU runtime runs the
 computations that a callback launches on one thread (measured on scene1: a step's renders took
-12 s at 1.0 cores in a callback, 7 to 9 s at 1.9 cores outside).
+12 s at 1.0 cores in a callback, 7 to 9 s at 1.9 cores outside). The objective
+(:class:`DrawResiduals`) and the solver hold only sizes and settings, so fits of one shape share
+one compiled step; progress is reported between steps, from the draw and the solver's state.
 """
 
 from __future__ import annotations
@@ -46,7 +48,8 @@ class Draw(eqx.Module):
     """One step's renders at the internal point ``y`` (the solver's ``args``): pixel rows
     ``pos`` (M,) and their validity, residuals (M * C,), Jacobian (M * C, P) in physical units,
     each column's noise-free squared norm (P,) (:meth:`PixelModel.residual_jacobian`) and
-    the columns' attenuation gains (P,)."""
+    the columns' attenuation gains (P,); the point's physical values ``theta`` (P,) and
+    d theta / d y there (P,), and which columns are differences ``fd`` (P,)."""
 
     step: jax.Array
     y: jax.Array
@@ -56,6 +59,36 @@ class Draw(eqx.Module):
     jac: jax.Array
     cross: jax.Array
     gain: jax.Array
+    theta: jax.Array
+    dtheta_dy: jax.Array
+    fd: jax.Array
+
+
+class DrawResiduals(eqx.Module):
+    """The solver's objective: residuals linearised about the draw's point, ``r + J (y - y_draw)``
+    in the solver's coordinates, with the aux each averaged step keeps for
+    :mod:`glasspt.inverse.errors` (per fitted pixel, ``pixels`` of them, scattered from the
+    draw's rows). A module of static sizes, so that every fit of one shape runs one compiled
+    step."""
+
+    pixels: int = eqx.field(static=True)
+
+    def __call__(self, y: jax.Array, args: Draw) -> tuple[jax.Array, dict]:
+        m, p = args.pos.size, y.size
+        c = args.r.size // m
+        jac_y = args.jac * (args.gain * args.dtheta_dy)[None, :]
+        a = args.jac.T @ args.jac
+        a = jnp.where(jnp.diag(args.fd), jnp.diag(args.cross), a)  # a difference column's noise-free |J_k|^2
+        aux = {"count": jnp.zeros(self.pixels).at[args.pos].add(args.valid),
+               "r": jnp.zeros((self.pixels, c)).at[args.pos].add(args.r.reshape(m, c)),
+               "jac": jnp.zeros((self.pixels, c, p)).at[args.pos].add(args.jac.reshape(m, c, p)),
+               "theta": args.theta, "normal": a}
+        return args.r + jac_y @ (y - args.y), aux
+
+
+@eqx.filter_jit
+def _solver_step(solver: StochasticGaussNewton, fn: DrawResiduals, y: jax.Array, state, args: Draw):
+    return solver.step(fn, y, args, {}, state, frozenset())
 
 
 @dataclass
@@ -111,7 +144,8 @@ def run_loop(model: PixelModel, data: PixelData, coords: Coordinates, theta0: np
     history: list[tuple[int, np.ndarray, np.ndarray]] = []  # each step's (Jacobian spp, cross, |J_k|^2)
 
     def render(y: jax.Array, step: int) -> Draw:
-        theta = np.asarray(coords.to_theta(y * scale), np.float64)
+        u = jnp.asarray(y) * scale
+        theta = np.asarray(coords.to_theta(u), np.float64)
         spp, jac_spp = step_spp(model, config, step)
         pos, valid = draw(positions, m, rng_of(config.seed, Stream.SUBSET, step) if k_pix > m else None)
         w = data.w[pos] * valid[:, None]
@@ -121,30 +155,16 @@ def run_loop(model: PixelModel, data: PixelData, coords: Coordinates, theta0: np
                                                    w, seeds, spp, jac_spp)
         history.append((jac_spp, cross, np.einsum("np,np->p", jac, jac)))
         gain = np.where(fd, pooled_gain(history), 1.0)
-        return Draw(jnp.int32(step), y, jnp.asarray(pos, jnp.int32), jnp.asarray(valid, jnp.float32),
-                    jnp.asarray(r, jnp.float32), jnp.asarray(jac, jnp.float32), jnp.asarray(cross, jnp.float32),
-                    jnp.asarray(gain, jnp.float32))
-
-    fd_mask = jnp.asarray(fd)
-
-    def fn(y, args: Draw):
-        u = args.y * scale
-        theta = coords.to_theta(u)
-        jac_y = args.jac * (args.gain * coords.dtheta_du(u) * scale)[None, :]
-        a = args.jac.T @ args.jac
-        a = jnp.where(jnp.diag(fd_mask), jnp.diag(args.cross), a)  # a difference column's noise-free |J_k|^2
-        aux = {"count": jnp.zeros(k_pix).at[args.pos].add(args.valid),
-               "r": jnp.zeros((k_pix, c)).at[args.pos].add(args.r.reshape(m, c)),
-               "jac": jnp.zeros((k_pix, c, p)).at[args.pos].add(args.jac.reshape(m, c, p)),
-               "theta": theta, "normal": a}
-        return args.r + jac_y @ (y - args.y), aux
+        f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+        return Draw(jnp.int32(step), y, jnp.asarray(pos, jnp.int32), f32(valid), f32(r), f32(jac), f32(cross),
+                    f32(gain), f32(theta), coords.dtheta_du(u) * scale, jnp.asarray(fd))
 
     iterations: list[Iteration] = []
 
-    def report(step, y_new, loss, size, late):
+    def report(args: Draw, y_new: jax.Array, size: float, late: bool) -> None:
         theta = np.asarray(coords.to_theta(jnp.asarray(y_new) * scale), np.float64)
-        it = Iteration(int(step) + 1, float(loss) / (m * c), theta.tolist(), float(size), bool(late),
-                       time.perf_counter() - t_start)
+        loss = 0.5 * float(jnp.sum(args.r ** 2))  # the residuals at the draw's point, where the step linearises
+        it = Iteration(int(args.step) + 1, loss / (m * c), theta.tolist(), size, late, time.perf_counter() - t_start)
         iterations.append(it)
         if progress is not None:
             vals = "  ".join(f"{v:.5f}" for v in theta)
@@ -154,18 +174,20 @@ def run_loop(model: PixelModel, data: PixelData, coords: Coordinates, theta0: np
             on_iteration(it)
 
     solver = StochasticGaussNewton(average=config.average, burn_in=config.burn_in, settle=config.settle,
-                                   search=StepCap(config.max_step), report=report)
+                                   search=StepCap(config.max_step))
+    fn = DrawResiduals(k_pix)
     y = jnp.asarray(coords.to_internal(theta0) / coords.scale, jnp.float32)
     args = render(y, 0)
     options: dict = {}
     tags: frozenset = frozenset()
     f_struct, aux_struct = eqx.filter_eval_shape(fn, y, args)
     state = solver.init(fn, y, args, options, f_struct, aux_struct, tags)
-    step = eqx.filter_jit(lambda y, state, args: solver.step(fn, y, args, options, state, tags))
     for i in range(config.max_steps):
         if i > 0:
             args = render(y, i)
-        y, state, aux = step(y, state, args)
+        n_late = int(state.n_late)
+        y, state, aux = _solver_step(solver, fn, y, state, args)
+        report(args, y, float(state.search_state), int(state.n_late) > n_late)
         if bool(solver.terminate(fn, y, args, options, state, tags)[0]):
             break
     value, _, stats = solver.postprocess(fn, y, aux, args, options, state, tags, optx.RESULTS.successful)

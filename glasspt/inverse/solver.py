@@ -53,7 +53,7 @@ class StepCap(optx.AbstractSearch):
     linear_solver: lx.AbstractLinearSolver = lx.SVD()
 
     def init(self, y, f_info_struct):
-        return jnp.array(1.0)
+        return jnp.array(1.0, y.dtype)  # of the step's own type, not weak: one compiled step from the first
 
     def step(self, first_step, y, y_eval, f_info, f_eval_info, state):
         newton = lx.linear_solve(f_eval_info.jac, f_eval_info.residual, self.linear_solver, throw=False).value
@@ -76,8 +76,8 @@ class _State(eqx.Module):
 
 class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     """Gauss-Newton with fresh draws, the estimate the mean of ``average`` late iterates (see the
-    module docstring). ``report(step, y, loss, step_size, averaged)``, if given, is called on
-    the host after each step (progress)."""
+    module docstring). A step's length (1: a full Gauss-Newton step; less: capped) is its
+    state's ``search_state``."""
 
     # The ignores on these four: mypy places the inherited AbstractVars (rtol, atol, norm, given
     # defaults below) first, so they seem to follow defaults; equinox drops AbstractVars, they do not
@@ -86,7 +86,6 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     settle: int  # type: ignore[misc]
     search: StepCap  # type: ignore[misc]
     descent: optx.NewtonDescent = optx.NewtonDescent(linear_solver=lx.SVD())
-    report: Callable | None = eqx.field(static=True, default=None)
     rtol: float = 0.0
     atol: float = 0.0
     norm: Callable = optx.max_norm
@@ -119,9 +118,6 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         keep = lambda s, a: s + jnp.where(late, a, jnp.zeros_like(a))  # noqa: E731
         slot = jnp.minimum(state.n_late, self.average - 1)
         stack = lambda s, a: jnp.where(late, s.at[slot].set(a), s)  # noqa: E731
-        loss = 0.5 * jnp.sum(f_info.residual ** 2)
-        if self.report is not None:
-            jax.debug.callback(self.report, state.step, y_new, loss, size, late)
         new_state = _State(step=state.step + 1, y_eval=y_new, descent_state=descent_state,
                            search_state=search_state,
                            late_aux=jax.tree_util.tree_map(stack, state.late_aux, aux),
