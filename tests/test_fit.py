@@ -489,6 +489,28 @@ def test_fits_of_one_shape_share_one_compiled_solver_step(caplog):
     assert compiles[0].count("jit(_solver_step)") == 1 and compiles[1] == [], compiles
 
 
+def test_a_second_fit_of_one_problem_compiles_nothing(scene_file, caplog):
+    """Two fits of one scene with the same settings and seed (so the same fitted pixels): the
+    second calls the first's compiled renders and solver step, and compiles nothing."""
+    import logging
+
+    import jax
+
+    import glasspt
+    from glasspt.integrator.render import Renderer
+
+    scene = glasspt.load_scene(scene_file)
+    target, _ = Renderer(scene).render(64, seed=1)
+    compiles = []
+    for _ in range(2):
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="jax"), jax.log_compiles():
+            glasspt.fit(scene, target, ["glass.ior", "glass.Kt"], init={"glass.ior": 1.45}, global_step=False,
+                        step_paths=64 * 100, average=3, max_steps=6, seed=0)
+        compiles.append([r.getMessage().split()[1] for r in caplog.records if r.getMessage().startswith("Compiling")])
+    assert compiles[0] and compiles[1] == [], compiles
+
+
 def test_sandwich_corrects_for_a_pixel_of_high_leverage():
     """Least squares on 40 pixels, one of which holds half of entry 0's information (x = (6, 0),
     leverage 0.47): its residual at the estimate understates its noise, and the plain sandwich's

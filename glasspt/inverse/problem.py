@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from ..integrator.caches import LRUCache
 from ..mathutil import luminance
 from ..params import Param, set_vector
 
@@ -56,6 +57,11 @@ CPU_FIT_LANES = 4096
 # share that call's fixed cost: on the bunny's 512 pixels a loop step took 28 s with 16k lanes
 # against 36 s with 4096, a 64-spp scan render the same (experiments/fit_lanes.py).
 CPU_FIT_LANES_HOST_MESH = 16384
+# The compiled renders of this many problems are kept: a later model of the same problem (the
+# next fit of one scene, from another start or on another target) calls them, not a fresh
+# compile of its own, which would also keep its executables' memory maps for the process's life.
+SHARED_MODELS = 4
+_COMPILED: LRUCache[tuple] = LRUCache(SHARED_MODELS)
 
 
 def attenuation_gain(cross: np.ndarray, norm2: np.ndarray) -> np.ndarray:
@@ -98,8 +104,12 @@ class PixelModel:
         self.n_materials = int(sum(p.size for p in params))
         self.gain_views = int(gain_views)
         self.n_entries = self.n_materials + 3 * self.gain_views
-        self._image = jax.jit(self._image_fn)
-        self._rj: dict[tuple[int, ...], jax.stages.Wrapped] = {}
+        problem = (renderer.config_fingerprint(), tuple(d.id for d in renderer.device_plan.devices),
+                   tuple(self.params), tuple(sorted(self.fd_steps.items())), luminance_only, self.pixels,
+                   self.refill, self.refill_cfg, self.lanes, self.gain_views)
+        self._image: jax.stages.Wrapped
+        self._rj: dict[tuple[int, ...], jax.stages.Wrapped]
+        self._image, self._rj = _COMPILED.get_or_make(problem, lambda: (jax.jit(self._image_fn), {}))
 
     def chunks_of(self, spp: int) -> int:
         return max(1, -(-int(spp) // self.chunk))
