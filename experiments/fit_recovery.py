@@ -3,7 +3,7 @@ from the five fixed starts of every scene.
 
     python experiments/fit_recovery.py [--scene scene1|scene2|scene3] [--size 128]
                                        [--target-spp 1024] [--roi-target-spp 65536]
-                                       [--starts 0,1,2,3,4] [--noise 0] [--seed 0]
+                                       [--starts 0,1,2,3,4] [--noise 0] [--noise-seed 1] [--seed 0]
 
 ``scene1`` fits the red sphere (ior 1.25, Kt (0.9, 0.1, 0.1)), ``scene2`` the pink bunny (ior
 1.5, Kt (0.9, 0.1, 0.9)), ``scene3`` the pink bunny and the neutral sphere together (8
@@ -13,7 +13,8 @@ entries). Each start gives every fitted material's ior and Kt with ``--init``: (
 (in at least 20% of 64 pilot paths) are rendered again at ``--roi-target-spp``, so that the
 target's own noise is small next to the fit's (:func:`make_target`; cached under
 experiments/.cache). ``--noise`` adds Gaussian noise of that fraction of the target's mean
-(the acceptance's 5% target), passed to the fit as its ``target_noise``. Every progress line
+(the acceptance's 5% target; one draw from ``--noise-seed`` for every start), passed to the
+fit as its ``target_noise``. Every progress line
 of a fit (scan levels, loop steps) is printed behind the seconds since that fit began, so one
 run also times the fit step by step.
 Writes results/fit_recovery_SCENE[_noisy].json and prints the README table.
@@ -91,6 +92,7 @@ def main() -> None:
     ap.add_argument("--roi-target-spp", type=int, default=65536)
     ap.add_argument("--starts", default="0,1,2,3,4", help="which of the five starts (comma-separated)")
     ap.add_argument("--noise", type=float, default=0.0)
+    ap.add_argument("--noise-seed", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     enable_compilation_cache()
@@ -98,7 +100,7 @@ def main() -> None:
     scene, mats, truth, target, fit = recovery_case(args.scene, args.size, args.target_spp, args.roi_target_spp)
     target_noise = None
     if args.noise > 0:
-        rng = np.random.default_rng(1)
+        rng = np.random.default_rng(args.noise_seed)
         sd = args.noise * float(target.mean())
         target = np.maximum(target + rng.normal(0.0, sd, target.shape), 0.0).astype(np.float32)
         target_noise = (0.0, sd * sd)  # known to the fit, as a camera's noise model would be
@@ -120,7 +122,8 @@ def main() -> None:
         rows.append(row)
         print(json.dumps(row), flush=True)
     out = {**vars(args), "materials": mats, "truth": truth.tolist(), "rows": rows}
-    dest = ROOT / "results" / f"fit_recovery_{args.scene}{'_noisy' if args.noise > 0 else ''}.json"
+    noisy = "" if args.noise <= 0 else "_noisy" if args.noise_seed == 1 else f"_noisy{args.noise_seed}"
+    dest = ROOT / "results" / f"fit_recovery_{args.scene}{noisy}.json"
     dest.parent.mkdir(parents=True, exist_ok=True)
     dest.write_text(json.dumps(out, indent=1))
     print("| start (ior, Kt) | ior err | max Kt err | max abs z | steps | wall |")
