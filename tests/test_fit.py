@@ -466,10 +466,12 @@ class _LinearPixels:
 
 
 def test_fits_of_one_shape_share_one_compiled_solver_step(caplog):
-    """Every fit builds its own objective and solver; both hold only sizes and settings, so a
-    second fit of the same shape compiles nothing (the stand-in renders in numpy; a compile per
-    fit costs its time and keeps its executable's memory maps for the process's life). Each loop also lands on the
-    linear model's solution (1.4, 0.6) within 0.01 (the residual noise gives it about 1e-3)."""
+    """Every fit builds its own objective and solver; both hold only sizes and settings, so the
+    first loop compiles one solver step (not a second for a weak-typed first state) and a
+    second loop of the same shape compiles nothing (the stand-in renders in numpy; a compile
+    per fit costs its time and keeps its executable's memory maps for the process's life).
+    Each loop lands on the linear model's solution (1.4, 0.6) within 0.01, over 10 standard
+    errors (one step's is about 0.01 / sqrt(180) = 0.00075, from the residual noise)."""
     import logging
 
     import jax
