@@ -4,6 +4,7 @@ from the five fixed starts of every scene.
     python experiments/fit_recovery.py [--scene scene1|scene2|scene3] [--size 128]
                                        [--target-spp 1024] [--roi-target-spp 65536]
                                        [--starts 0,1,2,3,4] [--noise 0] [--noise-seed 1] [--seed 0]
+                                       [--jacobian-fraction F]
 
 ``scene1`` fits the red sphere (ior 1.25, Kt (0.9, 0.1, 0.1)), ``scene2`` the pink bunny (ior
 1.5, Kt (0.9, 0.1, 0.9)), ``scene3`` the pink bunny and the neutral sphere together (8
@@ -17,7 +18,9 @@ experiments/.cache). ``--noise`` adds Gaussian noise of that fraction of the tar
 fit as its ``target_noise``. Every progress line
 of a fit (scan levels, loop steps) is printed behind the seconds since that fit began, so one
 run also times the fit step by step.
-Writes results/fit_recovery_SCENE[_noisy].json and prints the README table.
+``--jacobian-fraction`` sets the fit's setting of that name (default: FitConfig's); a run with
+it writes its own file (``_jfF``). Writes results/fit_recovery_SCENE[_noisy][_jfF].json and
+prints the README table.
 """
 
 from __future__ import annotations
@@ -93,6 +96,7 @@ def main() -> None:
     ap.add_argument("--starts", default="0,1,2,3,4", help="which of the five starts (comma-separated)")
     ap.add_argument("--noise", type=float, default=0.0)
     ap.add_argument("--noise-seed", type=int, default=1)
+    ap.add_argument("--jacobian-fraction", type=float, default=None)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     enable_compilation_cache()
@@ -109,7 +113,8 @@ def main() -> None:
         ior0, kt0 = STARTS[s]
         init = start_init(mats, s)
         t0 = time.perf_counter()
-        res = glasspt.fit(scene, target, fit, init=init, seed=args.seed, width=args.size, height=args.size,
+        settings = {} if args.jacobian_fraction is None else {"jacobian_fraction": args.jacobian_fraction}
+        res = glasspt.fit(scene, target, fit, init=init, seed=args.seed, width=args.size, height=args.size, **settings,
                           target_noise=target_noise,
                           progress=lambda line, t0=t0: print(f"  [{time.perf_counter() - t0:7.1f} s] {line}",
                                                              flush=True))
@@ -123,7 +128,8 @@ def main() -> None:
         print(json.dumps(row), flush=True)
     out = {**vars(args), "materials": mats, "truth": truth.tolist(), "rows": rows}
     noisy = "" if args.noise <= 0 else "_noisy" if args.noise_seed == 1 else f"_noisy{args.noise_seed}"
-    dest = ROOT / "results" / f"fit_recovery_{args.scene}{noisy}.json"
+    jf = "" if args.jacobian_fraction is None else f"_jf{args.jacobian_fraction:g}"
+    dest = ROOT / "results" / f"fit_recovery_{args.scene}{noisy}{jf}.json"
     dest.parent.mkdir(parents=True, exist_ok=True)
     dest.write_text(json.dumps(out, indent=1))
     print("| start (ior, Kt) | ior err | max Kt err | max abs z | steps | wall |")
