@@ -470,8 +470,9 @@ def test_fits_of_one_shape_share_one_compiled_solver_step(caplog):
     first loop compiles one solver step (not a second for a weak-typed first state) and a
     second loop of the same shape compiles nothing (the stand-in renders in numpy; a compile
     per fit costs its time and keeps its executable's memory maps for the process's life).
-    Each loop lands on the linear model's solution (1.4, 0.6) within 0.01, over 10 standard
-    errors (one step's is about 0.01 / sqrt(180) = 0.00075, from the residual noise)."""
+    Each loop lands on the linear model's solution (1.4, 0.6) within 4 of its own standard
+    errors (the sandwich of the residual noise, s.d. 0.01: about 0.0004 per entry); calibrated
+    errors fail that with probability 6e-5 per entry."""
     import logging
 
     import jax
@@ -487,7 +488,8 @@ def test_fits_of_one_shape_share_one_compiled_solver_step(caplog):
             res = run_loop(_LinearPixels(), data, coords, np.array([1.2, 0.8]),
                            FitConfig(seed=seed, step_paths=60 * 16, average=4, max_steps=12))
         compiles.append([r.getMessage().split()[1] for r in caplog.records if r.getMessage().startswith("Compiling")])
-        np.testing.assert_allclose(res.value, [1.4, 0.6], atol=0.01)
+        se = np.sqrt(np.diag(res.covariance))
+        assert np.all(np.abs(res.value - [1.4, 0.6]) < 4.0 * se), (res.value, se)
     assert compiles[0].count("jit(_solver_step)") == 1 and compiles[1] == [], compiles
 
 
