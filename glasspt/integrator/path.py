@@ -229,7 +229,8 @@ def bounce(
     use_nee = cfg.mis != "bsdf" and lights.n_items > 0
     bcfg = cfg.bsdf
 
-    hit = closest_hit(geo, backend, s.o, s.d)
+    with jax.named_scope("intersect"):
+        hit = closest_hit(geo, backend, s.o, s.d)
     alive = s.alive & hit.found
     mat = _material(mats, hit.material, cfg)
     if frozen_w is None:
@@ -254,7 +255,8 @@ def bounce(
     beer = beer_transmittance(jnp.where(alive, hit.t, 0.0), mat.Kt)  # t = inf on a miss
     beta = jnp.where(inside & dielectric & alive, s.beta * beer, s.beta)
 
-    radiance, hit_index = _emission_found(mats, geo, lights, cfg, s, hit, alive, beta, i)
+    with jax.named_scope("emission"):
+        radiance, hit_index = _emission_found(mats, geo, lights, cfg, s, hit, alive, beta, i)
 
     scatter = alive & (i < cfg.max_depth)
     u = uniforms(key, 8 + 8 * i, 8)
@@ -266,7 +268,8 @@ def bounce(
         radiance = radiance + nee.radiance
         nee_counts, light_branch, light_kind, w_nee = nee.counts, nee.light_branch, nee.light_kind, nee.weights
 
-    smp = bsdf.sample(v, hit.ng, hit.ns, mat, u[3:6], bcfg, select_smp)
+    with jax.named_scope("bsdf_sample"):
+        smp = bsdf.sample(v, hit.ng, hit.ns, mat, u[3:6], bcfg, select_smp)
     used_w = jnp.stack([smp.weights, w_nee if use_nee else smp.weights])
     weight = smp.f * safe_div(jnp.abs(dot(smp.direction, hit.ns)), smp.pdf, eps=1e-30)
     beta = beta * weight
@@ -335,15 +338,18 @@ def _next_event(mats: DeviceMaterials, geo: DeviceGeometry, lights: LightTable, 
     """Next-event estimation at a vertex: a light sample, its shadow ray, and its contribution
     ``beta f |l.ns| Le w / pdf_light`` with the MIS weight ``w`` against BSDF sampling
     (``select_nee``: the lobe probabilities of that BSDF pdf, or the material that sets them)."""
-    ls = sample_light(lights, mats, geo, hit.p, jnp.stack([u[0], u[1], u[2], u[7]]))
+    with jax.named_scope("light_sample"):
+        ls = sample_light(lights, mats, geo, hit.p, jnp.stack([u[0], u[1], u[2], u[7]]))
     wl = ls.direction
     o_shadow = jnp.where(scatter, offset_origin(hit.p, hit.ng, wl), 0.0)
-    shadow = closest_hit(geo, backend, o_shadow, jnp.where(scatter, wl, 0.0))
+    with jax.named_scope("shadow_ray"):
+        shadow = closest_hit(geo, backend, o_shadow, jnp.where(scatter, wl, 0.0))
     visible = light_visible(ls, shadow)
     bcfg = cfg.bsdf
     w_nee = (bsdf.direction_weights(v, wl, hit.ng, hit.ns, mat, bcfg, select_nee)
              if isinstance(select_nee, bsdf.SurfaceMaterial) else select_nee)
-    f, p_bsdf = bsdf.eval_and_pdf(v, wl, hit.ng, hit.ns, mat, bcfg, w_nee)
+    with jax.named_scope("bsdf_eval"):
+        f, p_bsdf = bsdf.eval_and_pdf(v, wl, hit.ng, hit.ns, mat, bcfg, w_nee)
     w = mis_weight(ls.pdf, p_bsdf, cfg.mis)
     contrib = beta * f * jnp.abs(dot(wl, hit.ns)) * ls.radiance * safe_div(w, ls.pdf, eps=1e-30)
     nee_on = scatter & visible & (ls.pdf > 0.0)

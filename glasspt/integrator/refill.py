@@ -29,6 +29,7 @@ from .rng import path_key, uniforms
 
 class _Lanes(NamedTuple):
     state: PathState  # batched over lanes
+    key: Array  # (L,) uint32 key of each lane's path (rng.path_key)
     depth: Array  # (L,) int32 index of the next ray of each lane's path
     path: Array  # (L,) int32 path id within the batch, or -1 for an idle lane
     acc: Array  # (npix, 3) accumulated radiance
@@ -73,36 +74,48 @@ def render_paths(
         o, d = view_ray(frame, pixel, uniforms(key, 0, 2), width, height)
         return key, start_state(o, d)
 
-    def keys_of(path_ids):
-        return jax.vmap(path_key, in_axes=(None, 0, 0))(seed, pixel_of(path_ids), first_sample + path_ids // rows)
+    def camera_states(path_ids: Array, any_new: Array) -> tuple[Array, PathState]:
+        # Inside a cond the keys and camera rays are computed once, into buffers: fused into
+        # their consumers instead, XLA repeats the whole hash-to-ray chain for each state field.
+        def new(ids):
+            return jax.vmap(camera)(ids)
+
+        def none(ids):
+            return jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(new, ids))
+
+        return jax.lax.cond(any_new, new, none, path_ids)
 
     def step(ln: _Lanes) -> _Lanes:
         active = ln.path >= 0
         pid = jnp.maximum(ln.path, 0)
-        keys = keys_of(pid)
         st = jax.vmap(lambda k, i, s: bounce(mats, geo, lights, backend, cfg, k, i, s, sel_mats))(
-            keys, ln.depth, ln.state)
+            ln.key, ln.depth, ln.state)
+        with jax.named_scope("refill"):
+            return refilled(ln, st, active, pid)
+
+    def refilled(ln: _Lanes, st, active: Array, pid: Array) -> _Lanes:
         done = active & ~st.alive
         acc = ln.acc.at[pid % rows].add(jnp.where(done[:, None], st.radiance, 0.0))
         # Lanes whose path ended take the next unstarted paths, in lane order.
         new_id = ln.next_path + jnp.cumsum(done.astype(jnp.int32)) - 1
         refill = done & (new_id < paths)
-        _, fresh = jax.vmap(camera)(jnp.where(refill, new_id, 0))
+        fresh_key, fresh = camera_states(jnp.where(refill, new_id, 0), jnp.any(refill))
         state = jax.tree_util.tree_map(
             lambda f, s: jnp.where(refill.reshape((-1,) + (1,) * (f.ndim - 1)), f, s), fresh, st
         )
+        key = jnp.where(refill, fresh_key, ln.key)
         path = jnp.where(refill, new_id, jnp.where(done, -1, ln.path))
         depth = jnp.where(refill, 0, ln.depth + 1)
         next_path = ln.next_path + jnp.sum(done.astype(jnp.int32))
-        return _Lanes(state, depth.astype(jnp.int32), path.astype(jnp.int32), acc, next_path)
+        return _Lanes(state, key, depth.astype(jnp.int32), path.astype(jnp.int32), acc, next_path)
 
     first = jnp.arange(lanes, dtype=jnp.int32)
-    _, state0 = jax.vmap(camera)(first)
+    key0, state0 = jax.vmap(camera)(first)
     first = jnp.where(first < paths, first, -1)
     idle = first < 0  # lanes beyond a traced path count carry the inactive ray
     state0 = state0._replace(o=jnp.where(idle[:, None], 0.0, state0.o), d=jnp.where(idle[:, None], 0.0, state0.d),
                              alive=state0.alive & ~idle)
-    ln0 = _Lanes(state0, jnp.zeros(lanes, jnp.int32), first, jnp.zeros((rows, 3), jnp.float32),
+    ln0 = _Lanes(state0, key0, jnp.zeros(lanes, jnp.int32), first, jnp.zeros((rows, 3), jnp.float32),
                  jnp.minimum(jnp.int32(lanes), jnp.asarray(paths, jnp.int32)))
     out = jax.lax.while_loop(lambda ln: jnp.any(ln.path >= 0), step, ln0)
     return out.acc
