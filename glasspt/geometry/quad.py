@@ -10,13 +10,12 @@ triangle's ``b1 + b2 <= 1`` bound dropped; gradients are finite everywhere.
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 from jax import Array
 from jaxtyping import ArrayLike, Float, Int
 
 from ..mathutil import cross, normalize
-from .closest import closest_of
+from .closest import candidate_distances, closest_of
 from .triangle import _mt
 
 __all__ = ["intersect_quad", "intersect_quads", "quad_normal"]
@@ -62,8 +61,6 @@ def intersect_quads(
     Returns ``(t, index)``: () float ``t`` (``+inf`` on a miss) and () int32 quad index (``-1`` on
     a miss). Ties go to the lowest index.
     """
-    o = jnp.asarray(o)
-    ts, _, _ = jax.vmap(intersect_quad, in_axes=(None, None, 0, 0, 0))(
-        o, d, jnp.asarray(corners), jnp.asarray(e1), jnp.asarray(e2)
-    )
+    o, d, corners, e1, e2 = (jnp.asarray(x) for x in (o, d, corners, e1, e2))
+    ts = candidate_distances(lambda k: intersect_quad(o, d, corners[k], e1[k], e2[k])[0], corners.shape[0], o)
     return closest_of(ts, o)

@@ -18,14 +18,13 @@ the stable quadratic ``q = -(b' + sign(b') sqrt(disc))``, ``t0 = q/|d|^2``, ``t1
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 from jax import Array
 from jaxtyping import ArrayLike, Float, Int
 
 from ..mathutil import dot_components as dot
 from ..mathutil import normalize, safe_div, safe_sqrt
-from .closest import closest_of
+from .closest import candidate_distances, closest_of
 
 __all__ = ["intersect_sphere", "intersect_spheres", "sphere_normal"]
 
@@ -105,5 +104,6 @@ def intersect_spheres(
     centers = jnp.asarray(centers)
     radii = jnp.asarray(radii)
     o = jnp.asarray(o)
-    ts = jax.vmap(intersect_sphere, in_axes=(None, None, 0, 0))(o, d, centers, radii)
+    d = jnp.asarray(d)
+    ts = candidate_distances(lambda k: intersect_sphere(o, d, centers[k], radii[k]), centers.shape[0], o)
     return closest_of(ts, o)
