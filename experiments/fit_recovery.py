@@ -38,6 +38,7 @@ from glasspt.integrator.render import Renderer, enable_compilation_cache
 ROOT = Path(__file__).resolve().parent.parent
 ROI_SPP_PER_RENDER = 4096
 MATERIALS = {"scene1": ["glass_red"], "scene2": ["glass_pink"], "scene3": ["glass_pink", "glass_clear"]}
+CACHE = ROOT / "experiments" / ".cache"
 STARTS = [(1.1, 0.2), (1.3, 0.9), (1.55, 0.57), (1.8, 0.35), (2.0, 0.95)]
 
 
@@ -45,7 +46,7 @@ def make_target(scene, mats: list[str], size: int, spp: int, roi_spp: int, seed:
     """(size, size, 3) target: ``spp`` everywhere, ``roi_spp`` on the pixels that see ``mats``,
     as the mean of independent ``ROI_SPP_PER_RENDER``-spp renders of those pixels."""
     key = f"{scene.path.stem}_{'+'.join(mats)}_{size}_{spp}_{roi_spp}_{seed}"
-    cache = ROOT / "experiments" / ".cache" / f"target_{key}.npy"
+    cache = CACHE / f"target_{key}.npy"
     if cache.is_file():
         return np.load(cache)
     r = Renderer(scene, width=size, height=size)
@@ -126,6 +127,9 @@ def main() -> None:
                "stop_reason": res.stop_reason, "stage_s": res.extra["stage_s"], "wall_s": time.perf_counter() - t0}
         rows.append(row)
         print(json.dumps(row), flush=True)
+        if res.averaged_steps:  # the renders the estimate and its errors come from, for later study
+            CACHE.mkdir(parents=True, exist_ok=True)
+            np.savez_compressed(CACHE / f"fit_recovery_{args.scene}_start{s}_steps.npz", **res.averaged_steps)
     out = {**vars(args), "materials": mats, "truth": truth.tolist(), "rows": rows}
     noisy = "" if args.noise <= 0 else "_noisy" if args.noise_seed == 1 else f"_noisy{args.noise_seed}"
     jf = "" if args.jacobian_fraction is None else f"_jf{args.jacobian_fraction:g}"

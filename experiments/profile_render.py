@@ -114,6 +114,8 @@ def main() -> None:
 
     by_stage: collections.Counter = collections.Counter()
     for op, us in times.items():
+        if op not in calls and "op:" + op not in stages or op.startswith(("while", "cond", "conditional")):
+            continue  # the runtime's and Python's own events, and control flow (its ops have theirs)
         counts = stages.get(calls.get(op, ""), None) or stages.get("op:" + op, None)
         if not counts:
             by_stage["outside the loop"] += us
