@@ -67,7 +67,7 @@ def main() -> None:
                         print(f"{name} round {k + 1}: {rev} {rates[rev][-1]:,.0f} samples/s", flush=True)
                 base = rates[args.revs[0]]
                 for rev in args.revs:
-                    ratios = " / ".join(f"{a / b:.2f}" for a, b in zip(rates[rev], base))
+                    ratios = " / ".join(f"{a / b:.2f}" for a, b in zip(rates[rev], base, strict=True))
                     print(f"| {name} | {rev} | {' / '.join(f'{x:,.0f}' for x in rates[rev])} | {ratios} |")
         finally:
             for tree in trees.values():
