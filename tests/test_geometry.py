@@ -23,6 +23,7 @@ from glasspt.geometry import (
     triangle_hit_details,
 )
 from glasspt.geometry.bvh import STACK_SIZE, BVHBackend, build_bvh
+from glasspt.geometry.closest import UNROLLED_MAX
 from glasspt.geometry.rays import rays_toward_box
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -124,6 +125,31 @@ class TestSphere:
             jnp.zeros((2, 3)), jnp.asarray(np.array([[0, 0, 1], [0, 1, 0]], f32)), centers, radii
         )
         assert ids.tolist() == [1, -1]
+
+    @pytest.mark.parametrize("count", [UNROLLED_MAX, UNROLLED_MAX + 1])
+    def test_written_out_and_vmapped_candidates_agree(self, count):
+        # Up to UNROLLED_MAX spheres each test is written out, above it they are vmapped: both
+        # must pick the same sphere (ties to the lowest index: the last two spheres coincide)
+        # at the same t as testing each sphere on its own.
+        rng = np.random.default_rng(count)
+        centers = rng.uniform(-3, 3, (count, 3)).astype(f32)
+        centers[-1] = centers[-2]
+        radii = rng.uniform(0.2, 0.8, count).astype(f32)
+        radii[-1] = radii[-2]
+        o = rng.uniform(-4, 4, (64, 3)).astype(f32)
+        d = centers[rng.integers(0, count, 64)] - o
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        d[:4] = centers[-1] - o[:4]  # aimed at the coinciding pair
+        d[:4] /= np.linalg.norm(d[:4], axis=1, keepdims=True)
+        ts, ids = jax.jit(jax.vmap(intersect_spheres, in_axes=(0, 0, None, None)))(o, d, centers, radii)
+        each = jax.vmap(jax.vmap(intersect_sphere, in_axes=(None, None, 0, 0)), in_axes=(0, 0, None, None))(
+            o, d, centers, radii)
+        each = np.asarray(each)
+        assert ids.tolist() == [int(np.argmin(row)) if np.isfinite(row.min()) else -1 for row in each]
+        # The same formula compiled into other fusions may round differently; the root's
+        # cancellation (b' against sqrt(disc)) turns a few ulps of its inputs into up to ~10 of t.
+        np.testing.assert_allclose(np.asarray(ts), each.min(axis=1), rtol=1e-5)
+        assert (np.asarray(ids[:4]) == count - 2).all()
 
 
 # ---------------------------------------------------------------------------------------------
