@@ -12,8 +12,9 @@ UNROLLED_MAX = 32
 """Up to this many candidates, each one's distance is its own expression (a Python loop), stacked;
 more are tested by one vmapped expression. Vmapped inside the vmap over rays, the test is one
 (rays, candidates) loop of XLA:CPU, vectorised along the short candidate axis; written out, each
-candidate's test is a loop along the rays (scene1, 11 quads and 4 spheres: 1.3x the samples/s,
-docs/results.md). Above the bound the written-out tests would lengthen the compile."""
+candidate's test is a loop along the rays (on scene1, 11 quads and 3 spheres, the shadow rays'
+share of the render's op time fell from 12% to 5%; docs/results.md). Above the bound the
+written-out tests would lengthen the compile."""
 
 
 def closest_of(ts: Array, o: Array) -> tuple[Array, Array]:
