@@ -2,9 +2,16 @@
 
 ``closest_prim`` is a ``jax.pure_callback`` with ``vmap_method="broadcast_all"``: under
 ``jax.vmap`` (also inside ``lax`` loops) the whole batch of rays reaches the host in one call,
-is converted to C-contiguous float32 (N, 3) arrays, traced by Embree (``tnear = 0``: origins
-are pre-offset by the caller, ``tfar = 1e37``), and only the primitive ids come back
-(``-1`` where Embree reports no geometry). The caller recomputes the hit in JAX.
+traced by Embree (``tnear = 0``: origins are pre-offset by the caller), and only the primitive
+ids come back (``-1`` where Embree reports no geometry). The caller recomputes the hit in JAX.
+
+Inactive rays (zero direction) and non-finite ones must miss without costing a traversal
+(Embree's traversal of a NaN ray takes about 100 us). JAX marks them itself, in the same
+fused pass that produces the rays: such a ray reaches the host as a finite dummy with
+``tfar = -1``, an empty interval that Embree rejects before its first box test, and every
+other ray has ``tfar = 1e37``. The host call is then only Embree's loop over the rays; done in
+numpy, this bookkeeping took as long as the traversal itself (3 ms and 1.4 ms against 4 ms for
+32k bunny rays).
 
 Thread safety: the Embree scene is committed once when the backend is built (embreex commits
 lazily on the first ``run``, which would otherwise race between XLA's CPU threads), and each
@@ -47,26 +54,35 @@ class _EmbreeScene:
             z = np.zeros((1, 3), np.float32)
             self.scene.run(z, np.array([[0.0, 0.0, 1.0]], np.float32), query="INTERSECT", output=1)
 
-    def trace(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
-        """o, d: (..., 3) host arrays -> (...) int32 prim ids (-1 on miss)."""
-        o, d = np.broadcast_arrays(np.asarray(o), np.asarray(d))
-        batch = o.shape[:-1]
+    def trace(self, o: np.ndarray, d: np.ndarray, tfar: np.ndarray) -> np.ndarray:
+        """o, d: (..., 3) finite float32 host arrays, tfar (...) float32 (negative: the ray is
+        skipped) -> (...) int32 prim ids (-1 on a miss)."""
+        batch = tfar.shape
         n = int(np.prod(batch, dtype=np.int64))
         if n == 0 or self.scene is None:
             return np.full(batch, -1, np.int32)
-        oo = np.ascontiguousarray(o.reshape(n, 3), dtype=np.float32)
-        dd = np.ascontiguousarray(d.reshape(n, 3), dtype=np.float32)
-        # Inactive rays (zero direction) and non-finite ones miss without reaching Embree, whose
-        # traversal of a NaN ray is slow (about 100 us each) and meaningless.
-        active = np.isfinite(oo).all(1) & np.isfinite(dd).all(1) & (np.abs(dd).max(1) > 0)
-        prim = np.full(n, -1, np.int32)
-        if active.any():
-            idx = np.nonzero(active)[0]
-            with self._lock:
-                res = self.scene.run(np.ascontiguousarray(oo[idx]), np.ascontiguousarray(dd[idx]),
-                                     query="INTERSECT", output=1)
-            prim[idx] = np.where(np.asarray(res["geomID"]) == -1, -1, np.asarray(res["primID"]))
-        return prim.reshape(batch)
+        # embreex takes writable buffers only; JAX hands the callback read-only views.
+        oo, dd, far = (np.require(np.reshape(x, shape), np.float32, ("C", "W"))
+                       for x, shape in ((o, (n, 3)), (d, (n, 3)), (tfar, (n,))))
+        with self._lock:
+            prim = self.scene.run(oo, dd, dists=far, query="INTERSECT")
+        return np.asarray(prim, np.int32).reshape(batch)
+
+
+_TFAR = 1e37
+"""Far end of every active ray's interval (scene units)."""
+
+
+def prepared_rays(o, d, xp=jnp):
+    """(o, d, tfar) for Embree: inactive (zero direction) and non-finite rays become the finite
+    dummy ``o = 0, d = +z`` with ``tfar = -1``; the others keep their values with ``tfar =
+    1e37``. ``o``, ``d``: (..., 3); ``xp`` is ``jax.numpy`` or ``numpy``."""
+    finite = xp.all(xp.isfinite(o), axis=-1) & xp.all(xp.isfinite(d), axis=-1)
+    active = finite & (xp.max(xp.abs(d), axis=-1) > 0.0)
+    up = xp.asarray([0.0, 0.0, 1.0], xp.float32)
+    o = xp.where(active[..., None], o, 0.0).astype(xp.float32)
+    d = xp.where(active[..., None], d, up).astype(xp.float32)
+    return o, d, xp.where(active, _TFAR, -1.0).astype(xp.float32)
 
 
 @jax.tree_util.register_pytree_node_class
@@ -93,7 +109,9 @@ class EmbreeBackend:
 
     def trace_host(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
         """Host (numpy) query: o, d (..., 3) -> (...) int32 prim ids, -1 on miss."""
-        return self._host.trace(o, d)
+        o, d = np.broadcast_arrays(np.asarray(o, np.float32), np.asarray(d, np.float32))
+        with np.errstate(invalid="ignore"):
+            return self._host.trace(*prepared_rays(o, d, xp=np))
 
     def closest_prim(self, o: Float[Array, " 3"], d: Float[Array, " 3"]) -> Int[Array, ""]:
         """Index of the closest triangle hit (``t > 0``) or -1; per ray, vmappable, jittable."""
@@ -102,4 +120,4 @@ class EmbreeBackend:
         if self.num_triangles == 0:
             return jnp.asarray(-1, jnp.int32)
         out = jax.ShapeDtypeStruct(o.shape[:-1], jnp.int32)
-        return jax.pure_callback(self._host.trace, out, o, d, vmap_method="broadcast_all")
+        return jax.pure_callback(self._host.trace, out, *prepared_rays(o, d), vmap_method="broadcast_all")
