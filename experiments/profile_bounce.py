@@ -50,10 +50,10 @@ import glasspt  # noqa: E402
 from glasspt import bsdf  # noqa: E402
 from glasspt.integrator import path as tracer  # noqa: E402
 from glasspt.integrator.camera import view_ray  # noqa: E402
-from glasspt.integrator.intersect import closest_hit  # noqa: E402
+from glasspt.integrator.intersect import closest_hit, reaches_first  # noqa: E402
 from glasspt.integrator.render import Renderer, enable_compilation_cache  # noqa: E402
 from glasspt.integrator.rng import path_key, uniforms  # noqa: E402
-from glasspt.lights.table import light_table, sample_light  # noqa: E402
+from glasspt.lights.table import light_table, sample_light, shadow_target  # noqa: E402
 
 
 def timed(fn, args, repeats: int) -> float:
@@ -109,7 +109,8 @@ def main() -> None:
         "light sample": (jax.jit(jax.vmap(lambda p, uu: sample_light(lights, mats, geo, p,
                                                                      uu[jnp.array([0, 1, 2, 7])]).direction)),
                          (hit.p, u)),
-        "shadow ray": (jax.jit(jax.vmap(lambda o, d: closest_hit(geo, mesh, o, d).t)), (o_shadow, ls.direction)),
+        "shadow ray": (jax.jit(jax.vmap(lambda o, d, k, i: reaches_first(geo, mesh, o, d, k, i))),
+                       (o_shadow, ls.direction) + jax.vmap(shadow_target)(ls)),
         "bsdf eval": (jax.jit(jax.vmap(lambda vv, wl, ng, ns, m: bsdf.eval_and_pdf(vv, wl, ng, ns, m, bcfg)[0])),
                       (v, ls.direction, hit.ng, hit.ns, mat)),
         "bounce": (bounce_with(cfg), (keys, state)),

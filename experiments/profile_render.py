@@ -1,7 +1,7 @@
 """Where a render's time goes, from XLA's own profiler: each compiled op's time, by stage.
 
     PYTHONPATH=. python experiments/profile_render.py [--scene scenes/scene1.toml] [--size 128]
-                                                      [--spp 16] [--json results/speed/xla_profile_scene1.json]
+                                                      [--spp 16] [--json results/speed/xla_profile_scene1.json] [--top N]
 
 Renders the scene by lane refill (the renderer's default), once to compile and once under
 ``jax.profiler``, and reads the trace: the time of every op (XLA's fusions and the rest) that
@@ -94,6 +94,7 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--spp", type=int, default=16)
     ap.add_argument("--json")
+    ap.add_argument("--top", type=int, default=0, help="also list the N ops that took longest")
     args = ap.parse_args()
     scene = glasspt.load_scene(args.scene)
     r = Renderer(scene, width=args.size, height=args.size)
@@ -113,6 +114,7 @@ def main() -> None:
     stages, calls = op_stages(fn.jitted.lower(fn.leaves_on(dev), *inputs).compile().as_text())
 
     by_stage: collections.Counter = collections.Counter()
+    by_op: collections.Counter = collections.Counter()
     for op, us in times.items():
         if op not in calls and "op:" + op not in stages or op.startswith(("while", "cond", "conditional")):
             continue  # the runtime's and Python's own events, and control flow (its ops have theirs)
@@ -120,6 +122,7 @@ def main() -> None:
         if not counts:
             by_stage["outside the loop"] += us
             continue
+        by_op[op] += us
         n = sum(counts.values())
         for s, c in counts.items():
             by_stage[s] += us * c / n
@@ -131,6 +134,12 @@ def main() -> None:
     print("|---|---|")
     for s, us in by_stage.most_common():
         print(f"| {s} | {us / total:.3f} |")
+    if args.top:
+        print("| op | share of op time | its stages (op counts) |")
+        print("|---|---|---|")
+        for op, us in by_op.most_common(args.top):
+            counts = stages.get(calls.get(op, ""), None) or stages.get("op:" + op, None)
+            print(f"| {op} | {us / total:.3f} | {dict(counts.most_common(3))} |")
     if args.json:
         out = {"scene": args.scene, "size": args.size, "spp": args.spp, "wall_s": wall, "samples_per_s": samples / wall,
                "device": dev.device_kind, "share": {s: us / total for s, us in by_stage.items()}}

@@ -432,6 +432,26 @@ def test_embree_matches_brute(bunny, truth, backends):
     _check_against_truth("embree", ids, bunny["o"], bunny["d"], bunny["tris"], *truth, max_unexplained=2)
 
 
+@pytest.mark.parametrize("kind", ["bvh", "embree"])
+def test_occlusion_query_matches_the_closest_hit(bunny, truth, backends, kind):
+    """``occluded(o, d, tfar)`` is ``t_closest < tfar``: with ``tfar`` half and 1.5x the true
+    distance of every ray that hits, +inf, and -1 (never occluded)."""
+    if kind not in backends:
+        pytest.skip("embreex not installed")
+    be = backends[kind]
+    t_true, ids = truth
+    hit = ids >= 0
+    o, d = jnp.asarray(bunny["o"]), jnp.asarray(bunny["d"])
+    f = jax.jit(jax.vmap(be.occluded))
+    t_fin = np.where(hit, t_true, 1.0).astype(f32)
+    for tfar, expect in ((0.5 * t_fin, np.zeros_like(hit)), (1.5 * t_fin, hit),
+                         (np.full(len(ids), np.inf, f32), hit), (np.full(len(ids), -1.0, f32), np.zeros_like(hit))):
+        got = np.asarray(f(o, d, jnp.asarray(tfar)))
+        assert got.dtype == bool
+        # Embree's watertight test may disagree with Möller–Trumbore on rays grazing an edge
+        assert np.sum(got != expect) <= (2 if kind == "embree" else 0), kind
+
+
 @pytest.fixture(scope="module")
 def small_mesh(bunny):
     """A few hundred bunny triangles, to exercise transformations without long compiles."""
@@ -565,3 +585,5 @@ def test_inactive_and_nonfinite_rays_miss(kind):
     d = jnp.asarray(np.array([[0, 0, 0], [0, 0, 1], [0, 0, np.inf], [0, 0, 1]], f32))
     ids = np.asarray(jax.jit(jax.vmap(be.closest_prim))(o, d))
     assert ids.tolist()[:3] == [-1, -1, -1] and ids[3] == 0
+    occluded = np.asarray(jax.jit(jax.vmap(be.occluded))(o, d, jnp.full(4, jnp.inf)))
+    assert occluded.tolist() == [False, False, False, True]

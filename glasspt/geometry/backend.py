@@ -1,7 +1,8 @@
 """Mesh intersection backends behind one interface, and :func:`make_backend` to pick one.
 
-A backend answers one question per ray: *which* triangle is hit first (``t > 0``)? It returns
-only the primitive index; the caller recomputes the hit in JAX from that triangle's vertices
+A backend answers two questions per ray: *which* triangle is hit first (``t > 0``), and (for
+shadow rays) is *any* triangle hit before a given distance? For the first it returns only the
+primitive index; the caller recomputes the hit in JAX from that triangle's vertices
 (:func:`glasspt.geometry.triangle.triangle_hit_details`) so that derivatives flow. Backend
 inputs are therefore treated as non-differentiable (they are wrapped in ``lax.stop_gradient``).
 
@@ -24,7 +25,7 @@ from typing import Protocol, runtime_checkable
 
 import jax
 import numpy as np
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 __all__ = ["BACKEND_KINDS", "AUTO_BRUTE_MAX_TRIANGLES", "MeshBackend", "make_backend", "embree_available"]
 
@@ -35,7 +36,7 @@ AUTO_BRUTE_MAX_TRIANGLES = 64
 
 @runtime_checkable
 class MeshBackend(Protocol):
-    """Closest-hit triangle query over one fixed triangle soup."""
+    """Closest-hit and occlusion queries over one fixed triangle soup."""
 
     name: str
     num_triangles: int
@@ -48,6 +49,12 @@ class MeshBackend(Protocol):
         and ``jax.vmap`` (and inside ``lax`` loops). Not differentiable (inputs are
         ``stop_gradient``-ed; the result is an integer).
         """
+        ...
+
+    def occluded(self, o: Float[Array, " 3"], d: Float[Array, " 3"], tfar: Float[Array, ""]) -> Bool[Array, ""]:
+        """Whether any triangle is hit at ``0 < t < tfar`` by the ray ``o + t d`` (False where
+        ``tfar <= 0``; ``tfar`` may be ``+inf``). Per ray, under the same rules as
+        :meth:`closest_prim`; a backend may stop at the first hit it finds."""
         ...
 
 

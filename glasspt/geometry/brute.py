@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from .triangle import _triangle_t
 
@@ -59,3 +59,7 @@ class BruteBackend:
     def closest_prim(self, o: Float[Array, " 3"], d: Float[Array, " 3"]) -> Int[Array, ""]:
         """Index of the closest triangle hit (``t > 0``) or -1; per ray, vmappable."""
         return self.closest_t(o, d)[1]
+
+    def occluded(self, o: Float[Array, " 3"], d: Float[Array, " 3"], tfar: Float[Array, ""]) -> Bool[Array, ""]:
+        """Whether a triangle is hit at ``0 < t < tfar`` (False for ``tfar <= 0``); per ray."""
+        return self.closest_t(o, d)[0] < lax.stop_gradient(tfar)

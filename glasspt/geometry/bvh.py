@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 from jax.custom_batching import custom_vmap
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from ..mathutil import max3, min3
 from .triangle import _triangle_t
@@ -495,3 +495,8 @@ class BVHBackend:
     def closest_prim(self, o: Float[Array, " 3"], d: Float[Array, " 3"]) -> Int[Array, ""]:
         """Index of the closest triangle hit (``t > 0``) or -1; per ray, vmappable, jittable."""
         return self.traverse(o, d)[1]
+
+    def occluded(self, o: Float[Array, " 3"], d: Float[Array, " 3"], tfar: Float[Array, ""]) -> Bool[Array, ""]:
+        """Whether a triangle is hit at ``0 < t < tfar`` (False for ``tfar <= 0``); per ray,
+        vmappable, jittable (the closest hit's traversal; it does not stop at the first hit)."""
+        return self.traverse(o, d)[0] < lax.stop_gradient(tfar)

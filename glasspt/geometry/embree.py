@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 __all__ = ["EmbreeBackend"]
 
@@ -67,6 +67,20 @@ class _EmbreeScene:
         with self._lock:
             prim = self.scene.run(oo, dd, dists=far, query="INTERSECT")
         return np.asarray(prim, np.int32).reshape(batch)
+
+    def occluded(self, o: np.ndarray, d: np.ndarray, tfar: np.ndarray) -> np.ndarray:
+        """As :meth:`trace`, but whether any triangle lies at ``0 <= t <= tfar``: (...) bool."""
+        batch = tfar.shape
+        n = int(np.prod(batch, dtype=np.int64))
+        if n == 0 or self.scene is None:
+            return np.zeros(batch, bool)
+        oo, dd, far = (np.require(np.reshape(x, shape), np.float32, ("C", "W"))
+                       for x, shape in ((o, (n, 3)), (d, (n, 3)), (tfar, (n,))))
+        with self._lock:
+            res = self.scene.run(oo, dd, dists=far, query="OCCLUDED")  # 0 occluded, -1 not
+        # embreex reads occlusion off a negative tfar after the query, so a skipped ray's -1
+        # would read as occluded.
+        return ((np.asarray(res) != -1) & (far > 0.0)).reshape(batch)
 
 
 _TFAR = 1e37
@@ -121,3 +135,16 @@ class EmbreeBackend:
             return jnp.asarray(-1, jnp.int32)
         out = jax.ShapeDtypeStruct(o.shape[:-1], jnp.int32)
         return jax.pure_callback(self._host.trace, out, *prepared_rays(o, d), vmap_method="broadcast_all")
+
+    def occluded(self, o: Float[Array, " 3"], d: Float[Array, " 3"], tfar: Float[Array, ""]) -> Bool[Array, ""]:
+        """Whether a triangle is hit at ``0 < t < tfar`` (False for ``tfar <= 0`` or ``d = 0``);
+        per ray, vmappable, jittable. Embree's occlusion query: it stops at the first hit found."""
+        o = lax.stop_gradient(jnp.asarray(o, jnp.float32))
+        d = lax.stop_gradient(jnp.asarray(d, jnp.float32))
+        tfar = lax.stop_gradient(jnp.asarray(tfar, jnp.float32))
+        if self.num_triangles == 0:
+            return jnp.asarray(False)
+        o, d, far = prepared_rays(o, d)
+        far = jnp.where((far > 0.0) & (tfar > 0.0), jnp.minimum(tfar, _TFAR), -1.0)
+        out = jax.ShapeDtypeStruct(o.shape[:-1], jnp.bool_)
+        return jax.pure_callback(self._host.occluded, out, o, d, far, vmap_method="broadcast_all")

@@ -1,9 +1,10 @@
-"""Closest hit of one ray against every primitive of the scene.
+"""Closest hit of one ray against every primitive of the scene, and the shadow ray's question.
 
 Spheres and quads are few and tested exhaustively in JAX. Mesh triangles go through a
 :class:`glasspt.geometry.backend.MeshBackend`, which only returns the id of the closest triangle
 (computed on stop-gradient rays); the hit itself is then recomputed in JAX from that triangle so
-that derivatives flow through the hit point, distance and normals.
+that derivatives flow through the hit point, distance and normals. A shadow ray needs no hit:
+:func:`reaches_first` asks the backend only whether a triangle lies before the target.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from ..geometry.quad import intersect_quads, quad_normal
 from ..geometry.sphere import intersect_spheres, sphere_normal
 from ..geometry.triangle import triangle_hit_details
 
-__all__ = ["closest_hit"]
+__all__ = ["SHADOW_EPS", "closest_hit", "reaches_first"]
 
 
 def _finite(t: Array) -> Array:
@@ -82,3 +83,42 @@ def closest_hit(geo: DeviceGeometry, backend, o: Array, d: Array) -> Hit:
         jnp.where(found, best_t, inf), jnp.where(found, p, o), ng, ns, jnp.where(found, material, 0).astype(jnp.int32),
         kind.astype(jnp.int32), jnp.where(found, index, -1).astype(jnp.int32),
     )
+
+
+SHADOW_EPS = 1e-4
+"""A triangle target counts as reached when no other triangle lies before ``(1 - SHADOW_EPS)``
+of its distance, so that the target (and an emitter's own coplanar neighbours) never shadow it."""
+
+
+def reaches_first(geo: DeviceGeometry, backend, o: Array, d: Array, kind: Array, index: Array) -> Array:
+    """() bool: whether the first primitive hit (t > 0) by the ray ``o + t d`` is ``index`` of
+    ``kind`` (``SPHERE`` or ``TRIANGLE``), or for ``kind == NONE`` whether the ray hits nothing.
+
+    The answer of :func:`closest_hit`'s ``(kind, prim)``, without its hit point: spheres and
+    quads are tested in JAX, the mesh by the backend's occlusion query up to the target's
+    distance (for a triangle, the distance to its plane, as the ray was aimed at a point on it;
+    shortened by :data:`SHADOW_EPS`). A ray that cannot reach its target (or is inactive, d = 0)
+    does not ask the backend. Not differentiable (a visibility is discrete).
+    """
+    o, d = jax.lax.stop_gradient(o), jax.lax.stop_gradient(d)
+    t_s, i_s = intersect_spheres(o, d, geo.sphere_center, geo.sphere_radius)
+    t_q, _ = intersect_quads(o, d, geo.quad_corner, geo.quad_edge1, geo.quad_edge2)
+    inf = jnp.asarray(jnp.inf, jnp.float32)
+    # The target's distance where spheres and quads do not hide it (inf: it is hidden or missed).
+    sphere_first = (kind == SPHERE) & (i_s == index) & (t_s <= t_q)
+    t_target = jnp.where(sphere_first, t_s, inf)
+    tfar = t_target
+    if geo.tri_vertices.shape[0] > 0:
+        verts = geo.tri_vertices[jnp.maximum(index, 0)]
+        t_plane = triangle_hit_details(o, d, verts, jnp.zeros((3, 3), jnp.float32), False)[0]
+        tri_first = (kind == TRIANGLE) & (t_plane > 0.0) & jnp.isfinite(t_plane) & (jnp.minimum(t_s, t_q) > t_plane)
+        t_target = jnp.where(tri_first, t_plane, t_target)
+        tfar = jnp.where(tri_first, t_plane * (1.0 - SHADOW_EPS), tfar)
+    free = (kind == NONE) & ~jnp.isfinite(jnp.minimum(t_s, t_q))
+    reachable = jnp.isfinite(t_target) | free
+    if geo.tri_vertices.shape[0] == 0:
+        return reachable
+    tfar = jnp.where(free, inf, tfar)
+    active = reachable & (jnp.max(jnp.abs(d)) > 0.0)
+    blocked = backend.occluded(jnp.where(active, o, 0.0), jnp.where(active, d, 0.0), jnp.where(active, tfar, -1.0))
+    return reachable & ~blocked

@@ -38,9 +38,9 @@ from .. import bsdf
 from ..core.arrays import DeviceGeometry, DeviceMaterials
 from ..core.fields import BSDF_FIELDS
 from ..core.hit import Hit
-from ..lights.table import LightTable, emitter_pdf, environment_radiance, light_table, light_visible, sample_light
+from ..lights.table import LightTable, emitter_pdf, environment_radiance, light_table, sample_light, shadow_target
 from ..mathutil import dot, max3, safe_div
-from .intersect import closest_hit
+from .intersect import closest_hit, reaches_first
 from .rng import hash32, uniforms
 
 __all__ = ["LightTable", "PathState", "TraceConfig", "beer_transmittance", "bounce", "light_table", "mis_weight",
@@ -343,8 +343,7 @@ def _next_event(mats: DeviceMaterials, geo: DeviceGeometry, lights: LightTable, 
     wl = ls.direction
     o_shadow = jnp.where(scatter, offset_origin(hit.p, hit.ng, wl), 0.0)
     with jax.named_scope("shadow_ray"):
-        shadow = closest_hit(geo, backend, o_shadow, jnp.where(scatter, wl, 0.0))
-    visible = light_visible(ls, shadow)
+        visible = reaches_first(geo, backend, o_shadow, jnp.where(scatter, wl, 0.0), *shadow_target(ls))
     bcfg = cfg.bsdf
     w_nee = (bsdf.direction_weights(v, wl, hit.ng, hit.ns, mat, bcfg, select_nee)
              if isinstance(select_nee, bsdf.SurfaceMaterial) else select_nee)

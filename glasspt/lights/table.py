@@ -35,7 +35,7 @@ from .sphere_light import cone_pdf, sample_cone
 from .triangle_light import sample_triangle_point, triangle_area, triangle_solid_angle_pdf
 
 __all__ = ["LIGHT_SELECTIONS", "LightSample", "LightTable", "emitter_pdf", "environment_radiance",
-           "light_table", "light_visible", "sample_light"]
+           "light_table", "sample_light", "shadow_target"]
 
 SPHERE_LIGHT, TRIANGLE_LIGHT, ENV_LIGHT = 0, 1, 2
 
@@ -140,11 +140,11 @@ def sample_light(lights: LightTable, mats: DeviceMaterials, geo: DeviceGeometry,
     return LightSample(d, select_p * pdf, le, kind, target, branch)
 
 
-def light_visible(sample: LightSample, shadow: Hit) -> Array:
-    """Whether the shadow ray along ``sample.direction`` reached the sampled light first."""
-    hit_light = jnp.where(sample.kind == SPHERE_LIGHT, shadow.kind == SPHERE, shadow.kind == TRIANGLE)
-    return jnp.where(sample.kind == ENV_LIGHT, shadow.kind == NONE,
-                     hit_light & (shadow.prim == sample.target))
+def shadow_target(sample: LightSample) -> tuple[Array, Array]:
+    """The primitive a shadow ray along ``sample.direction`` must reach first, as a hit's
+    ``(kind, prim)``: the sampled sphere or triangle, or ``(NONE, -1)`` (nothing) for the sky."""
+    kind = jnp.where(sample.kind == SPHERE_LIGHT, SPHERE, jnp.where(sample.kind == TRIANGLE_LIGHT, TRIANGLE, NONE))
+    return kind.astype(jnp.int32), jnp.where(sample.kind == ENV_LIGHT, -1, sample.target).astype(jnp.int32)
 
 
 def emitter_pdf(lights: LightTable, geo: DeviceGeometry, prev_p: Float[Array, " 3"], hit: Hit) -> tuple[Array, Array]:
