@@ -167,10 +167,7 @@ def bookkeeping_in_compiled_pass(scene) -> dict:
     def counts() -> dict:
         render_module._PASS_FUNCTIONS.clear()
         r = Renderer(scene, width=32, height=32)
-        fn = r.pass_fn(4, r.lanes)
-        dev = jax.devices()[0]
-        args = r._device_inputs(dev, r.materials) + (np.uint32(0), np.int32(0))
-        text = fn.jitted.lower(fn.leaves_on(dev), *args).compile().as_text()
+        text = r.compiled_pass_text(4)
         return {op: len(re.findall(rf" {op}\(", text)) for op in ("xor", "multiply", "add", "select")}
 
     as_is = counts()

@@ -1,7 +1,8 @@
 """Where a render's time goes, from XLA's own profiler: each compiled op's time, by stage.
 
     PYTHONPATH=. python experiments/profile_render.py [--scene scenes/scene1.toml] [--size 128]
-                                                      [--spp 16] [--json results/speed/xla_profile_scene1.json] [--top N]
+                                                      [--spp 16] [--top N]
+                                                      [--json results/speed/xla_profile_scene1.json]
 
 Renders the scene by lane refill (the renderer's default), once to compile and once under
 ``jax.profiler``, and reads the trace: the time of every op (XLA's fusions and the rest) that
@@ -38,7 +39,6 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import jax  # noqa: E402
-import numpy as np  # noqa: E402
 
 import glasspt  # noqa: E402
 from glasspt.integrator.render import Renderer  # noqa: E402
@@ -109,9 +109,7 @@ def main() -> None:
         times = op_times(trace_dir)
 
     dev = jax.devices()[0]
-    fn = r.pass_fn(r.passes_per_batch(args.spp), r.lanes)
-    inputs = r._device_inputs(dev, r.materials) + (np.uint32(0), np.int32(0))
-    stages, calls = op_stages(fn.jitted.lower(fn.leaves_on(dev), *inputs).compile().as_text())
+    stages, calls = op_stages(r.compiled_pass_text(args.spp, dev))
 
     by_stage: collections.Counter = collections.Counter()
     by_op: collections.Counter = collections.Counter()

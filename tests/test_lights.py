@@ -21,15 +21,14 @@ import pytest
 from chi2util import bin_directions, chi2_test, expected_counts, sphere_grid
 from scipy import stats
 
+from glasspt.core.hit import NONE, SPHERE, TRIANGLE
 from glasspt.errors import SceneError
-from glasspt.integrator.device_scene import emissive_triangles
+from glasspt.geometry import embree_available, make_backend
+from glasspt.integrator.device_scene import device_geometry, emissive_triangles
+from glasspt.integrator.intersect import SHADOW_EPS, closest_hit, reaches_first
 from glasspt.integrator.render import Renderer
 from glasspt.io import write_exr
 from glasspt.lights.environment import build_environment, env_lookup, sample_environment, texel_solid_angles
-from glasspt.core.hit import NONE, SPHERE, TRIANGLE
-from glasspt.geometry import embree_available, make_backend
-from glasspt.integrator.device_scene import device_geometry
-from glasspt.integrator.intersect import closest_hit, reaches_first
 from glasspt.lights.table import light_table
 from glasspt.params import parse_params, set_vector
 from glasspt.scene import load_scene, parse_scene, rotation_matrix
@@ -320,42 +319,53 @@ def test_mis_strategies_agree_on_the_many_lights_room():
                              ("bsdf", "power")], size=16, tile=4, reps=6, spp=16, max_depth=4)
 
 
-@pytest.mark.parametrize("name", ["lamps_room", "bunny_room"])
-def test_shadow_query_agrees_with_the_closest_hit(name):
-    """``reaches_first`` (the shadow ray's occlusion query) says yes exactly when
-    ``closest_hit`` finds the target first: rays from random points in the scene's box toward
-    random points on its spheres and triangles, and in random directions for "nothing", on
-    every mesh backend. No ray here starts on a surface, so the shadow epsilon never decides."""
-    scene = load_scene(SCENES / f"{name}.toml")
-    geo = device_geometry(scene)
-    tris, centers, radii = (np.asarray(a) for a in (geo.tri_vertices, geo.sphere_center, geo.sphere_radius))
-    rng = np.random.default_rng(0)
-    n = 3000
+def _rays_at_targets(tris, centers, radii, n, rng):
+    """Rays from random points in the box of the shapes: a third aimed at random points on
+    random triangles, a third at random points on random spheres, a third in random directions
+    (target: nothing). Returns o, d (n, 3) and each ray's target as a hit's (kind, prim)."""
     pts = np.concatenate([tris.reshape(-1, 3), centers])
     o = pts.min(0) + rng.random((n, 3)) * (pts.max(0) - pts.min(0))
     which = rng.integers(0, 3, n)  # 0: nothing, 1: a sphere, 2: a triangle
-    index = np.where(which == 1, rng.integers(0, len(radii), n), np.where(which == 2, rng.integers(0, len(tris), n), -1))
+    it, js = rng.integers(0, len(tris), n), rng.integers(0, len(radii), n)
     b = rng.random((n, 2))
     b = np.where(b.sum(1, keepdims=True) > 1, 1 - b, b)
-    tri = tris[np.clip(index, 0, len(tris) - 1)]
+    tri = tris[it]
     on_tri = tri[:, 0] + b[:, :1] * (tri[:, 1] - tri[:, 0]) + b[:, 1:] * (tri[:, 2] - tri[:, 0])
     w = rng.normal(size=(n, 3))
     w /= np.linalg.norm(w, axis=1, keepdims=True)
-    js = np.clip(index, 0, len(radii) - 1)
-    target = np.where((which == 2)[:, None], on_tri, np.where((which == 1)[:, None], centers[js] + radii[js, None] * w, o + w))
+    on_sphere = centers[js] + radii[js, None] * w
+    target = np.where((which == 2)[:, None], on_tri, np.where((which == 1)[:, None], on_sphere, o + w))
     d = target - o
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     kind = np.array([NONE, SPHERE, TRIANGLE], np.int32)[which]
-    o, d, kind, index = (jnp.asarray(x, dt) for x, dt in ((o, jnp.float32), (d, jnp.float32), (kind, jnp.int32),
-                                                          (index, jnp.int32)))
-    kinds = ["brute", "bvh"] + (["embree"] if embree_available() else [])
-    for bk in kinds:
-        be = make_backend(bk, tris)
-        got = np.asarray(jax.jit(jax.vmap(lambda *a: reaches_first(geo, be, *a)))(o, d, kind, index))
-        hit = jax.jit(jax.vmap(lambda o, d: closest_hit(geo, be, o, d)))(o, d)
-        first = (np.asarray(hit.kind) == np.asarray(kind)) & ((np.asarray(kind) == NONE) | (np.asarray(hit.prim) == np.asarray(index)))
-        assert 0.2 < first.mean() < 0.8
-        np.testing.assert_array_equal(got, first, err_msg=bk)
+    index = np.where(which == 2, it, np.where(which == 1, js, -1)).astype(np.int32)
+    return o.astype(np.float32), d.astype(np.float32), kind, index
+
+
+@pytest.mark.parametrize("name", ["lamps_room", "bunny_room"])
+@pytest.mark.parametrize("backend", ["brute", "bvh", "embree"])
+def test_shadow_query_agrees_with_the_closest_hit(name, backend):
+    """``reaches_first`` (the shadow ray's occlusion query) says yes exactly when
+    ``closest_hit`` finds the target first, on every mesh backend, but for a triangle target
+    whose occluder lies within the shadow epsilon of it (a target point at the edge where
+    another face meets it): those count as reached, by design."""
+    if backend == "embree" and not embree_available():
+        pytest.skip("embreex not installed")
+    geo = device_geometry(load_scene(SCENES / f"{name}.toml"))
+    tris, centers, radii = (np.asarray(a) for a in (geo.tri_vertices, geo.sphere_center, geo.sphere_radius))
+    o, d, kind, index = _rays_at_targets(tris, centers, radii, 3000, np.random.default_rng(0))
+    be = make_backend(backend, tris)
+    got = jax.jit(jax.vmap(lambda *a: reaches_first(geo, be, *a)))(o, d, kind, index)
+    hit = jax.jit(jax.vmap(lambda o, d: closest_hit(geo, be, o, d)))(o, d)
+    first = (np.asarray(hit.kind) == kind) & ((kind == NONE) | (np.asarray(hit.prim) == index))
+    assert 0.2 < first.mean() < 0.8
+    v = tris[np.where(kind == TRIANGLE, index, 0)].astype(np.float64)
+    normal = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    t_target = np.einsum("ij,ij->i", v[:, 0] - o, normal) / np.einsum("ij,ij->i", d, normal)
+    in_band = (kind == TRIANGLE) & ~first & (np.asarray(hit.t) > (1.0 - SHADOW_EPS) * t_target * (1.0 - 1e-6))
+    got = np.asarray(got)
+    assert np.all(got[in_band]) and in_band.sum() < 0.01 * len(got)
+    np.testing.assert_array_equal(got[~in_band], first[~in_band])
 
 
 def test_radiance_scales_are_differentiable(tmp_path):

@@ -15,7 +15,7 @@ from jax import Array
 from jaxtyping import ArrayLike, Float, Int
 
 from ..mathutil import cross, normalize
-from .closest import candidate_distances, closest_of
+from .closest import closest_candidate
 from .triangle import _mt
 
 __all__ = ["intersect_quad", "intersect_quads", "quad_normal"]
@@ -62,5 +62,4 @@ def intersect_quads(
     a miss). Ties go to the lowest index.
     """
     o, d, corners, e1, e2 = (jnp.asarray(x) for x in (o, d, corners, e1, e2))
-    ts = candidate_distances(lambda k: intersect_quad(o, d, corners[k], e1[k], e2[k])[0], corners.shape[0], o)
-    return closest_of(ts, o)
+    return closest_candidate(lambda k: intersect_quad(o, d, corners[k], e1[k], e2[k])[0], corners.shape[0], o)

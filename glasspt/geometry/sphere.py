@@ -24,7 +24,7 @@ from jaxtyping import ArrayLike, Float, Int
 
 from ..mathutil import dot_components as dot
 from ..mathutil import normalize, safe_div, safe_sqrt
-from .closest import candidate_distances, closest_of
+from .closest import closest_candidate
 
 __all__ = ["intersect_sphere", "intersect_spheres", "sphere_normal"]
 
@@ -105,5 +105,4 @@ def intersect_spheres(
     radii = jnp.asarray(radii)
     o = jnp.asarray(o)
     d = jnp.asarray(d)
-    ts = candidate_distances(lambda k: intersect_sphere(o, d, centers[k], radii[k]), centers.shape[0], o)
-    return closest_of(ts, o)
+    return closest_candidate(lambda k: intersect_sphere(o, d, centers[k], radii[k]), centers.shape[0], o)

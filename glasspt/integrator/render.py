@@ -385,6 +385,15 @@ class Renderer:
                        self.backend_name, self._scene_digest, _digest(mats))).encode())
         return h.hexdigest()
 
+    def compiled_pass_text(self, spp: int, device=None) -> str:
+        """The compiled text (XLA's HLO after optimisation) of the lane-refill pass that renders
+        ``spp`` samples per pixel of the film on ``device`` (default the first device): what
+        profiles read to name the ops that ran."""
+        dev = device or jax.devices()[0]
+        fn = self.pass_fn(self.passes_per_batch(spp), self.lanes)
+        args = self._device_inputs(dev, self.materials) + (np.uint32(0), np.int32(0))
+        return str(fn.jitted.lower(fn.leaves_on(dev), *args).compile().as_text())
+
     def _device_inputs(self, device, mats: DeviceMaterials) -> tuple:
         """(frame, mats, geometry, light_spheres) on ``device``; all but mats are kept."""
         key = device.id
