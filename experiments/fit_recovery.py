@@ -19,7 +19,8 @@ fit as its ``target_noise``. Every progress line
 of a fit (scan levels, loop steps) is printed behind the seconds since that fit began, so one
 run also times the fit step by step.
 ``--jacobian-fraction`` sets the fit's setting of that name (default: FitConfig's); a run with
-it writes its own file (``_jfF``). Writes results/fit_recovery_SCENE[_noisy][_jfF].json and
+it writes its own file (``_jfF``), as does a run of fewer than the five starts (``_startsKL``,
+the starts' digits). Writes results/fit_recovery_SCENE[_noisy][_jfF][_startsKL].json and
 prints the README table.
 """
 
@@ -133,7 +134,9 @@ def main() -> None:
     out = {**vars(args), "materials": mats, "truth": truth.tolist(), "rows": rows}
     noisy = "" if args.noise <= 0 else "_noisy" if args.noise_seed == 1 else f"_noisy{args.noise_seed}"
     jf = "" if args.jacobian_fraction is None else f"_jf{args.jacobian_fraction:g}"
-    dest = ROOT / "results" / f"fit_recovery_{args.scene}{noisy}{jf}.json"
+    all_five = sorted(args.starts.split(",")) == [str(k) for k in range(5)]
+    some = "" if all_five else "_starts" + args.starts.replace(",", "")
+    dest = ROOT / "results" / f"fit_recovery_{args.scene}{noisy}{jf}{some}.json"
     dest.parent.mkdir(parents=True, exist_ok=True)
     dest.write_text(json.dumps(out, indent=1))
     print("| start (ior, Kt) | ior err | max Kt err | max abs z | steps | wall |")

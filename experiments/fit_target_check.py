@@ -1,9 +1,11 @@
 """Where does a target's loss put its minimum? A check of one recovery target at the truth.
 
     python experiments/fit_target_check.py [--scene scene1] [--size 128] [--renders 12]
+                                           [--target-seed 424242]
 
-For the cached target of experiments/fit_recovery.py (rendered there if missing), at the
-scene's own values:
+For the cached target of experiments/fit_recovery.py (rendered there if missing; another
+``--target-seed`` than the recovery study's 424242 gives an independent target, cached too), at
+the scene's own values:
 
 1. the fit's renders (lane refill, albedo roulette) and a fresh render by the target's own
    estimator (the scene's renderer), each 2 x 8192 spp on the fitted pixels, against the
@@ -42,11 +44,12 @@ def main() -> None:
     ap.add_argument("--target-spp", type=int, default=1024)
     ap.add_argument("--roi-target-spp", type=int, default=65536)
     ap.add_argument("--renders", type=int, default=12)
+    ap.add_argument("--target-seed", type=int, default=424242)
     args = ap.parse_args()
     enable_compilation_cache()
     scene = glasspt.load_scene(ROOT / "scenes" / f"{args.scene}.toml")
     mats = MATERIALS[args.scene]
-    target = make_target(scene, mats, args.size, args.target_spp, args.roi_target_spp)
+    target = make_target(scene, mats, args.size, args.target_spp, args.roi_target_spp, seed=args.target_seed)
     cfg = FitConfig()
     fit = [f"{m}.{f}" for m in mats for f in ("ior", "Kt")]
     st = prepare(scene, [View(None, target)], fit, None, None, cfg, args.size, args.size, None, None, None, print)

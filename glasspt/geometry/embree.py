@@ -87,7 +87,7 @@ _TFAR = 1e37
 """Far end of every active ray's interval (scene units)."""
 
 
-def prepared_rays(o, d, xp=jnp):
+def _prepared_rays(o, d, xp=jnp):
     """(o, d, tfar) for Embree: inactive (zero direction) and non-finite rays become the finite
     dummy ``o = 0, d = +z`` with ``tfar = -1``; the others keep their values with ``tfar =
     1e37``. ``o``, ``d``: (..., 3); ``xp`` is ``jax.numpy`` or ``numpy``."""
@@ -124,8 +124,7 @@ class EmbreeBackend:
     def trace_host(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
         """Host (numpy) query: o, d (..., 3) -> (...) int32 prim ids, -1 on miss."""
         o, d = np.broadcast_arrays(np.asarray(o, np.float32), np.asarray(d, np.float32))
-        with np.errstate(invalid="ignore"):
-            return self._host.trace(*prepared_rays(o, d, xp=np))
+        return self._host.trace(*_prepared_rays(o, d, xp=np))
 
     def closest_prim(self, o: Float[Array, " 3"], d: Float[Array, " 3"]) -> Int[Array, ""]:
         """Index of the closest triangle hit (``t > 0``) or -1; per ray, vmappable, jittable."""
@@ -134,7 +133,7 @@ class EmbreeBackend:
         if self.num_triangles == 0:
             return jnp.asarray(-1, jnp.int32)
         out = jax.ShapeDtypeStruct(o.shape[:-1], jnp.int32)
-        return jax.pure_callback(self._host.trace, out, *prepared_rays(o, d), vmap_method="broadcast_all")
+        return jax.pure_callback(self._host.trace, out, *_prepared_rays(o, d), vmap_method="broadcast_all")
 
     def occluded(self, o: Float[Array, " 3"], d: Float[Array, " 3"], tfar: Float[Array, ""]) -> Bool[Array, ""]:
         """Whether a triangle is hit at ``0 < t < tfar`` (False for ``tfar <= 0`` or ``d = 0``);
@@ -144,7 +143,7 @@ class EmbreeBackend:
         tfar = lax.stop_gradient(jnp.asarray(tfar, jnp.float32))
         if self.num_triangles == 0:
             return jnp.asarray(False)
-        o, d, far = prepared_rays(o, d)
+        o, d, far = _prepared_rays(o, d)
         far = jnp.where((far > 0.0) & (tfar > 0.0), jnp.minimum(tfar, _TFAR), -1.0)
         out = jax.ShapeDtypeStruct(o.shape[:-1], jnp.bool_)
         return jax.pure_callback(self._host.occluded, out, o, d, far, vmap_method="broadcast_all")
