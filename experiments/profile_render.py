@@ -113,6 +113,7 @@ def main() -> None:
 
     by_stage: collections.Counter = collections.Counter()
     by_op: collections.Counter = collections.Counter()
+    op_counts: dict[str, collections.Counter] = {}
     for op, us in times.items():
         if op not in calls and "op:" + op not in stages or op.startswith(("while", "cond", "conditional")):
             continue  # the runtime's and Python's own events, and control flow (its ops have theirs)
@@ -121,6 +122,7 @@ def main() -> None:
             by_stage["outside the loop"] += us
             continue
         by_op[op] += us
+        op_counts[op] = counts
         n = sum(counts.values())
         for s, c in counts.items():
             by_stage[s] += us * c / n
@@ -136,8 +138,7 @@ def main() -> None:
         print("| op | share of op time | its stages (op counts) |")
         print("|---|---|---|")
         for op, us in by_op.most_common(args.top):
-            counts = stages.get(calls.get(op, ""), None) or stages.get("op:" + op, None)
-            print(f"| {op} | {us / total:.3f} | {dict(counts.most_common(3))} |")
+            print(f"| {op} | {us / total:.3f} | {dict(op_counts[op].most_common(3))} |")
     if args.json:
         out = {"scene": args.scene, "size": args.size, "spp": args.spp, "wall_s": wall, "samples_per_s": samples / wall,
                "device": dev.device_kind, "share": {s: us / total for s, us in by_stage.items()}}

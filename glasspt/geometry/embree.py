@@ -57,30 +57,28 @@ class _EmbreeScene:
     def trace(self, o: np.ndarray, d: np.ndarray, tfar: np.ndarray) -> np.ndarray:
         """o, d: (..., 3) finite float32 host arrays, tfar (...) float32 (negative: the ray is
         skipped) -> (...) int32 prim ids (-1 on a miss)."""
-        batch = tfar.shape
-        n = int(np.prod(batch, dtype=np.int64))
-        if n == 0 or self.scene is None:
-            return np.full(batch, -1, np.int32)
-        # embreex takes writable buffers only; JAX hands the callback read-only views.
-        oo, dd, far = (np.require(np.reshape(x, shape), np.float32, ("C", "W"))
-                       for x, shape in ((o, (n, 3)), (d, (n, 3)), (tfar, (n,))))
-        with self._lock:
-            prim = self.scene.run(oo, dd, dists=far, query="INTERSECT")
-        return np.asarray(prim, np.int32).reshape(batch)
+        if tfar.size == 0 or self.scene is None:
+            return np.full(tfar.shape, -1, np.int32)
+        return np.asarray(self._run(o, d, tfar, "INTERSECT"), np.int32).reshape(tfar.shape)
 
     def occluded(self, o: np.ndarray, d: np.ndarray, tfar: np.ndarray) -> np.ndarray:
         """As :meth:`trace`, but whether any triangle lies at ``0 <= t <= tfar``: (...) bool."""
-        batch = tfar.shape
-        n = int(np.prod(batch, dtype=np.int64))
-        if n == 0 or self.scene is None:
-            return np.zeros(batch, bool)
+        if tfar.size == 0 or self.scene is None:
+            return np.zeros(tfar.shape, bool)
+        res = np.asarray(self._run(o, d, tfar, "OCCLUDED")).reshape(tfar.shape)  # 0 occluded, -1 not
+        # embreex reads occlusion off a negative tfar after the query, so a skipped ray's -1
+        # would read as occluded.
+        return (res != -1) & (np.asarray(tfar) > 0.0)
+
+    def _run(self, o: np.ndarray, d: np.ndarray, tfar: np.ndarray, query: str) -> np.ndarray:
+        """Embree's ``query`` on the flattened rays (embreex takes writable buffers only; JAX
+        hands the callback read-only views)."""
+        assert self.scene is not None
+        n = tfar.size
         oo, dd, far = (np.require(np.reshape(x, shape), np.float32, ("C", "W"))
                        for x, shape in ((o, (n, 3)), (d, (n, 3)), (tfar, (n,))))
         with self._lock:
-            res = self.scene.run(oo, dd, dists=far, query="OCCLUDED")  # 0 occluded, -1 not
-        # embreex reads occlusion off a negative tfar after the query, so a skipped ray's -1
-        # would read as occluded.
-        return ((np.asarray(res) != -1) & (far > 0.0)).reshape(batch)
+            return self.scene.run(oo, dd, dists=far, query=query)
 
 
 _TFAR = 1e37

@@ -118,7 +118,6 @@ def reaches_first(geo: DeviceGeometry, backend, o: Array, d: Array, kind: Array,
     reachable = jnp.isfinite(t_target) | free
     if geo.tri_vertices.shape[0] == 0:
         return reachable
-    tfar = jnp.where(free, inf, tfar)
-    active = reachable & (jnp.max(jnp.abs(d)) > 0.0)
-    blocked = backend.occluded(jnp.where(active, o, 0.0), jnp.where(active, d, 0.0), jnp.where(active, tfar, -1.0))
+    # an unreachable target skips the query (tfar -1); every backend skips an inactive ray itself
+    blocked = backend.occluded(o, d, jnp.where(free, inf, jnp.where(reachable, tfar, -1.0)))
     return reachable & ~blocked
