@@ -580,7 +580,9 @@ def test_ior_column_is_the_mean_of_two_independent_differences(scene_file):
     Jacobian's seed) and c_2 (the second seed), with their cross product c_1 . c_2 returned as
     its noise-free squared norm; the Kt columns (forward mode) at the Jacobian's spp and the
     residuals at their own seed and spp. Rebuilt here from plain renders at the same seeds, so a
-    wrong seed, step, spp or formula shows (one estimator; only float summation order differs)."""
+    wrong seed, step, spp or formula shows (one estimator; only float summation order differs).
+    A call without the ior entry (the global step's) gets the same other columns and residuals
+    from the same compiled function."""
     import glasspt
     from glasspt.integrator.render import Renderer
     from glasspt.inverse.problem import PixelModel
@@ -609,6 +611,14 @@ def test_ior_column_is_the_mean_of_two_independent_differences(scene_file):
     assert not np.allclose(res, plain(theta, 3, lo), rtol=1e-3)
     kt_fd = (plain(theta + np.array([0, 1e-3, 0, 0]), 11, lo) - plain(theta - np.array([0, 1e-3, 0, 0]), 11, lo)) / 2e-3
     np.testing.assert_allclose(jac[:, 1], kt_fd, rtol=2e-2, atol=2e-2 * np.abs(kt_fd).max())
+    # The global step's call (every entry but ior) runs the same compiled function with the
+    # difference's renders at 0 samples: the same residuals and Kt columns, no ior column.
+    compiled = len(model._rj)
+    res_s, jac_s, cross_s, _ = model.residual_jacobian(theta, sel, ids, target, w, seeds, hi, lo, (1, 2, 3))
+    assert len(model._rj) == compiled
+    np.testing.assert_array_equal(res_s, res)
+    np.testing.assert_array_equal(jac_s[:, 1:], jac[:, 1:])
+    assert not jac_s[:, 0].any() and cross_s[0] == 0.0
 
 
 def test_difference_column_gain_is_pooled_over_the_last_steps_at_one_spp():

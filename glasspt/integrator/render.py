@@ -14,6 +14,7 @@ import os
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -392,7 +393,7 @@ class Renderer:
         dev = device or jax.devices()[0]
         fn = self.pass_fn(self.passes_per_batch(spp), self.lanes)
         args = self._device_inputs(dev, self.materials) + (np.uint32(0), np.int32(0))
-        return str(fn.jitted.lower(fn.leaves_on(dev), *args).compile().as_text())
+        return str(self._compiled(fn, args, dev)[0].as_text())
 
     def _device_inputs(self, device, mats: DeviceMaterials) -> tuple:
         """(frame, mats, geometry, light_spheres) on ``device``; all but mats are kept."""
@@ -402,9 +403,9 @@ class Renderer:
         frame, geo, ls = self._replicas[key]
         return frame, jax.device_put(mats, device), geo, ls
 
-    def _executable(self, fn: PassFunction, args: tuple, device) -> tuple[Callable, float]:
-        """The compiled ``fn`` for these argument shapes on ``device``, and its compile time (0
-        when it was compiled before)."""
+    def _compiled(self, fn: PassFunction, args: tuple, device) -> tuple[Any, float]:
+        """XLA's compiled ``fn`` for these argument shapes on ``device`` (compiled once per
+        process), and its compile time (0 when it was compiled before)."""
         leaves, tree = jax.tree_util.tree_flatten(args)
         sig = (by_identity(fn), device.id, tree, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves))
         compile_s = 0.0
@@ -412,7 +413,13 @@ class Renderer:
             t0 = time.perf_counter()
             _COMPILED[sig] = fn.jitted.lower(fn.leaves_on(device), *args).compile()
             compile_s = time.perf_counter() - t0
-        exe, mesh = _COMPILED[sig], fn.leaves_on(device)
+        return _COMPILED[sig], compile_s
+
+    def _executable(self, fn: PassFunction, args: tuple, device) -> tuple[Callable, float]:
+        """The compiled ``fn`` as a function of ``args`` alone (its mesh leaves bound), and its
+        compile time (0 when it was compiled before)."""
+        exe, compile_s = self._compiled(fn, args, device)
+        mesh = fn.leaves_on(device)
         return (lambda *a: exe(mesh, *a)), compile_s
 
     def _round(self, round_batches: list[tuple[int, int]], mats: DeviceMaterials, seed: int, like: np.ndarray

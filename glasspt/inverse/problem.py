@@ -153,18 +153,29 @@ class PixelModel:
         ``jac_spp``, and (P,) each column's noise-free squared norm estimate (c_1 . c_2 for a
         difference column, |J_k|^2 for the others), and the residuals (M * C,) of the render at
         ``seeds[1]`` and ``jac_spp`` (a by-product). Only the columns of ``entries`` (default
-        all) are computed; the others are 0. ``target`` and ``w`` are the (M, C) rows of ``ids``."""
-        key = tuple(range(self.n_entries)) if entries is None else tuple(entries)
+        all) are computed; the others are 0. ``target`` and ``w`` are the (M, C) rows of ``ids``.
+
+        Which difference columns are rendered is a run-time choice (their renders get 0 samples
+        when left out), so the global step's calls (every entry but the iors) and the loop's
+        (all) share one compiled function."""
+        wanted = set(range(self.n_entries) if entries is None else entries)
+        key = tuple(k for k in range(self.n_entries) if k in wanted and k not in self.fd_steps)
         if key not in self._rj:
             self._rj[key] = jax.jit(lambda *a: self._rj_fn(key, *a))
+        jac_chunks = self.chunks_of(jac_spp)
+        fd_chunks = [jac_chunks if k in wanted else 0 for k in sorted(self.fd_steps)]
         out = self._rj[key](jnp.asarray(theta, jnp.float32), select, jnp.asarray(ids, jnp.int32),
                             jnp.asarray(target, jnp.float32), jnp.asarray(w, jnp.float32),
                             *(jnp.uint32(s) for s in seeds), jnp.int32(self.chunks_of(spp)),
-                            jnp.int32(self.chunks_of(jac_spp)))
+                            jnp.int32(jac_chunks), jnp.asarray(fd_chunks, jnp.int32).reshape(-1))
         res, jac, norm2, res_jac = (np.asarray(o, np.float64) for o in out)
+        left_out = [k for k in range(self.n_entries) if k not in wanted]
+        jac[:, left_out] = 0.0
+        norm2[left_out] = 0.0
         return res, jac, norm2, res_jac
 
-    def _rj_fn(self, wanted, theta, select, ids, target, w, seed, jac_seed, jac_seed_2, n_chunks, jac_chunks):
+    def _rj_fn(self, wanted, theta, select, ids, target, w, seed, jac_seed, jac_seed_2, n_chunks, jac_chunks,
+               fd_chunks):
         lum = self.luminance_only
         mats = set_vector(self.renderer.materials, self.params, theta)
         gains = self._gain_rows(theta, ids)
@@ -211,18 +222,18 @@ class PixelModel:
                 v, c = divmod(k - self.n_materials, 3)
                 jac = jac.at[:, k].set(jnp.where((view == v) & (channel == c), wm, 0.0))
         cross = jnp.sum(jac * jac, axis=0)
-        for k, h in self.fd_steps.items():
-            if k not in wanted:
-                continue
+        for i, (k, h) in enumerate(sorted(self.fd_steps.items())):
             if r_jac is None:
                 r_jac = res(mats, jac_seed, jac_chunks)
+            n_fd = fd_chunks[i]  # 0: the column is left out (its renders trace no path)
             mats_h = set_vector(mats, self.params, theta.at[k].add(h))
             # Forward differences (not centred): the loss along ior can change its slope
             # sharply a few thousandths from the solution, and a centred pair reaches across.
-            c_2 = (res(mats_h, jac_seed_2, jac_chunks) - res(mats, jac_seed_2, jac_chunks)) / h
-            c_1 = (res(mats_h, jac_seed, jac_chunks) - r_jac) / h
-            jac = jac.at[:, k].set(0.5 * (c_1 + c_2))
-            cross = cross.at[k].set(jnp.dot(c_1, c_2))
+            c_2 = (res(mats_h, jac_seed_2, n_fd) - res(mats, jac_seed_2, n_fd)) / h
+            c_1 = (res(mats_h, jac_seed, n_fd) - r_jac) / h
+            on = n_fd > 0
+            jac = jac.at[:, k].set(jnp.where(on, 0.5 * (c_1 + c_2), 0.0))
+            cross = cross.at[k].set(jnp.where(on, jnp.dot(c_1, c_2), 0.0))
         if r_jac is None:
             r_jac = res(mats, jac_seed, jac_chunks)
         return r, jac, cross, r_jac
