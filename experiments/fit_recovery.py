@@ -2,7 +2,7 @@
 from the five fixed starts of every scene.
 
     python experiments/fit_recovery.py [--scene scene1|scene2|scene3] [--size 128]
-                                       [--target-spp 1024] [--roi-target-spp 65536]
+                                       [--target-spp 1024] [--roi-target-spp N]
                                        [--starts 0,1,2,3,4] [--noise 0] [--noise-seed 1] [--seed 0]
                                        [--jacobian-fraction F]
 
@@ -20,7 +20,8 @@ of a fit (scan levels, loop steps) is printed behind the seconds since that fit 
 run also times the fit step by step.
 ``--jacobian-fraction`` sets the fit's setting of that name (default: FitConfig's); a run with
 it writes its own file (``_jfF``), as does a run of fewer than the five starts (``_startsKL``,
-the starts' digits). Writes results/fit_recovery_SCENE[_noisy][_jfF][_startsKL].json and
+the starts' digits) and one with another fit ``--seed`` than 0 (``_seedS``). Writes
+results/fit_recovery_SCENE[_noisy][_jfF][_startsKL][_seedS].json and
 prints the README table.
 """
 
@@ -41,6 +42,10 @@ ROI_SPP_PER_RENDER = 4096
 MATERIALS = {"scene1": ["glass_red"], "scene2": ["glass_pink"], "scene3": ["glass_pink", "glass_clear"]}
 CACHE = ROOT / "experiments" / ".cache"
 STARTS = [(1.1, 0.2), (1.3, 0.9), (1.55, 0.57), (1.8, 0.35), (2.0, 0.95)]
+# The target's own noise must be small next to the fit's. On scene1 at 65536 ROI spp it was not:
+# its standard error in Kt[0] and Kt[1] was 0.7 and 0.6 of the loop's (python
+# experiments/fit_target_check.py, docs/fit_results.md), hence 4x there.
+ROI_TARGET_SPP = {"scene1": 262144, "scene2": 65536, "scene3": 65536}
 
 
 def make_target(scene, mats: list[str], size: int, spp: int, roi_spp: int, seed: int = 424242) -> np.ndarray:
@@ -94,7 +99,8 @@ def main() -> None:
     ap.add_argument("--scene", choices=sorted(MATERIALS), default="scene1")
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--target-spp", type=int, default=1024)
-    ap.add_argument("--roi-target-spp", type=int, default=65536)
+    ap.add_argument("--roi-target-spp", type=int, default=None,
+                    help="default per scene: ROI_TARGET_SPP")
     ap.add_argument("--starts", default="0,1,2,3,4", help="which of the five starts (comma-separated)")
     ap.add_argument("--noise", type=float, default=0.0)
     ap.add_argument("--noise-seed", type=int, default=1)
@@ -103,6 +109,8 @@ def main() -> None:
     args = ap.parse_args()
     enable_compilation_cache()
 
+    if args.roi_target_spp is None:
+        args.roi_target_spp = ROI_TARGET_SPP[args.scene]
     scene, mats, truth, target, fit = recovery_case(args.scene, args.size, args.target_spp, args.roi_target_spp)
     target_noise = None
     if args.noise > 0:
@@ -136,7 +144,8 @@ def main() -> None:
     jf = "" if args.jacobian_fraction is None else f"_jf{args.jacobian_fraction:g}"
     all_five = sorted(args.starts.split(",")) == [str(k) for k in range(5)]
     some = "" if all_five else "_starts" + args.starts.replace(",", "")
-    dest = ROOT / "results" / f"fit_recovery_{args.scene}{noisy}{jf}{some}.json"
+    seed = "" if args.seed == 0 else f"_seed{args.seed}"
+    dest = ROOT / "results" / f"fit_recovery_{args.scene}{noisy}{jf}{some}{seed}.json"
     dest.parent.mkdir(parents=True, exist_ok=True)
     dest.write_text(json.dumps(out, indent=1))
     print("| start (ior, Kt) | ior err | max Kt err | max abs z | steps | wall |")
