@@ -8,11 +8,10 @@ glasspt fit chooses them) and at the scene's max_depth, alternating in one proce
 integrator (lane refill, the scene's Russian roulette: eta-aware from its rr_depth) and the
 fit's (lane refill, albedo roulette from vertex 5, lobe choices from a frozen table:
 glasspt.inverse.problem.PixelModel), both with the fit's lane count (4096 on CPU), each a
-plain render; the fit's forward-mode render (the Kt tangents of a loop step); and the
-forward-mode Jacobian of 4 parameters (ior and the three Kt channels, ``jax.jacfwd``) of the
-fit's render. Reports the median samples/s of each over the rounds, the ratio fit / forward and
-the Jacobian's time over the fit render's, each with its min and max over the rounds, and
-writes results/fit_integrator_speed.json.
+plain render; and the fit's forward-mode render (the Kt tangents of a loop step). Reports the
+median samples/s of each over the rounds and the ratios to the forward one, each with its min
+and max over the rounds, and writes results/fit_integrator_speed.json. (What a forward-mode
+Jacobian of ior and Kt costs is experiments/jacobian_cost.py.)
 """
 
 from __future__ import annotations
@@ -60,16 +59,7 @@ def measure(name: str, args: argparse.Namespace) -> dict:
             lanes=model.lanes)
         return jax.jvp(f, (theta,), (jnp.ones_like(theta),))[1]
 
-    params4 = parse_params([f"{MATERIAL[name]}.ior", f"{MATERIAL[name]}.Kt"], scene.materials, flag="--fit")
-    theta4 = jnp.concatenate([jnp.asarray([scene.materials.ior[params4[0].index]], jnp.float32), theta])
-
-    def jacobian4(seed):
-        f = lambda x: model.renderer.render_pixels_refill_jax(  # noqa: E731
-            set_vector(r.materials, params4, x), ids, args.spp, seed, select, cfg=model.refill_cfg,
-            lanes=model.lanes)
-        return jax.jacfwd(f)(theta4)
-
-    runs = {"forward": forward, "fit": fit, "fit forward mode": tangent, "fit jacobian (ior, Kt)": jacobian4}
+    runs = {"forward": forward, "fit": fit, "fit forward mode": tangent}
     for fn in runs.values():
         jax.block_until_ready(fn(0))  # compile
     rates: dict[str, list[float]] = {k: [] for k in runs}
@@ -80,18 +70,14 @@ def measure(name: str, args: argparse.Namespace) -> dict:
             rates[label].append(paths / (time.perf_counter() - t0))
     ratio = np.array(rates["fit"]) / np.array(rates["forward"])
     tan = np.array(rates["fit forward mode"]) / np.array(rates["forward"])
-    # the Jacobian's cost in units of the render it differentiates (the fit's own render)
-    jac = np.array(rates["fit"]) / np.array(rates["fit jacobian (ior, Kt)"])
     result = {"pixels": int(ids.shape[0]), "spp": args.spp, "max_depth": r.cfg.max_depth,
               "forward_rr_depth": r.cfg.rr_depth, "samples_per_s": rates,
-              "fit_over_forward": ratio.tolist(), "fit_tangent_over_forward": tan.tolist(),
-              "jacobian4_cost_over_fit_render": jac.tolist()}
+              "fit_over_forward": ratio.tolist(), "fit_tangent_over_forward": tan.tolist()}
     print(f"{name}: {int(ids.shape[0])} pixels x {args.spp} spp, depth {r.cfg.max_depth}: forward "
           f"{np.median(rates['forward']):,.0f}/s, fit {np.median(rates['fit']):,.0f}/s (ratio "
           f"{np.median(ratio):.2f}, {ratio.min():.2f}-{ratio.max():.2f}), fit forward mode "
           f"{np.median(rates['fit forward mode']):,.0f}/s (ratio {np.median(tan):.2f}, "
-          f"{tan.min():.2f}-{tan.max():.2f}); a forward-mode Jacobian of (ior, Kt) costs "
-          f"{np.median(jac):.2f}x the fit's render ({jac.min():.2f}-{jac.max():.2f})", flush=True)
+          f"{tan.min():.2f}-{tan.max():.2f})", flush=True)
     return result
 
 
