@@ -256,18 +256,20 @@ def _safe_inv(d: Array) -> Array:
     return 1.0 / d_safe
 
 
-def _ray_init(A: dict[str, Array], o: Array, inv_d: Array) -> tuple[Array, ...]:
-    """Fresh per-ray state: the root is pushed if the ray hits its box."""
-    inf = jnp.asarray(jnp.inf, jnp.float32)
-    t_root, hit_root = _slab(o, inv_d, A["bbox_min"][0], A["bbox_max"][0], inf)
+def _ray_init(A: dict[str, Array], o: Array, inv_d: Array, t_max: Array) -> tuple[Array, ...]:
+    """Fresh per-ray state: the root is pushed if the ray meets its box before ``t_max``, the
+    distance beyond which hits do not count."""
+    t_max = jnp.asarray(t_max, jnp.float32)
+    t_root, hit_root = _slab(o, inv_d, A["bbox_min"][0], A["bbox_max"][0], t_max)
     stack_n = jnp.zeros(STACK_SIZE, jnp.int32)
     stack_t = jnp.full(STACK_SIZE, jnp.inf, jnp.float32).at[0].set(t_root)
     zero = jnp.asarray(0, jnp.int32)
-    return hit_root.astype(jnp.int32), stack_n, stack_t, inf, jnp.asarray(-1, jnp.int32), zero
+    return hit_root.astype(jnp.int32), stack_n, stack_t, t_max, jnp.asarray(-1, jnp.int32), zero
 
 
-def _ray_step(A: dict[str, Array], L: int, T: int, o: Array, d: Array, inv_d: Array, state):
-    """Pop one node and process it. A no-op (apart from ``steps``) when the stack is empty."""
+def _ray_step(A: dict[str, Array], L: int, T: int, any_hit: bool, o: Array, d: Array, inv_d: Array, state):
+    """Pop one node and process it. A no-op (apart from ``steps``) when the stack is empty. With
+    ``any_hit`` the stack is emptied once a hit is found (an occlusion query)."""
     sp, stack_n, stack_t, best_t, best_i, steps = state
     nonempty = sp > 0
     sp = jnp.maximum(sp - 1, 0)
@@ -301,6 +303,8 @@ def _ray_step(A: dict[str, Array], L: int, T: int, o: Array, d: Array, inv_d: Ar
     stack_n = stack_n.at[sp].set(near_n)
     stack_t = stack_t.at[sp].set(near_t)
     sp = sp + near_h.astype(jnp.int32)
+    if any_hit:
+        sp = jnp.where(best_i >= 0, 0, sp)
     return sp, stack_n, stack_t, best_t, best_i, steps + nonempty.astype(jnp.int32)
 
 
@@ -309,31 +313,33 @@ def _finish(A: dict[str, Array], best_t: Array, best_i: Array) -> tuple[Array, A
     return best_t, prim.astype(jnp.int32)
 
 
-def _traverse_one(A: dict[str, Array], o: Array, d: Array, L: int, T: int):
+def _traverse_one(A: dict[str, Array], o: Array, d: Array, t_max: Array, L: int, T: int, any_hit: bool):
     """One ray: ``lax.while_loop`` until the stack is empty. -> (t, prim, steps)."""
     inv_d = _safe_inv(d)
     state = lax.while_loop(
-        lambda s: s[0] > 0, lambda s: _ray_step(A, L, T, o, d, inv_d, s), _ray_init(A, o, inv_d)
+        lambda s: s[0] > 0, lambda s: _ray_step(A, L, T, any_hit, o, d, inv_d, s), _ray_init(A, o, inv_d, t_max)
     )
     t, prim = _finish(A, state[3], state[4])
     return t, prim, state[5]
 
 
-def _traverse_wavefront(A: dict[str, Array], O: Array, D: Array, L: int, T: int, lanes: int):
-    """A batch of rays O, D (N, 3) on ``W = min(N, lanes)`` lanes that are refilled with the next
-    unstarted ray as soon as their ray finishes, so the loop runs for about
-    ``sum(steps) / W + max(steps)`` iterations instead of ``max(steps)`` iterations over all N
-    rays (plain ``vmap`` of a ``while_loop``). -> (t (N,), prim (N,), steps (N,))."""
+def _traverse_wavefront(A: dict[str, Array], O: Array, D: Array, TMAX: Array, L: int, T: int, lanes: int,
+                        any_hit: bool):
+    """A batch of rays O, D (N, 3), their hits counted before TMAX (N,), on ``W = min(N, lanes)``
+    lanes that are refilled with the next unstarted ray as soon as their ray finishes, so the
+    loop runs for about ``sum(steps) / W + max(steps)`` iterations instead of ``max(steps)``
+    iterations over all N rays (plain ``vmap`` of a ``while_loop``). -> (t (N,), prim (N,),
+    steps (N,))."""
     N = O.shape[0]
     W = max(1, min(N, lanes))
     if N == 0:
         return (jnp.zeros(0, jnp.float32), jnp.zeros(0, jnp.int32), jnp.zeros(0, jnp.int32))
     inv_all = _safe_inv(D)
-    init = jax.vmap(lambda o, iv: _ray_init(A, o, iv))
-    step = jax.vmap(lambda o, d, iv, s: _ray_step(A, L, T, o, d, iv, s))
+    init = jax.vmap(lambda o, iv, tm: _ray_init(A, o, iv, tm))
+    step = jax.vmap(lambda o, d, iv, s: _ray_step(A, L, T, any_hit, o, d, iv, s))
     ray0 = jnp.arange(W, dtype=jnp.int32)
     carry: dict[str, Any] = dict(  # the while_loop's state: arrays and the lanes' traversal tuples
-        ray=ray0, state=init(O[:W], inv_all[:W]), next=jnp.asarray(W, jnp.int32),
+        ray=ray0, state=init(O[:W], inv_all[:W], TMAX[:W]), next=jnp.asarray(W, jnp.int32),
         out_t=jnp.full(N, jnp.inf, jnp.float32), out_i=jnp.full(N, -1, jnp.int32),
         out_s=jnp.zeros(N, jnp.int32),
     )
@@ -358,7 +364,7 @@ def _traverse_wavefront(A: dict[str, Array], O: Array, D: Array, L: int, T: int,
         assign = done & (new_ray < N)
         ray = jnp.where(done, jnp.where(assign, new_ray, -1), ray)
         nr = jnp.minimum(jnp.maximum(new_ray, 0), N - 1)
-        f_sp, _, f_st, f_bt, f_bi, f_steps = init(O[nr], inv_all[nr])
+        f_sp, _, f_st, f_bt, f_bi, f_steps = init(O[nr], inv_all[nr], TMAX[nr])
         sp = jnp.where(assign, f_sp, sp)
         stack_n = stack_n.at[:, 0].set(jnp.where(assign, 0, stack_n[:, 0]))
         stack_t = stack_t.at[:, 0].set(jnp.where(assign, f_st[:, 0], stack_t[:, 0]))
@@ -376,38 +382,42 @@ def _traverse_wavefront(A: dict[str, Array], O: Array, D: Array, L: int, T: int,
     return t, prim, c["out_s"]
 
 
-def _make_traverse(L: int, T: int, lanes: int):
+def _make_traverse(L: int, T: int, lanes: int, any_hit: bool):
     """Per-ray traversal whose vmap rule runs the lane-refilling wavefront on the whole batch."""
 
     @custom_vmap
-    def batched(A, O, D):  # O, D: (N, 3)
-        return _traverse_wavefront(A, O, D, L, T, lanes)
+    def batched(A, O, D, TMAX):  # O, D: (N, 3), TMAX: (N,)
+        return _traverse_wavefront(A, O, D, TMAX, L, T, lanes, any_hit)
 
     @batched.def_vmap
-    def batched_rule(axis_size, in_batched, A, O, D):
-        a_b, o_b, d_b = in_batched
+    def batched_rule(axis_size, in_batched, A, O, D, TMAX):
+        a_b, o_b, d_b, t_b = in_batched
         if any(jax.tree_util.tree_leaves(a_b)):  # backends vmapped over: no shared tree
-            axes = (jax.tree_util.tree_map(lambda b: 0 if b else None, a_b), 0 if o_b else None, 0 if d_b else None)
-            return jax.vmap(batched, in_axes=axes)(A, O, D), (True, True, True)
+            axes = (jax.tree_util.tree_map(lambda b: 0 if b else None, a_b),) + tuple(
+                0 if b else None for b in (o_b, d_b, t_b))
+            return jax.vmap(batched, in_axes=axes)(A, O, D, TMAX), (True, True, True)
         O = O if o_b else jnp.broadcast_to(O, (axis_size,) + O.shape)
         D = D if d_b else jnp.broadcast_to(D, (axis_size,) + D.shape)
+        TMAX = TMAX if t_b else jnp.broadcast_to(TMAX, (axis_size,) + TMAX.shape)
         M, N = O.shape[0], O.shape[1]
-        t, prim, steps = batched(A, O.reshape(M * N, 3), D.reshape(M * N, 3))
+        t, prim, steps = batched(A, O.reshape(M * N, 3), D.reshape(M * N, 3), TMAX.reshape(M * N))
         return (t.reshape(M, N), prim.reshape(M, N), steps.reshape(M, N)), (True, True, True)
 
     @custom_vmap
-    def one(A, o, d):  # o, d: (3,)
-        return _traverse_one(A, o, d, L, T)
+    def one(A, o, d, t_max):  # o, d: (3,), t_max: ()
+        return _traverse_one(A, o, d, t_max, L, T, any_hit)
 
     @one.def_vmap
-    def one_rule(axis_size, in_batched, A, o, d):
-        a_b, o_b, d_b = in_batched
+    def one_rule(axis_size, in_batched, A, o, d, t_max):
+        a_b, o_b, d_b, t_b = in_batched
         if any(jax.tree_util.tree_leaves(a_b)):
-            axes = (jax.tree_util.tree_map(lambda b: 0 if b else None, a_b), 0 if o_b else None, 0 if d_b else None)
-            return jax.vmap(one, in_axes=axes)(A, o, d), (True, True, True)
+            axes = (jax.tree_util.tree_map(lambda b: 0 if b else None, a_b),) + tuple(
+                0 if b else None for b in (o_b, d_b, t_b))
+            return jax.vmap(one, in_axes=axes)(A, o, d, t_max), (True, True, True)
         o = o if o_b else jnp.broadcast_to(o, (axis_size,) + o.shape)
         d = d if d_b else jnp.broadcast_to(d, (axis_size,) + d.shape)
-        return batched(A, o, d), (True, True, True)
+        t_max = t_max if t_b else jnp.broadcast_to(t_max, (axis_size,))
+        return batched(A, o, d, t_max), (True, True, True)
 
     return one
 
@@ -475,17 +485,21 @@ class BVHBackend:
         return cls(dict(zip(keys, children, strict=True)), nt, ml, dp, lanes)
 
     def traverse(
-        self, o: Float[Array, " 3"], d: Float[Array, " 3"]
+        self, o: Float[Array, " 3"], d: Float[Array, " 3"], t_max: Float[Array, ""] | float = float("inf"),
+        any_hit: bool = False,
     ) -> tuple[Float[Array, ""], Int[Array, ""], Int[Array, ""]]:
-        """``(t, index, steps)``: the closest hit (``+inf, -1`` on a miss) and the number of
-        nodes popped for this ray (diagnostics). Per ray; vmappable, jittable."""
+        """``(t, index, steps)``: the closest hit before ``t_max`` (``t_max, -1`` when there is
+        none) and the number of nodes popped for this ray (diagnostics); with ``any_hit``, the
+        first hit found before ``t_max`` instead, and the traversal stops there. Per ray;
+        vmappable, jittable."""
         o = lax.stop_gradient(jnp.asarray(o, jnp.float32))
         d = lax.stop_gradient(jnp.asarray(d, jnp.float32))
+        t_max = lax.stop_gradient(jnp.asarray(t_max, jnp.float32))
         if self.num_triangles == 0:
-            return jnp.asarray(jnp.inf, jnp.float32), jnp.asarray(-1, jnp.int32), jnp.asarray(0, jnp.int32)
+            return t_max, jnp.asarray(-1, jnp.int32), jnp.asarray(0, jnp.int32)
         if self.lanes <= 0:
-            return _traverse_one(self.arrays, o, d, self.max_leaf, self.num_triangles)
-        return _make_traverse(self.max_leaf, self.num_triangles, self.lanes)(self.arrays, o, d)
+            return _traverse_one(self.arrays, o, d, t_max, self.max_leaf, self.num_triangles, any_hit)
+        return _make_traverse(self.max_leaf, self.num_triangles, self.lanes, any_hit)(self.arrays, o, d, t_max)
 
     def closest_t(self, o: Float[Array, " 3"], d: Float[Array, " 3"]) -> tuple[Float[Array, ""], Int[Array, ""]]:
         """``(t, index)`` of the closest hit (``+inf, -1`` on a miss); per ray, vmappable."""
@@ -498,5 +512,6 @@ class BVHBackend:
 
     def occluded(self, o: Float[Array, " 3"], d: Float[Array, " 3"], tfar: Float[Array, ""]) -> Bool[Array, ""]:
         """Whether a triangle is hit at ``0 < t < tfar`` (False for ``tfar <= 0``); per ray,
-        vmappable, jittable (the closest hit's traversal; it does not stop at the first hit)."""
-        return self.traverse(o, d)[0] < lax.stop_gradient(tfar)
+        vmappable, jittable. Boxes beyond ``tfar`` are skipped, and the traversal stops at the
+        first hit it finds."""
+        return self.traverse(o, d, jnp.maximum(tfar, 0.0), any_hit=True)[1] >= 0
