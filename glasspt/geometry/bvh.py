@@ -259,7 +259,6 @@ def _safe_inv(d: Array) -> Array:
 def _ray_init(A: dict[str, Array], o: Array, inv_d: Array, t_max: Array) -> tuple[Array, ...]:
     """Fresh per-ray state: the root is pushed if the ray meets its box before ``t_max``, the
     distance beyond which hits do not count."""
-    t_max = jnp.asarray(t_max, jnp.float32)
     t_root, hit_root = _slab(o, inv_d, A["bbox_min"][0], A["bbox_max"][0], t_max)
     stack_n = jnp.zeros(STACK_SIZE, jnp.int32)
     stack_t = jnp.full(STACK_SIZE, jnp.inf, jnp.float32).at[0].set(t_root)
@@ -382,6 +381,13 @@ def _traverse_wavefront(A: dict[str, Array], O: Array, D: Array, TMAX: Array, L:
     return t, prim, c["out_s"]
 
 
+def _in_axes(in_batched) -> tuple:
+    """``jax.vmap``'s in_axes for the arguments a custom_vmap rule was given batched flags of
+    (the BVH's arrays, a pytree, first)."""
+    a_b, *rest = in_batched
+    return (jax.tree_util.tree_map(lambda b: 0 if b else None, a_b),) + tuple(0 if b else None for b in rest)
+
+
 def _make_traverse(L: int, T: int, lanes: int, any_hit: bool):
     """Per-ray traversal whose vmap rule runs the lane-refilling wavefront on the whole batch."""
 
@@ -393,9 +399,7 @@ def _make_traverse(L: int, T: int, lanes: int, any_hit: bool):
     def batched_rule(axis_size, in_batched, A, O, D, TMAX):
         a_b, o_b, d_b, t_b = in_batched
         if any(jax.tree_util.tree_leaves(a_b)):  # backends vmapped over: no shared tree
-            axes = (jax.tree_util.tree_map(lambda b: 0 if b else None, a_b),) + tuple(
-                0 if b else None for b in (o_b, d_b, t_b))
-            return jax.vmap(batched, in_axes=axes)(A, O, D, TMAX), (True, True, True)
+            return jax.vmap(batched, in_axes=_in_axes(in_batched))(A, O, D, TMAX), (True, True, True)
         O = O if o_b else jnp.broadcast_to(O, (axis_size,) + O.shape)
         D = D if d_b else jnp.broadcast_to(D, (axis_size,) + D.shape)
         TMAX = TMAX if t_b else jnp.broadcast_to(TMAX, (axis_size,) + TMAX.shape)
@@ -411,9 +415,7 @@ def _make_traverse(L: int, T: int, lanes: int, any_hit: bool):
     def one_rule(axis_size, in_batched, A, o, d, t_max):
         a_b, o_b, d_b, t_b = in_batched
         if any(jax.tree_util.tree_leaves(a_b)):
-            axes = (jax.tree_util.tree_map(lambda b: 0 if b else None, a_b),) + tuple(
-                0 if b else None for b in (o_b, d_b, t_b))
-            return jax.vmap(one, in_axes=axes)(A, o, d, t_max), (True, True, True)
+            return jax.vmap(one, in_axes=_in_axes(in_batched))(A, o, d, t_max), (True, True, True)
         o = o if o_b else jnp.broadcast_to(o, (axis_size,) + o.shape)
         d = d if d_b else jnp.broadcast_to(d, (axis_size,) + d.shape)
         t_max = t_max if t_b else jnp.broadcast_to(t_max, (axis_size,))

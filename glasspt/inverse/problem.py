@@ -169,9 +169,6 @@ class PixelModel:
                             *(jnp.uint32(s) for s in seeds), jnp.int32(self.chunks_of(spp)),
                             jnp.int32(jac_chunks), jnp.asarray(fd_chunks, jnp.int32).reshape(-1))
         res, jac, norm2, res_jac = (np.asarray(o, np.float64) for o in out)
-        left_out = [k for k in range(self.n_entries) if k not in wanted]
-        jac[:, left_out] = 0.0
-        norm2[left_out] = 0.0
         return res, jac, norm2, res_jac
 
     def _rj_fn(self, wanted, theta, select, ids, target, w, seed, jac_seed, jac_seed_2, n_chunks, jac_chunks,
@@ -191,7 +188,7 @@ class PixelModel:
         r_jac = None  # the residuals at jac_seed, a by-product of forward mode
         offsets = np.cumsum([0] + [q.size for q in self.params])
         for param, lo in zip(self.params, offsets[:-1], strict=True):
-            cols = [k for k in range(lo, lo + param.size) if k in wanted and k not in self.fd_steps]
+            cols = [k for k in range(lo, lo + param.size) if k in wanted]  # wanted holds no difference column
             if not cols:
                 continue
             # Forward mode in this parameter's own field only: a tangent on the whole vector
