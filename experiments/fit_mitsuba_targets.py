@@ -2,17 +2,18 @@
 
     python experiments/fit_mitsuba_targets.py [--size 128] [--spp 4096] [--starts 0,1,2,3,4]
                                               [--cases rough_red,rough_blue,smooth_red,smooth_blue]
-                                              [--variant llvm_ad_rgb]
+                                              [--variant llvm_ad_rgb] [--seed S] [--json PATH]
 
 Each case is the reference suite's room (:mod:`glasspt.reference.suite`: GGX and exact Fresnel,
 the models both renderers have) with one glass sphere of radius 0.3 filling about half of the
-close-up camera's frame (about 4000 fitted pixels at 128x128, so every loop step draws 512 of
+close-up camera's frame (about 6000 fitted pixels at 128x128, so every loop step draws 512 of
 them): rough GGX glass of width 0.1 (``rough_*``) or Mitsuba's smooth ``dielectric`` against
 glasspt's smooth limit (``smooth_*``), red (ior 1.5, Kt (0.9, 0.1, 0.1)) or blue (ior 1.25, Kt
 (0.5, 0.5, 0.9)). The target is one ``--spp`` Mitsuba render, through
 :func:`glasspt.reference.mitsuba_render.render_mitsuba` (the suite's translator; cached under
 experiments/.cache). Each is fitted from the recovery study's starts, each given with
-``--init`` for ior and Kt. Writes results/fit_mitsuba_targets.json and prints the README table.
+``--init`` for ior and Kt, with fit seed ``--seed``. Writes ``--json`` (default
+results/fit_mitsuba_targets.json) and prints the README table.
 """
 
 from __future__ import annotations
@@ -71,6 +72,7 @@ def main() -> None:
     ap.add_argument("--cases", default="rough_red,rough_blue,smooth_red,smooth_blue")
     ap.add_argument("--variant", default="llvm_ad_rgb")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", type=Path, default=ROOT / "results" / "fit_mitsuba_targets.json")
     args = ap.parse_args()
     enable_compilation_cache()
     rows = []
@@ -92,8 +94,11 @@ def main() -> None:
                    "wall_s": time.perf_counter() - t0}
             rows.append(row)
             print(json.dumps(row), flush=True)
-    dest = ROOT / "results" / "fit_mitsuba_targets.json"
-    dest.write_text(json.dumps({**vars(args), "rows": rows}, indent=1))
+            if res.averaged_steps:  # the renders the estimate and its errors come from, for later study
+                dest = ROOT / "experiments" / ".cache" / f"fit_mitsuba_{name}_start{s}_seed{args.seed}_steps.npz"
+                np.savez_compressed(dest, **res.averaged_steps)
+    args.json.write_text(json.dumps({**{k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+                                     "rows": rows}, indent=1))
     print("| case | start (ior, Kt) | ior err | max Kt err | max abs z | wall |")
     print("|---|---|---|---|---|---|")
     for r in rows:

@@ -15,7 +15,7 @@ from glasspt.cli import main
 from glasspt.inverse.basin import Scan, bounded_step, margin
 from glasspt.inverse.config import FitConfig
 from glasspt.inverse.coords import Coordinates
-from glasspt.inverse.errors import pool
+from glasspt.inverse.errors import own_normals, pool
 from glasspt.inverse.pixels import PixelData, draw
 from glasspt.inverse.seeds import Stream, seed_of
 
@@ -458,11 +458,12 @@ class _LinearPixels:
     def select_table(self, theta):
         return None
 
-    def residual_jacobian(self, theta, select, ids, target, w, seeds, spp, jac_spp):
+    def residual_jacobian(self, theta, select, ids, target, w, seeds, spp, jac_spp, second=False):
         rows = (3 * ids[:, None] + np.arange(3)).ravel()
         noise = 0.01 * np.random.default_rng(seeds[0]).normal(size=rows.size)
         jac = self.x[rows]
-        return jac @ theta - self.y[rows] + noise, jac, np.sum(jac * jac, axis=0), None
+        out = (jac @ theta - self.y[rows] + noise, jac, np.sum(jac * jac, axis=0), None)
+        return out + (jac,) if second else out
 
 
 def test_fits_of_one_shape_share_one_compiled_solver_step(caplog):
@@ -513,6 +514,36 @@ def test_a_second_fit_of_one_problem_compiles_nothing(scene_file, caplog):
                         step_paths=64 * 100, average=3, max_steps=6, seed=0)
         compiles.append([r.getMessage().split()[1] for r in caplog.records if r.getMessage().startswith("Compiling")])
     assert compiles[0] and compiles[1] == [], compiles
+
+
+def test_one_steps_pixel_normals_leave_out_the_difference_columns_noise():
+    """A pixel drawn by one step: its normal J^T J from that step's columns, with the difference
+    column (the mean of c_1, which shares its seed's noise with the forward column, and an
+    independent c_2) entered through cross products of independent parts. Over 20,000 pixels
+    of one noise-free Jacobian, the mean of each entry in the difference column's row is within
+    4 of its standard errors (the per-pixel estimates' spread over sqrt(20,000)) of the
+    noise-free J^T J, where the plain square, which holds the columns' noise, is off by more
+    than 20 of them; the other entries are the plain square's."""
+    rng = np.random.default_rng(11)
+    k, c = 20_000, 3
+    j = rng.normal(size=(c, 3))
+    fd = np.array([True, False, False])
+    shared = 2.0 * rng.normal(size=(k, c))  # seed 1's noise, in c_1 and the forward column 1
+    c_1 = j[:, 0] + shared + rng.normal(size=(k, c))
+    c_2 = j[:, 0] + 2.0 * rng.normal(size=(k, c))
+    jac = np.repeat(j[None], k, axis=0)
+    jac[..., 0] = 0.5 * (c_1 + c_2)
+    jac[..., 1] += 0.5 * shared
+    jac2 = jac.copy()
+    jac2[..., 0] = c_2
+    truth = (j.T @ j)[0]
+    each = own_normals(jac, jac2, fd)
+    plain = np.einsum("kcp,kcq->kpq", jac, jac)
+    se = each[:, 0].std(axis=0) / np.sqrt(k)
+    assert np.all(np.abs(each[:, 0].mean(axis=0) - truth) < 4.0 * se), (each[:, 0].mean(axis=0) - truth) / se
+    assert np.all(np.abs(plain[:, 0, :2].mean(axis=0) - truth[:2]) > 20.0 * se[:2])
+    np.testing.assert_allclose(each[:, 1:, 1:], plain[:, 1:, 1:], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(each, np.swapaxes(each, 1, 2))
 
 
 def test_sandwich_corrects_for_a_pixel_of_high_leverage():

@@ -40,7 +40,8 @@ unbiased; the steps' renders are independent); the sum over those pixels is scal
 all K (they are a random share of them). When no pixel was drawn twice (an object far larger
 than a step's draw), the steps' own normal matrices are used, their difference diagonals from
 the halves' cross products, scaled by K / M. A pixel drawn once moves its residual along its
-own J_p^T J_p, noise included: the moves are short (the points lie close to theta_0).
+own J_p^T J_p with each difference column's entries from the cross products of its two halves
+(:func:`own_normals`): its plain square holds that column's noise, which lengthens the moves.
 """
 
 from __future__ import annotations
@@ -80,7 +81,7 @@ def pool(steps: dict, pixels_per_step: int, start: np.ndarray, lo: np.ndarray, h
     span = np.asarray(hi, np.float64) - np.asarray(lo, np.float64)
     step = a_inv @ scores(steps, share, start, normals).sum(axis=0)
     value = np.clip(start - step, lo + 1e-6 * span, hi - 1e-6 * span)
-    g = scores(steps, share, value, normals) / (1.0 - leverage(steps, a_inv))[:, None]
+    g = scores(steps, share, value, normals) / (1.0 - leverage(steps, a_inv, normals))[:, None]
     return Pooled(value, a_inv @ (g.T @ g) @ a_inv)
 
 
@@ -99,20 +100,47 @@ def scores(steps: dict, share: float, theta_hat: np.ndarray, normals: np.ndarray
     return g * (share / n)
 
 
-def leverage(steps: dict, a_inv: np.ndarray) -> np.ndarray:
-    """(K,) each pixel's leverage h_p = sum_c J_pc A^-1 J_pc^T, at most MAX_LEVERAGE: the mean
-    over pairs of distinct steps where two or more drew the pixel (unbiased for the noise-free
-    leverage, as A is: the noise of a difference column would raise a pixel's leverage, most
-    where a firefly sits), its own where one did. The leverages of all K pixels sum to about
-    the number of entries."""
-    h = _distinct_pairs(steps, lambda x, y: np.einsum("...kcp,pq,...kcq->...k", x, a_inv, y))
-    return np.clip(h, 0.0, MAX_LEVERAGE)
+def leverage(steps: dict, a_inv: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
+    """(K,) each pixel's leverage h_p = sum_c J_pc A^-1 J_pc^T = trace(A^-1 P_p), at most
+    MAX_LEVERAGE, from its noise-free normal P_p (:func:`pixel_normals`, computed when
+    ``normals`` is not given): the noise of a difference column would raise a pixel's leverage,
+    most where a firefly sits. The leverages of all K pixels sum to about the number of
+    entries."""
+    normals = pixel_normals(steps) if normals is None else normals
+    return np.clip(np.einsum("kpq,pq->k", normals, a_inv), 0.0, MAX_LEVERAGE)
 
 
 def pixel_normals(steps: dict) -> np.ndarray:
     """(K, P, P) each pixel's noise-free J_p^T J_p over its channels: the mean over pairs of
-    distinct steps that drew it (its own where one did, 0 where none did)."""
-    return _distinct_pairs(steps, lambda x, y: np.einsum("...kcp,...kcq->...kpq", x, y))
+    distinct steps that drew it, 0 where none did. Where one step drew it: with the steps'
+    second differences (``jac2``, ``fd``: see :func:`own_normals`) the cross products of that
+    step's independent halves, else its own J_p^T J_p, noise included."""
+    normals = _distinct_pairs(steps, lambda x, y: np.einsum("...kcp,...kcq->...kpq", x, y))
+    if "jac2" in steps:
+        once = steps["count"].sum(axis=0) == 1
+        normals[once] = own_normals(steps["jac"].sum(axis=0)[once], steps["jac2"].sum(axis=0)[once],
+                                    np.asarray(steps["fd"][0], bool))
+    return normals
+
+
+def own_normals(jac: np.ndarray, jac2: np.ndarray, fd: np.ndarray) -> np.ndarray:
+    """(K, P, P) J_p^T J_p from one step's render, without the noise of its difference
+    columns squared: a difference column is the mean of two differences from independent
+    seeds, c_1 (from the seed of the other columns) and c_2 (``jac2``'s column; ``jac`` (K, C,
+    P) holds (c_1 + c_2) / 2). A difference column times itself is c_1 . c_2, two difference
+    columns c_1 . c_2' and c_2 . c_1' averaged, a difference column times another column
+    c_2 . J (independent of J's noise); other pairs are J . J as they are (``fd`` (P,) names
+    the difference columns). Each entry is unbiased for the noise-free one. (The bunny's ior
+    difference column is mostly noise per pixel: its own squared norm was 3.6 times the
+    pair estimate on average on a Mitsuba sphere of 6000 pixels drawn 512 per step, which
+    lengthened the moves of those pixels' residuals 3.6 times and put the estimate 0.003 off
+    in ior.)"""
+    c_1 = np.where(fd, 2.0 * jac - jac2, jac)
+    second = np.where(fd, jac2, jac)
+    m = np.einsum("kcp,kcq->kpq", second, c_1)  # m[p, q] = second_p . c_1_q
+    fd_p, fd_q = fd[:, None], fd[None, :]
+    mt = np.swapaxes(m, 1, 2)
+    return np.where(fd_p & ~fd_q, m, np.where(~fd_p & fd_q, mt, 0.5 * (m + mt)))
 
 
 def normal_matrix(steps: dict, share: float, normals: np.ndarray | None = None) -> np.ndarray:

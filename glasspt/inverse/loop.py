@@ -47,7 +47,8 @@ GAIN_WINDOW = 4  # steps whose difference columns' cross products and norms are 
 class Draw(eqx.Module):
     """One step's renders at the internal point ``y`` (the solver's ``args``): pixel rows
     ``pos`` (M,) and their validity, residuals (M * C,), Jacobian (M * C, P) in physical units,
-    each column's noise-free squared norm (P,) (:meth:`PixelModel.residual_jacobian`) and
+    the same with each difference column's second difference ``jac2`` (M * C, P), each
+    column's noise-free squared norm (P,) (:meth:`PixelModel.residual_jacobian`) and
     the columns' attenuation gains (P,); the point's physical values ``theta`` (P,) and
     d theta / d y there (P,), and which columns are differences ``fd`` (P,)."""
 
@@ -57,6 +58,7 @@ class Draw(eqx.Module):
     valid: jax.Array
     r: jax.Array
     jac: jax.Array
+    jac2: jax.Array
     cross: jax.Array
     gain: jax.Array
     theta: jax.Array
@@ -82,7 +84,8 @@ class DrawResiduals(eqx.Module):
         aux = {"count": jnp.zeros(self.pixels).at[args.pos].add(args.valid),
                "r": jnp.zeros((self.pixels, c)).at[args.pos].add(args.r.reshape(m, c)),
                "jac": jnp.zeros((self.pixels, c, p)).at[args.pos].add(args.jac.reshape(m, c, p)),
-               "theta": args.theta, "normal": a}
+               "jac2": jnp.zeros((self.pixels, c, p)).at[args.pos].add(args.jac2.reshape(m, c, p)),
+               "fd": args.fd, "theta": args.theta, "normal": a}
         return args.r + jac_y @ (y - args.y), aux
 
 
@@ -151,13 +154,13 @@ def run_loop(model: PixelModel, data: PixelData, coords: Coordinates, theta0: np
         w = data.w[pos] * valid[:, None]
         seeds = (seed_of(config.seed, Stream.RESIDUAL, step), seed_of(config.seed, Stream.JACOBIAN, step),
                  seed_of(config.seed, Stream.JACOBIAN_2, step))
-        r, jac, cross, _ = model.residual_jacobian(theta, model.select_table(theta), data.ids[pos], data.target[pos],
-                                                   w, seeds, spp, jac_spp)
+        r, jac, cross, _, jac2 = model.residual_jacobian(theta, model.select_table(theta), data.ids[pos],
+                                                         data.target[pos], w, seeds, spp, jac_spp, second=True)
         history.append((jac_spp, cross, np.einsum("np,np->p", jac, jac)))
         gain = np.where(fd, pooled_gain(history), 1.0)
         f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
-        return Draw(jnp.int32(step), y, jnp.asarray(pos, jnp.int32), f32(valid), f32(r), f32(jac), f32(cross),
-                    f32(gain), f32(theta), coords.dtheta_du(u) * scale, jnp.asarray(fd))
+        return Draw(jnp.int32(step), y, jnp.asarray(pos, jnp.int32), f32(valid), f32(r), f32(jac), f32(jac2),
+                    f32(cross), f32(gain), f32(theta), coords.dtheta_du(u) * scale, jnp.asarray(fd))
 
     iterations: list[Iteration] = []
 

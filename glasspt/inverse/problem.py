@@ -146,14 +146,18 @@ class PixelModel:
 
     def residual_jacobian(self, theta: np.ndarray, select, ids: np.ndarray, target: np.ndarray, w: np.ndarray,
                           seeds: tuple[int, int, int], spp: int, jac_spp: int,
-                          entries: tuple[int, ...] | None = None
-                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                          entries: tuple[int, ...] | None = None, second: bool = False
+                          ) -> tuple[np.ndarray, ...]:
         """Residuals (M * C,) at ``seeds[0]`` and ``spp``, their Jacobian (M * C, P) in physical
         units from renders at ``seeds[1]`` (and ``seeds[2]`` for the second difference) and
         ``jac_spp``, and (P,) each column's noise-free squared norm estimate (c_1 . c_2 for a
         difference column, |J_k|^2 for the others), and the residuals (M * C,) of the render at
         ``seeds[1]`` and ``jac_spp`` (a by-product). Only the columns of ``entries`` (default
         all) are computed; the others are 0. ``target`` and ``w`` are the (M, C) rows of ``ids``.
+        With ``second``, a fifth value (M * C, P): the Jacobian with each difference column
+        replaced by its second difference c_2 (from ``seeds[2]`` alone; the column is
+        (c_1 + c_2) / 2), so that a pixel's own cross products need not square its noise
+        (:func:`glasspt.inverse.errors.pixel_normals`).
 
         Which difference columns are rendered is a run-time choice (their renders get 0 samples
         when left out), so the global step's calls (every entry but the iors) and the loop's
@@ -168,8 +172,8 @@ class PixelModel:
                             jnp.asarray(target, jnp.float32), jnp.asarray(w, jnp.float32),
                             *(jnp.uint32(s) for s in seeds), jnp.int32(self.chunks_of(spp)),
                             jnp.int32(jac_chunks), jnp.asarray(fd_chunks, jnp.int32).reshape(-1))
-        res, jac, norm2, res_jac = (np.asarray(o, np.float64) for o in out)
-        return res, jac, norm2, res_jac
+        res, jac, norm2, res_jac, jac2 = (np.asarray(o, np.float64) for o in out)
+        return (res, jac, norm2, res_jac, jac2) if second else (res, jac, norm2, res_jac)
 
     def _rj_fn(self, wanted, theta, select, ids, target, w, seed, jac_seed, jac_seed_2, n_chunks, jac_chunks,
                fd_chunks):
@@ -219,6 +223,7 @@ class PixelModel:
                 v, c = divmod(k - self.n_materials, 3)
                 jac = jac.at[:, k].set(jnp.where((view == v) & (channel == c), wm, 0.0))
         cross = jnp.sum(jac * jac, axis=0)
+        jac2 = jac
         for i, (k, h) in enumerate(sorted(self.fd_steps.items())):
             if r_jac is None:
                 r_jac = res(mats, jac_seed, jac_chunks)
@@ -230,7 +235,8 @@ class PixelModel:
             c_1 = (res(mats_h, jac_seed, n_fd) - r_jac) / h
             on = n_fd > 0
             jac = jac.at[:, k].set(jnp.where(on, 0.5 * (c_1 + c_2), 0.0))
+            jac2 = jac2.at[:, k].set(jnp.where(on, c_2, 0.0))
             cross = cross.at[k].set(jnp.where(on, jnp.dot(c_1, c_2), 0.0))
         if r_jac is None:
             r_jac = res(mats, jac_seed, jac_chunks)
-        return r, jac, cross, r_jac
+        return r, jac, cross, r_jac, jac2
