@@ -4,7 +4,7 @@ from the five fixed starts of every scene.
     python experiments/fit_recovery.py [--scene scene1|scene2|scene3] [--size 128]
                                        [--target-spp 1024] [--roi-target-spp N]
                                        [--starts 0,1,2,3,4] [--noise 0] [--noise-seed 1] [--seed 0]
-                                       [--jacobian-fraction F]
+                                       [--jacobian-fraction F] [--loop-start RESULTS.json]
 
 ``scene1`` fits the red sphere (ior 1.25, Kt (0.9, 0.1, 0.1)), ``scene2`` the pink bunny (ior
 1.5, Kt (0.9, 0.1, 0.9)), ``scene3`` the pink bunny and the neutral sphere together (8
@@ -19,9 +19,11 @@ fit as its ``target_noise``. Every progress line
 of a fit (scan levels, loop steps) is printed behind the seconds since that fit began, so one
 run also times the fit step by step.
 ``--jacobian-fraction`` sets the fit's setting of that name (default: FitConfig's); a run with
-it writes its own file (``_jfF``), as does a run of fewer than the five starts (``_startsKL``,
+it writes its own file (``_jfF``), as does a run with ``--loop-start`` (``_loop``: each start's
+loop alone, from the point where that start's loop began in the given results file, without
+the global step), as does a run of fewer than the five starts (``_startsKL``,
 the starts' digits) and one with another fit ``--seed`` than 0 (``_seedS``). Writes
-results/fit_recovery_SCENE[_noisy][_jfF][_startsKL][_seedS].json and
+results/fit_recovery_SCENE[_noisy][_jfF][_loop][_startsKL][_seedS].json and
 prints the README table.
 """
 
@@ -106,6 +108,8 @@ def main() -> None:
     ap.add_argument("--noise-seed", type=int, default=1)
     ap.add_argument("--jacobian-fraction", type=float, default=None)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--loop-start", type=Path, default=None,
+                    help="a results file of this script: run each start's loop alone from its loop_start there")
     args = ap.parse_args()
     enable_compilation_cache()
 
@@ -118,12 +122,21 @@ def main() -> None:
         sd = args.noise * float(target.mean())
         target = np.maximum(target + rng.normal(0.0, sd, target.shape), 0.0).astype(np.float32)
         target_noise = (0.0, sd * sd)  # known to the fit, as a camera's noise model would be
+    loop_starts = {}
+    if args.loop_start is not None:
+        earlier = json.loads(args.loop_start.read_text())
+        loop_starts = {tuple(r["start"]): r["loop_start"] for r in earlier["rows"]}
     rows = []
     for s in (int(x) for x in args.starts.split(",")):
         ior0, kt0 = STARTS[s]
         init = start_init(mats, s)
-        t0 = time.perf_counter()
         settings = {} if args.jacobian_fraction is None else {"jacobian_fraction": args.jacobian_fraction}
+        if args.loop_start is not None:
+            begin = loop_starts[(ior0, kt0)]
+            init = {f"{m}.{f}": begin[4 * i] if f == "ior" else begin[4 * i + 1:4 * i + 4]
+                    for i, m in enumerate(mats) for f in ("ior", "Kt")}
+            settings["global_step"] = False
+        t0 = time.perf_counter()
         res = glasspt.fit(scene, target, fit, init=init, seed=args.seed, width=args.size, height=args.size, **settings,
                           target_noise=target_noise,
                           progress=lambda line, t0=t0: print(f"  [{time.perf_counter() - t0:7.1f} s] {line}",
@@ -139,9 +152,11 @@ def main() -> None:
         if res.averaged_steps:  # the renders the estimate and its errors come from, for later study
             CACHE.mkdir(parents=True, exist_ok=True)
             np.savez_compressed(CACHE / f"fit_recovery_{args.scene}_start{s}_steps.npz", **res.averaged_steps)
-    out = {**vars(args), "materials": mats, "truth": truth.tolist(), "rows": rows}
+    settings_out = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}
+    out = {**settings_out, "materials": mats, "truth": truth.tolist(), "rows": rows}
     noisy = "" if args.noise <= 0 else "_noisy" if args.noise_seed == 1 else f"_noisy{args.noise_seed}"
     jf = "" if args.jacobian_fraction is None else f"_jf{args.jacobian_fraction:g}"
+    jf += "" if args.loop_start is None else "_loop"
     all_five = sorted(args.starts.split(",")) == [str(k) for k in range(5)]
     some = "" if all_five else "_starts" + args.starts.replace(",", "")
     seed = "" if args.seed == 0 else f"_seed{args.seed}"

@@ -32,6 +32,7 @@ vs ~170 max on the bunny), which made it ~7x slower on 200k rays.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -388,8 +389,10 @@ def _in_axes(in_batched) -> tuple:
     return (jax.tree_util.tree_map(lambda b: 0 if b else None, a_b),) + tuple(0 if b else None for b in rest)
 
 
+@functools.lru_cache(maxsize=64)
 def _make_traverse(L: int, T: int, lanes: int, any_hit: bool):
-    """Per-ray traversal whose vmap rule runs the lane-refilling wavefront on the whole batch."""
+    """Per-ray traversal whose vmap rule runs the lane-refilling wavefront on the whole batch
+    (one pair of custom_vmap functions per setting, shared by every call)."""
 
     @custom_vmap
     def batched(A, O, D, TMAX):  # O, D: (N, 3), TMAX: (N,)

@@ -130,11 +130,9 @@ def own_normals(jac: np.ndarray, jac2: np.ndarray, fd: np.ndarray) -> np.ndarray
     P) holds (c_1 + c_2) / 2). A difference column times itself is c_1 . c_2, two difference
     columns c_1 . c_2' and c_2 . c_1' averaged, a difference column times another column
     c_2 . J (independent of J's noise); other pairs are J . J as they are (``fd`` (P,) names
-    the difference columns). Each entry is unbiased for the noise-free one. (The bunny's ior
-    difference column is mostly noise per pixel: its own squared norm was 3.6 times the
-    pair estimate on average on a Mitsuba sphere of 6000 pixels drawn 512 per step, which
-    lengthened the moves of those pixels' residuals 3.6 times and put the estimate 0.003 off
-    in ior.)"""
+    the difference columns). Each entry is unbiased for the noise-free one; a difference
+    column's plain square is not, and at a step's Jacobian spp it is mostly noise (docs/fit.md,
+    section 3)."""
     c_1 = np.where(fd, 2.0 * jac - jac2, jac)
     second = np.where(fd, jac2, jac)
     m = np.einsum("kcp,kcq->kpq", second, c_1)  # m[p, q] = second_p . c_1_q
