@@ -638,6 +638,11 @@ def test_ior_column_is_the_mean_of_two_independent_differences(scene_file):
     assert np.linalg.norm(mean) > 0
     np.testing.assert_allclose(jac[:, 0], mean, rtol=1e-3, atol=1e-3 * np.abs(mean).max())
     assert cross[0] == pytest.approx(float(c[0] @ c[1]), rel=1e-3)
+    # With ``second`` the same call also gives c_2 alone in the difference column (the other
+    # columns as they are), for the pooling's once-drawn pixels.
+    jac2 = model.residual_jacobian(theta, sel, ids, target, w, seeds, hi, lo, second=True)[4]
+    np.testing.assert_allclose(jac2[:, 0], c[1], rtol=1e-3, atol=1e-3 * np.abs(c[1]).max())
+    np.testing.assert_array_equal(jac2[:, 1:], jac[:, 1:])
     np.testing.assert_allclose(res, plain(theta, 3, hi), rtol=1e-5, atol=1e-6)
     assert not np.allclose(res, plain(theta, 3, lo), rtol=1e-3)
     kt_fd = (plain(theta + np.array([0, 1e-3, 0, 0]), 11, lo) - plain(theta - np.array([0, 1e-3, 0, 0]), 11, lo)) / 2e-3
