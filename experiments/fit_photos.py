@@ -2,6 +2,7 @@
 
     python experiments/fit_photos.py [--scene scene1] [--size 128] [--views 3] [--starts 0,1,2,3,4]
                                      [--photons 10000] [--read-noise 0.002] [--variants gain,nogain,oneview]
+                                     [--target-spp 1024] [--roi-target-spp 16384] [--json PATH]
 
 The scene (its red sphere for scene1, its bunny for scene2) is rendered from ``--views``
 cameras: the scene's own and others looking at the object from the side (:data:`CAMERAS`),
@@ -19,7 +20,7 @@ camera's noise model (``target_noise = (1 / photons, read_noise^2)``):
 - ``nogain``: every view, no gain (the gain is taken as 1): what ignoring exposure costs;
 - ``oneview``: the scene's camera alone, the gains fitted.
 
-Writes results/fit_photos_SCENE_VARIANTS.json after every fit (a run over some of the starts
+Writes results/fit_photos_SCENE_VARIANTS.json (or ``--json PATH``) after every fit (a run over some of the starts
 keeps the other starts' rows of an earlier run with the same settings) and prints a table.
 """
 
@@ -102,7 +103,7 @@ def kept_rows(dest: Path, args: argparse.Namespace) -> list[dict]:
     if not dest.is_file():
         return []
     old = json.loads(dest.read_text())
-    same = all(old.get(k) == v for k, v in vars(args).items() if k != "starts")
+    same = all(old.get(k) == v for k, v in vars(args).items() if k not in ("starts", "json"))
     starts = [list(STARTS[int(x)]) for x in args.starts.split(",")]
     return [r for r in old["rows"] if r["start"] not in starts] if same else []
 
@@ -119,6 +120,8 @@ def main() -> None:
     ap.add_argument("--roi-target-spp", type=int, default=16384)
     ap.add_argument("--variants", default="gain,nogain,oneview")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", type=Path, default=None,
+                    help="results file (default results/fit_photos_SCENE_VARIANTS.json)")
     args = ap.parse_args()
     from glasspt.io.png import write_png16
 
@@ -139,7 +142,7 @@ def main() -> None:
         photos.append(path)
     noise = (1.0 / args.photons, args.read_noise**2)
     fit = [f"{material}.ior", f"{material}.Kt"]
-    dest = ROOT / "results" / f"fit_photos_{args.scene}_{args.variants.replace(',', '+')}.json"
+    dest = args.json or ROOT / "results" / f"fit_photos_{args.scene}_{args.variants.replace(',', '+')}.json"
     rows = kept_rows(dest, args)
     for variant in args.variants.split(","):
         views = [glasspt.View(c, p, name=f"view{k}") for k, (c, p) in enumerate(zip(cams, photos, strict=True))][1:]
@@ -162,7 +165,8 @@ def main() -> None:
                    "wall_s": time.perf_counter() - t0}
             rows.append(row)
             print(json.dumps(row), flush=True)
-            write_results(dest, {**vars(args), "gains": GAINS, "truth": truth.tolist(), "material": material,
+            settings = {k: v for k, v in vars(args).items() if k != "json"}
+            write_results(dest, {**settings, "gains": GAINS, "truth": truth.tolist(), "material": material,
                                  "rows": rows})
     print("| variant | start (ior, Kt) | ior err | max Kt err | max gain err | max abs z | wall |")
     print("|---|---|---|---|---|---|---|")

@@ -102,7 +102,38 @@ def test_initial_gains_are_the_least_squares_gains(small):
     image = render_all(model, ids, theta, 99, 16)
     gains = np.array([[1.7, 1.4, 0.9], [1.2, 1.0, 0.8]])
     data = PixelData(ids, (image * gains[ids // r.npix]).astype(np.float32), np.ones((ids.size, 3), np.float32))
-    np.testing.assert_allclose(_initial_gains(model, data, theta, 2, r.npix, 99, 16), gains.reshape(-1), rtol=1e-5)
+    none = np.zeros(ids.size, bool)
+    found, from_context = _initial_gains(model, data, theta, 2, r.npix, (99, 99), 16, none)
+    np.testing.assert_allclose(found, gains.reshape(-1), rtol=1e-5)
+    assert not from_context
+
+
+def test_initial_gains_come_from_the_context_rows_where_a_view_has_enough(small):
+    """Rows that no fitted material reaches set their view's start gain alone: the other rows'
+    target is off by a factor (a start material's error) that must not leak in. A view with
+    fewer than MIN_CONTEXT such rows falls back to all its rows."""
+    from glasspt.inverse.stages import MIN_CONTEXT
+    from glasspt.inverse.weighting import render_all
+
+    scene, side, r = small
+    rv = r.with_cameras([scene.camera, side])
+    params = parse_params(["glass.Kt"], scene.materials, flag="--fit")
+    ids = np.concatenate([np.arange(40, 200), r.npix + np.arange(40, 200)])
+    model = PixelModel(rv, params, {}, False, 128, gain_views=2)
+    theta = np.array([0.7, 0.5, 0.3, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0])
+    image = render_all(model, ids, theta, 99, 16)
+    gains = np.array([[1.7, 1.4, 0.9], [1.2, 1.0, 0.8]])
+    local = np.arange(ids.size) % 160
+    context = local < MIN_CONTEXT + 4
+    off = np.where(context, 1.0, 0.5)[:, None]
+    data = PixelData(ids, (image * gains[ids // r.npix] * off).astype(np.float32), np.ones((ids.size, 3), np.float32))
+    found, from_context = _initial_gains(model, data, theta, 2, r.npix, (99, 99), 16, context)
+    np.testing.assert_allclose(found, gains.reshape(-1), rtol=1e-5)
+    assert from_context
+    few = context & ((ids // r.npix == 0) | (local < MIN_CONTEXT - 1))
+    found, from_context = _initial_gains(model, data, theta, 2, r.npix, (99, 99), 16, few)
+    np.testing.assert_allclose(found[:3], gains[0], rtol=1e-5)
+    assert not from_context and np.all(found[3:] < 0.9 * gains[1])
 
 
 def test_target_noise_enters_the_weights(small):

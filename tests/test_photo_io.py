@@ -220,6 +220,37 @@ def test_saturated_pixels_counted_and_left_out_of_the_fit(tmp_path):
                        16, 16, None, None, None, None)
 
 
+def test_gain_context_pixels_are_drawn_from_the_unsaturated_ones(tmp_path):
+    """A view's context pixels (no pilot path reaches the material: they tie its gain) are drawn
+    among its unsaturated pixels, so a lamp that fills that part of the film does not use up the
+    draw; with at least MIN_CONTEXT of them the view's start gain comes from them alone."""
+    import glasspt
+    from glasspt.inverse import stages
+
+    scene = glasspt.load_scene(SCENE1)
+    n = 32
+
+    def context_of(codes: np.ndarray, name: str) -> tuple[np.ndarray, stages.Setup, list[str]]:
+        cv2_write(tmp_path / name, codes)
+        lines: list[str] = []
+        setup = stages.prepare(scene, [View(None, tmp_path / name)], ["glass_red.Kt"], None, None,
+                               FitConfig(gain_context=n * n), n, n, None, None, None, lines.append, fit_gain=True)
+        material = setup.renderer.touch_fraction([scene.materials.index("glass_red")], 32,
+                                                 seed=stages.seed_of(0, stages.Stream.PILOT, 0)).reshape(-1) > 0
+        return setup.data.ids[~material[setup.data.ids]], setup, lines
+
+    codes = np.full((n, n, 3), 20000, np.uint16)
+    untouched, _, _ = context_of(codes, "plain.png")
+    assert untouched.size >= 2 * stages.MIN_CONTEXT
+    lamp = untouched[: untouched.size - stages.MIN_CONTEXT]  # all but MIN_CONTEXT of them clipped
+    codes.reshape(-1, 3)[lamp] = 65535
+    context, setup, lines = context_of(codes, "lamp.png")
+    np.testing.assert_array_equal(context, np.setdiff1d(untouched, lamp))
+    assert f"and {stages.MIN_CONTEXT} it never reaches for the gain" in lines[0], lines
+    assert setup.gains_from_context and "least squares on the pixels no fitted material reaches" in lines[1], lines
+
+
+
 def test_mask_alpha_from_an_rgba_png_target(tmp_path):
     import glasspt
     from glasspt.inverse import stages

@@ -27,7 +27,7 @@ class Stream(enum.IntEnum):
     SUBSET = 8  # a loop step's choice of pixels
     CHECK = 9  # the check render at the solution and the fitted film
     SCAN_PIXELS = 10  # the global step's draw of pixels, when an object covers more than a render takes
-    GAIN_START = 11  # the render that gives the views' gains their least-squares start
+    GAIN_START = 11  # the two renders (index 0, 1) that give the views' gains their least-squares start
     GAIN_CONTEXT = 12  # the draw of each view's context pixels for its gain
 
 

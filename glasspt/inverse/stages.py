@@ -33,6 +33,9 @@ if TYPE_CHECKING:
     from ..integrator.render import Renderer
 
 FILM_SPP = 16  # samples per pixel of the fitted film (a picture of the fit, not used in its numbers)
+# Least context pixels (ones no fitted material reaches) that set a view's start gain by
+# themselves; a view with fewer starts from all its fitted pixels.
+MIN_CONTEXT = 16
 
 
 @dataclass
@@ -51,6 +54,7 @@ class Setup:
     model: PixelModel
     scan_positions: dict[int, np.ndarray]  # ior entry -> data rows of the pixels its material reaches
     gain_entries: int = 0  # the last entries of theta are the views' gains (3 per view)
+    gains_from_context: bool = False  # every view's start gain came from its context pixels (held in the scan)
 
 
 def _as_items(d: Mapping | None) -> list[str]:
@@ -115,7 +119,8 @@ def _view_pixels(renderer: Renderer, params: list[Param], target: Target, weight
                              f"(in >= {config.roi_threshold:g} of its paths); check the camera or give a mask")
         how = f">= {config.roi_threshold:g} of {config.pilot_spp} pilot paths reach the material"
         if context > 0:
-            untouched = np.flatnonzero(frac == 0.0)
+            # Unsaturated ones only: the pixels no path takes to the material are often the lamp's.
+            untouched = np.flatnonzero((frac == 0.0) & ~target.saturated.reshape(-1))
             extra, valid = draw(untouched, min(context, untouched.size), rng_of(config.seed, Stream.GAIN_CONTEXT, view))
             ids = np.union1d(ids, extra[valid])
             how += f", and {int(valid.sum())} it never reaches for the gain"
@@ -130,20 +135,29 @@ def _view_pixels(renderer: Renderer, params: list[Param], target: Target, weight
 
 
 def _initial_gains(model: PixelModel, data: PixelData, theta: np.ndarray, views: int, npix: int,
-                   seed: int, spp: int) -> np.ndarray:
-    """(V * 3,) each view's least-squares gain per channel at ``theta`` (gains of 1), from one
-    render of its fitted pixels: sum(w^2 m t) / sum(w^2 m^2), inside the gain range."""
-    m = render_all(model, data.ids, theta, seed, spp).astype(np.float64)
-    w2 = data.w.astype(np.float64) ** 2
-    t = data.target.astype(np.float64)
+                   seeds: tuple[int, int], spp: int, context: np.ndarray) -> tuple[np.ndarray, bool]:
+    """(V * 3,) each view's least-squares gain per channel at ``theta`` (gains of 1), inside
+    the gain range, and whether every view's came from its context rows (``context`` (K,): rows
+    that no fitted material reaches). Those rows see only the known scene, so their gain is
+    right whatever the material's start; a view with fewer than ``MIN_CONTEXT`` of them uses all
+    its rows, where the gain also absorbs the start material's error (in Kt above all).
+
+    The gain is sum(w^2 t m) / sum(w^2 m_A m_B) over two independent renders m_A, m_B (m their
+    mean): with one render's sum(w^2 m^2) below, its noise would add to the denominator and pull
+    the gain low (at 64 spp on the bunny's room, by 5% to 14%)."""
     view = data.ids // npix
+    own = np.array([np.sum(context & (view == v)) >= MIN_CONTEXT for v in range(views)], bool)
+    rows = np.flatnonzero(np.where(own[view], context, True))
+    m_a, m_b = (render_all(model, data.ids[rows], theta, s, spp).astype(np.float64) for s in seeds)
+    w2 = data.w[rows].astype(np.float64) ** 2
+    t = data.target[rows].astype(np.float64)
     out = np.ones((views, 3))
     for v in range(views):
-        sel = view == v
-        num = np.sum(w2[sel] * m[sel] * t[sel], axis=0)
-        den = np.sum(w2[sel] * m[sel] ** 2, axis=0)
+        sel = view[rows] == v
+        num = np.sum(w2[sel] * 0.5 * (m_a[sel] + m_b[sel]) * t[sel], axis=0)
+        den = np.sum(w2[sel] * m_a[sel] * m_b[sel], axis=0)
         out[v] = np.where(den > 0, num / np.maximum(den, 1e-30), 1.0)
-    return np.clip(out, GAIN_RANGE[0], GAIN_RANGE[1]).reshape(-1)
+    return np.clip(out, GAIN_RANGE[0], GAIN_RANGE[1]).reshape(-1), bool(own.all())
 
 
 def prepare(scene: Scene, views: list[View], fit: list[str], init: Mapping | None, ranges: Mapping | None,
@@ -182,7 +196,7 @@ def prepare(scene: Scene, views: list[View], fit: list[str], init: Mapping | Non
     inits = parse_inits(_as_items(init), params)
     theta0 = _start(params, base, inits, lo, hi, names, fields)
     npix = base.npix
-    ids_all, target_rows, w_rows = [], [], []
+    ids_all, target_rows, w_rows, context_rows = [], [], [], []
     pilot_fracs: list[np.ndarray | None] = []
     for v, (rv, tgt, view) in enumerate(zip(view_renderers, targets, views, strict=True)):
         where = f" of view {view_names[v]}" if len(views) > 1 else ""
@@ -193,6 +207,7 @@ def prepare(scene: Scene, views: list[View], fit: list[str], init: Mapping | Non
         if progress is not None:
             progress(f"fitting {ids.size} of {npix} pixels{where} ({how})")
         ids_all.append(ids + v * npix)
+        context_rows.append(np.zeros(ids.size, bool) if frac is None else frac[ids] < config.roi_threshold)
         target_rows.append(tgt.pixels.reshape(-1, c)[ids])
         w_rows.append(np.repeat(np.sqrt(mask_w)[:, None], c, axis=1))
     ids = np.concatenate(ids_all)
@@ -207,30 +222,36 @@ def prepare(scene: Scene, views: list[View], fit: list[str], init: Mapping | Non
     gain_views = len(views) if fit_gain else 0
     model = PixelModel(renderer, params, fd, c == 1, min(ids.size, config.max_pixels), gain_views=gain_views)
     coords = Coordinates(tuple(fields), lo, hi)
+    gains_from_context = False
     if fit_gain:
-        names, coords, theta0 = _with_gains(model, data, names, coords, theta0, view_names, npix, config, progress)
+        names, coords, theta0, gains_from_context = _with_gains(model, data, names, coords, theta0, view_names,
+                                                                npix, config, np.concatenate(context_rows),
+                                                                progress)
     one_material = len({p.index for p in params}) == 1  # the pilot's fractions are then each ior's own
     scan_positions = {k: _scan_rows(p, view_renderers, ids, npix, config, pilot_fracs if one_material else None)
                       for k, p in iors.items()}
     return Setup(renderer, params, names, coords, theta0, targets, view_names, view_renderers, data, model,
-                 scan_positions, 3 * gain_views)
+                 scan_positions, 3 * gain_views, gains_from_context)
 
 
 def _with_gains(model: PixelModel, data: PixelData, names: list[str], coords: Coordinates, theta0: np.ndarray,
-                view_names: list[str], npix: int, config: FitConfig, progress
-                ) -> tuple[list[str], Coordinates, np.ndarray]:
+                view_names: list[str], npix: int, config: FitConfig, context: np.ndarray, progress
+                ) -> tuple[list[str], Coordinates, np.ndarray, bool]:
     """The entry names, coordinates and start with each view's three gains appended, starting
-    at their least-squares values (:func:`_initial_gains`)."""
+    at their least-squares values, and whether those came from context rows alone
+    (:func:`_initial_gains`)."""
     n = 3 * len(view_names)
     names = names + gain_names(view_names)
     coords = Coordinates(coords.fields + ("gain",) * n, np.concatenate([coords.lo, np.full(n, GAIN_RANGE[0])]),
                          np.concatenate([coords.hi, np.full(n, GAIN_RANGE[1])]))
-    gains = _initial_gains(model, data, np.concatenate([theta0, np.ones(n)]), len(view_names), npix,
-                           seed_of(config.seed, Stream.GAIN_START), config.weight_spp)
+    seeds = (seed_of(config.seed, Stream.GAIN_START, 0), seed_of(config.seed, Stream.GAIN_START, 1))
+    gains, from_context = _initial_gains(model, data, np.concatenate([theta0, np.ones(n)]), len(view_names), npix,
+                                         seeds, config.weight_spp, context)
     if progress is not None:
-        progress("initial gains (least squares at the start): "
+        how = "the pixels no fitted material reaches" if from_context else "the fitted pixels at the start"
+        progress(f"initial gains (least squares on {how}): "
                  + "  ".join(f"{name} {g:.4f}" for name, g in zip(names[-n:], gains, strict=True)))
-    return names, coords, np.concatenate([theta0, gains])
+    return names, coords, np.concatenate([theta0, gains]), from_context
 
 
 def _scan_rows(param: Param, view_renderers: list[Renderer], ids: np.ndarray, npix: int, config: FitConfig,
@@ -257,8 +278,12 @@ def global_step(setup: Setup, config: FitConfig, progress) -> tuple[np.ndarray, 
     scan = Scan(setup.model, setup.data, setup.coords, setup.renderer.width, config, progress, setup.names,
                 setup.renderer.npix)
     levels = {}
+    # Gains set by the context pixels stay there: the scan's rows are the material's, where a
+    # gain trades against Kt almost freely, and profiling both let a wrong ior fit as well as the
+    # true one on the three-view photo bunny (docs/fit_results.md).
+    held = ("ior", "gain") if setup.gains_from_context else ("ior",)
     for k, positions in setup.scan_positions.items():
-        others = [i for i, f in enumerate(setup.coords.fields) if f != "ior"]
+        others = [i for i, f in enumerate(setup.coords.fields) if f not in held]
         theta, found = scan.find(theta, k, others, positions)
         levels[setup.names[k]] = [asdict(lv) for lv in found]
     return theta, levels, scan.paths
