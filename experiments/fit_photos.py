@@ -20,8 +20,9 @@ camera's noise model (``target_noise = (1 / photons, read_noise^2)``):
 - ``nogain``: every view, no gain (the gain is taken as 1): what ignoring exposure costs;
 - ``oneview``: the scene's camera alone, the gains fitted.
 
-Writes results/fit_photos_SCENE_VARIANTS.json (or ``--json PATH``) after every fit (a run over some of the starts
-keeps the other starts' rows of an earlier run with the same settings) and prints a table.
+Writes results/fit_photos_SCENE_VARIANTS.json (or ``--json PATH``) after every fit (a run over
+some of the starts keeps the other starts' rows of an earlier run with the same settings), each
+fit's averaged steps to experiments/.cache/fit_photos_*_steps.npz, and prints a table.
 """
 
 from __future__ import annotations
@@ -161,10 +162,14 @@ def main() -> None:
                    "stderr": res.stderr.tolist(), "error": err.tolist(),
                    "z": (err / res.stderr[:k_mat]).tolist(),
                    "gain_rel_error": None if gains is None else (gains / np.asarray(GAINS) - 1.0).tolist(),
+                   "targets_mean": res.extra["targets_mean"],
                    "pixels": res.pixels_fitted, "steps": len(res.iterations), "stop_reason": res.stop_reason,
                    "wall_s": time.perf_counter() - t0}
             rows.append(row)
             print(json.dumps(row), flush=True)
+            if res.averaged_steps:  # the renders the estimate and its errors come from, for later study
+                np.savez_compressed(CACHE / f"fit_photos_{args.scene}_{variant}_start{s}_seed{args.seed}_steps.npz",
+                                    **res.averaged_steps)
             settings = {k: v for k, v in vars(args).items() if k != "json"}
             write_results(dest, {**settings, "gains": GAINS, "truth": truth.tolist(), "material": material,
                                  "rows": rows})
