@@ -55,7 +55,8 @@ def main() -> None:
         g = errors.scores(steps, share, value, normals) / (1.0 - lev)[:, None]
         se = np.sqrt(np.maximum(np.diag(a_inv @ (g.T @ g) @ a_inv), 0.0))
         top = np.sort((a_inv @ g.T)[0] ** 2)[::-1]
-        print(f"A from {name}: largest leverage {lev.max():.3f}; entry 0's variance from its top 10 pixels "
+        print(f"A from {name}: largest leverage {lev.max():.3f}, their sum {lev.sum():.1f} "
+              f"(about {mean.size}, the entries, if right); entry 0's variance from its top 10 pixels "
               f"{top[:10].sum() / top.sum():.2f}")
         print("  value", np.round(value, 4).tolist())
         print("  s.e.  ", np.round(se, 4).tolist())
