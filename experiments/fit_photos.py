@@ -90,6 +90,25 @@ def photograph(clean: np.ndarray, photons: float, read_noise: float, seed: int) 
     return np.clip(counts / photons + rng.normal(0.0, read_noise, clean.shape), 0.0, 1.0)
 
 
+def photographs(scene, name: str, size: int, views: int, spp: int, roi_spp: int, photons: float,
+                read_noise: float) -> tuple[list[Path | None], list[Path]]:
+    """The ``views`` cameras (None: the scene's own, then camera files) and their photographs,
+    written as 16-bit sRGB PNGs under experiments/.cache (their clean renders cached too)."""
+    from glasspt.io.png import write_png16
+
+    material = scene.materials.index(MATERIALS[name])
+    base = Renderer(scene, width=size, height=size)
+    cams: list[Path | None] = [None] + [camera_file(name, k, c) for k, c in enumerate(CAMERAS[name][:views - 1])]
+    photos = []
+    for k, cam in enumerate(cams):
+        r = base if cam is None else base.with_cameras([glasspt.scene.load_camera(cam, scene.film)])
+        clean = clean_view(r, material, spp, roi_spp, f"{name}_{size}_view{k}", 1000 + 17 * k)
+        path = CACHE / f"photos_{name}_{size}_view{k}_{photons:g}_{read_noise:g}.png"
+        write_png16(path, photograph(clean, photons, read_noise, 5000 + k))
+        photos.append(path)
+    return cams, photos
+
+
 def write_results(dest: Path, out: dict) -> None:
     """Write ``out`` as JSON to ``dest`` atomically (after every fit, so a stopped run keeps its rows)."""
     dest.parent.mkdir(parents=True, exist_ok=True)
@@ -124,23 +143,13 @@ def main() -> None:
     ap.add_argument("--json", type=Path, default=None,
                     help="results file (default results/fit_photos_SCENE_VARIANTS.json)")
     args = ap.parse_args()
-    from glasspt.io.png import write_png16
-
     enable_compilation_cache()
     scene = glasspt.load_scene(ROOT / "scenes" / f"{args.scene}.toml")
     material = MATERIALS[args.scene]
     m = scene.materials
     truth = np.array([m.ior[m.index(material)], *m.Kt[m.index(material)]])
-    base = Renderer(scene, width=args.size, height=args.size)
-    cams = [None] + [camera_file(args.scene, k, c) for k, c in enumerate(CAMERAS[args.scene][:args.views - 1])]
-    photos = []
-    for k, cam in enumerate(cams):
-        r = base if cam is None else base.with_cameras([glasspt.scene.load_camera(cam, scene.film)])
-        clean = clean_view(r, m.index(material), args.target_spp, args.roi_target_spp,
-                           f"{args.scene}_{args.size}_view{k}", 1000 + 17 * k)
-        path = CACHE / f"photos_{args.scene}_{args.size}_view{k}_{args.photons:g}_{args.read_noise:g}.png"
-        write_png16(path, photograph(clean, args.photons, args.read_noise, 5000 + k))
-        photos.append(path)
+    cams, photos = photographs(scene, args.scene, args.size, args.views, args.target_spp, args.roi_target_spp,
+                               args.photons, args.read_noise)
     noise = (1.0 / args.photons, args.read_noise**2)
     fit = [f"{material}.ior", f"{material}.Kt"]
     dest = args.json or ROOT / "results" / f"fit_photos_{args.scene}_{args.variants.replace(',', '+')}.json"

@@ -24,10 +24,9 @@ import fit_photos as fp
 import numpy as np
 
 import glasspt
-from glasspt.integrator.render import Renderer, enable_compilation_cache
+from glasspt.integrator.render import enable_compilation_cache
 from glasspt.inverse import stages
 from glasspt.inverse.config import FitConfig
-from glasspt.io.png import write_png16
 
 PHOTONS, READ_NOISE = 10000.0, 0.002  # fit_photos.py's defaults
 
@@ -47,16 +46,8 @@ def main() -> None:
     material = fp.MATERIALS[args.scene]
     m = scene.materials
     truth_kt = list(m.Kt[m.index(material)])
-    base = Renderer(scene, width=args.size, height=args.size)
-    cams = [None] + [fp.camera_file(args.scene, k, c) for k, c in enumerate(fp.CAMERAS[args.scene][:2])]
-    photos = []
-    for k, cam in enumerate(cams):
-        r = base if cam is None else base.with_cameras([glasspt.scene.load_camera(cam, scene.film)])
-        clean = fp.clean_view(r, m.index(material), args.target_spp, args.roi_target_spp,
-                              f"{args.scene}_{args.size}_view{k}", 1000 + 17 * k)
-        path = fp.CACHE / f"photos_{args.scene}_{args.size}_view{k}_{PHOTONS:g}_{READ_NOISE:g}.png"
-        write_png16(path, fp.photograph(clean, PHOTONS, READ_NOISE, 5000 + k))
-        photos.append(path)
+    cams, photos = fp.photographs(scene, args.scene, args.size, 3, args.target_spp, args.roi_target_spp,
+                                  PHOTONS, READ_NOISE)
     views = [glasspt.View(None, photos[0])] + [glasspt.View(c, p, name=f"view{k}")
                                                for k, (c, p) in enumerate(zip(cams, photos, strict=True)) if k > 0]
     fit = [f"{material}.ior", f"{material}.Kt"]

@@ -89,19 +89,29 @@ def test_gain_columns_are_the_model_image_of_their_view_and_channel(small):
         assert np.all(jac[~rows, k] == 0.0) and np.any(jac[rows, k] != 0.0)
 
 
-def test_initial_gains_are_the_least_squares_gains(small):
-    """A target that is a render times known gains per view gives back exactly those gains."""
+GAINS = np.array([[1.7, 1.4, 0.9], [1.2, 1.0, 0.8]])
+
+
+def _two_view_gains(small):
+    """The small scene from two cameras, 160 pixels each, Kt fitted with a gain per view: the
+    model, the pixel ids, theta (gains of 1), and a 16-spp render at seed 99 times GAINS."""
+    from glasspt.inverse.weighting import render_all
+
     scene, side, r = small
     rv = r.with_cameras([scene.camera, side])
     params = parse_params(["glass.Kt"], scene.materials, flag="--fit")
     ids = np.concatenate([np.arange(40, 200), r.npix + np.arange(40, 200)])
     model = PixelModel(rv, params, {}, False, 128, gain_views=2)
     theta = np.array([0.7, 0.5, 0.3, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0])
-    from glasspt.inverse.weighting import render_all
+    return model, ids, theta, render_all(model, ids, theta, 99, 16) * GAINS[ids // r.npix]
 
-    image = render_all(model, ids, theta, 99, 16)
-    gains = np.array([[1.7, 1.4, 0.9], [1.2, 1.0, 0.8]])
-    data = PixelData(ids, (image * gains[ids // r.npix]).astype(np.float32), np.ones((ids.size, 3), np.float32))
+
+def test_initial_gains_are_the_least_squares_gains(small):
+    """A target that is a render times known gains per view gives back exactly those gains."""
+    r = small[2]
+    model, ids, theta, target = _two_view_gains(small)
+    data = PixelData(ids, target.astype(np.float32), np.ones((ids.size, 3), np.float32))
+    gains = GAINS
     none = np.zeros(ids.size, bool)
     found, from_context = _initial_gains(model, data, theta, 2, r.npix, (99, 99), 16, none)
     np.testing.assert_allclose(found, gains.reshape(-1), rtol=1e-5)
@@ -113,20 +123,14 @@ def test_initial_gains_come_from_the_context_rows_where_a_view_has_enough(small)
     target is off by a factor (a start material's error) that must not leak in. A view with
     fewer than MIN_CONTEXT such rows falls back to all its rows."""
     from glasspt.inverse.stages import MIN_CONTEXT
-    from glasspt.inverse.weighting import render_all
 
-    scene, side, r = small
-    rv = r.with_cameras([scene.camera, side])
-    params = parse_params(["glass.Kt"], scene.materials, flag="--fit")
-    ids = np.concatenate([np.arange(40, 200), r.npix + np.arange(40, 200)])
-    model = PixelModel(rv, params, {}, False, 128, gain_views=2)
-    theta = np.array([0.7, 0.5, 0.3, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0])
-    image = render_all(model, ids, theta, 99, 16)
-    gains = np.array([[1.7, 1.4, 0.9], [1.2, 1.0, 0.8]])
+    r = small[2]
+    model, ids, theta, target = _two_view_gains(small)
+    gains = GAINS
     local = np.arange(ids.size) % 160
     context = local < MIN_CONTEXT + 4
     off = np.where(context, 1.0, 0.5)[:, None]
-    data = PixelData(ids, (image * gains[ids // r.npix] * off).astype(np.float32), np.ones((ids.size, 3), np.float32))
+    data = PixelData(ids, (target * off).astype(np.float32), np.ones((ids.size, 3), np.float32))
     found, from_context = _initial_gains(model, data, theta, 2, r.npix, (99, 99), 16, context)
     np.testing.assert_allclose(found, gains.reshape(-1), rtol=1e-5)
     assert from_context

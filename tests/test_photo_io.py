@@ -250,7 +250,6 @@ def test_gain_context_pixels_are_drawn_from_the_unsaturated_ones(tmp_path):
     assert setup.gains_from_context and "least squares on the pixels no fitted material reaches" in lines[1], lines
 
 
-
 def test_mask_alpha_from_an_rgba_png_target(tmp_path):
     import glasspt
     from glasspt.inverse import stages

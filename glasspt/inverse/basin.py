@@ -11,8 +11,8 @@ loss's narrow one is searched.
 At every candidate the other entries it is given (the caller's choice: every non-ior entry,
 less the gains that :mod:`glasspt.inverse.stages` holds) are profiled: a linearised
 least-squares step of theirs (kept inside their ranges), from their Jacobian at that
-candidate, in the internal coordinates of :mod:`glasspt.inverse.coords`. (At fixed Kt the ior minimum moves with Kt's
-error.) The loss is the cross product 0.5 sum R_A . R_B of two independent renders, an
+candidate, in the internal coordinates of :mod:`glasspt.inverse.coords`. (At fixed Kt the
+ior minimum moves with Kt's error.) The loss is the cross product 0.5 sum R_A . R_B of two independent renders, an
 unbiased estimate of the noise-free loss, each render moved by the same step, fitted to R_A
 alone: that is R_A (I - P) R_B with P the projection onto the Jacobian's columns, unbiased for
 the profiled loss when R_A's noise is independent of the rest. (The Jacobian comes from R_B's

@@ -144,7 +144,7 @@ def _initial_gains(model: PixelModel, data: PixelData, theta: np.ndarray, views:
 
     The gain is sum(w^2 t m) / sum(w^2 m_A m_B) over two independent renders m_A, m_B (m their
     mean): with one render's sum(w^2 m^2) below, its noise would add to the denominator and pull
-    the gain low (at 64 spp on the bunny's room, by 5% to 14%)."""
+    the gain low (measured in docs/fit.md, "Gains")."""
     view = data.ids // npix
     own = np.array([np.sum(context & (view == v)) >= MIN_CONTEXT for v in range(views)], bool)
     rows = np.flatnonzero(np.where(own[view], context, True))
