@@ -5,12 +5,12 @@
 ``STEPS.npz`` holds a fit's averaged steps (``FitResult.averaged_steps``, which
 ``experiments/fit_recovery.py`` saves as ``experiments/.cache/fit_recovery_SCENE_startK_steps.npz``).
 Printed per entry: the noise-free normal matrix's diagonal as :func:`glasspt.inverse.errors.pool`
-reads it (cross products of distinct steps' Jacobians per pixel) and as the steps' own normal
-matrices give it (each step's difference diagonals from its halves' cross products), the steps'
-raw squared column norms (signal and noise), how many steps drew each pixel, the largest
-leverages, and the estimate and standard errors with either normal matrix, next to the mean
-of the steps' points. Where the two normal matrices disagree by more than their noise, the
-pooled estimate and its errors rest on too few pairs of draws.
+reads it (per pixel, products over every pair of its renders that share no seed) and as the
+steps' own normal matrices give it (each step's difference diagonals from its halves' cross
+products), the steps' raw squared column norms (signal and noise), how many steps drew each
+pixel, the largest leverages, and the estimate and standard errors with either normal matrix,
+next to the mean of the steps' points. Where the two normal matrices disagree by more than
+their noise, the pooled estimate and its errors rest on too few independent pairs.
 """
 
 from __future__ import annotations
@@ -33,22 +33,22 @@ def main() -> None:
     ap.add_argument("--truth", help="comma-separated true values, to print errors")
     args = ap.parse_args()
     z = dict(np.load(args.steps))
-    steps = {k: z[k] for k in ("count", "r", "jac", "theta", "normal")}
+    steps = {k: z[k] for k in ("count", "r", "jac", "theta", "normal", "jac2", "fd") if k in z}
     n, k = steps["count"].shape
     share = k / int(steps["count"][0].sum())
     drawn = steps["count"].sum(axis=0).astype(int)
     print(f"{n} averaged steps, {k} pixels, {int(steps['count'][0].sum())} drawn per step; "
           f"pixels drawn 0, 1, 2, ... times: {np.bincount(drawn).tolist()}")
     normals = errors.pixel_normals(steps)
-    a_pairs = errors.normal_matrix(steps, share, normals)
+    a_pool = errors.normal_matrix(steps, share, normals)
     a_steps = steps["normal"].mean(axis=0) * share
     raw = (steps["jac"] ** 2).sum(axis=(1, 2)).mean(axis=0) * share
-    print("entry | diag A, pairs of steps | diag A, steps' own (halves) | raw |J|^2 (signal + noise)")
-    for p in range(a_pairs.shape[0]):
-        print(f"{p} | {a_pairs[p, p]:.4g} | {a_steps[p, p]:.4g} | {raw[p]:.4g}")
+    print("entry | diag A, as pooled | diag A, steps' own (halves) | raw |J|^2 (signal + noise)")
+    for p in range(a_pool.shape[0]):
+        print(f"{p} | {a_pool[p, p]:.4g} | {a_steps[p, p]:.4g} | {raw[p]:.4g}")
     mean = steps["theta"].mean(axis=0)
     truth = None if args.truth is None else np.array([float(x) for x in args.truth.split(",")])
-    for name, a in (("pairs of steps", a_pairs), ("steps' own", a_steps)):
+    for name, a in (("as pooled", a_pool), ("steps' own", a_steps)):
         a_inv = np.linalg.pinv(a)
         value = mean - a_inv @ errors.scores(steps, share, mean, normals).sum(axis=0)
         lev = errors.leverage(steps, a_inv)

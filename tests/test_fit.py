@@ -15,7 +15,7 @@ from glasspt.cli import main
 from glasspt.inverse.basin import Scan, bounded_step, margin
 from glasspt.inverse.config import FitConfig
 from glasspt.inverse.coords import Coordinates
-from glasspt.inverse.errors import own_normals, pool
+from glasspt.inverse.errors import half_normals, pool
 from glasspt.inverse.pixels import PixelData, draw
 from glasspt.inverse.seeds import Stream, seed_of
 
@@ -347,13 +347,15 @@ def test_profile_is_not_fooled_by_a_firefly_in_the_render_its_jacobian_shares(se
     assert best == 0 or z < FitConfig().scan_z, (loss, best, z)
 
 
-def _linear_fits(jacobian_noise: float, drawn: int, replicates: int = 40, n_steps: int = 40):
+def _linear_fits(jacobian_noise: float, drawn: int, halves: bool = False, replicates: int = 40, n_steps: int = 40):
     """The loop and its errors on a linear model with known noise: K = 300 pixels of one
     channel, r = X theta - y, y = X truth + target noise (s.d. 0.05, fixed per replicate) +
     render noise (s.d. 0.1, fresh per step), and a Jacobian with its own noise (s.d.
     ``jacobian_noise`` per entry against X's 1, fresh per step: the difference column's kind),
     whose columns the step rescales to their noise-free norm (as the loop's attenuation gain
-    does). Each step renders a fresh random ``drawn`` of the K pixels. One compiled solve,
+    does). With ``halves``, column 0 is a difference column as the loop's ior: the mean of two
+    halves with independent noise, the second kept as ``jac2``, and column 1 is noise-free.
+    Each step renders a fresh random ``drawn`` of the K pixels. One compiled solve,
     vmapped over the replicates. Returns, per replicate, the pooled estimate, the mean of the
     steps' targets and the sandwich covariance at the pooled estimate, and the truth."""
     import equinox as eqx
@@ -379,15 +381,23 @@ def _linear_fits(jacobian_noise: float, drawn: int, replicates: int = 40, n_step
 
     def fn(theta, args):
         key = jax.random.fold_in(args.key, args.step)
-        k1, k2, k3 = jax.random.split(key, 3)
+        k1, k2, k3, k4 = jax.random.split(key, 4)
         mask = jnp.zeros(k).at[jax.random.permutation(k3, k)[:drawn]].set(1.0)
         fixed = jax.lax.stop_gradient(theta)
         x, y = args.x, args.y
         r = (x @ fixed - y + 0.1 * jax.random.normal(k1, (k,))) * mask
-        jac = (x + jacobian_noise * jax.random.normal(k2, (k, p))) * mask[:, None]
+        if halves:  # each half's noise sqrt(2) times the mean's
+            c_1, c_2 = (x[:, 0] + np.sqrt(2.0) * jacobian_noise * jax.random.normal(kk, (k,)) for kk in (k2, k4))
+            jac = jnp.stack([0.5 * (c_1 + c_2), x[:, 1]], axis=1) * mask[:, None]
+            jac2 = jac.at[:, 0].set(c_2 * mask)
+            normal = (jac.T @ jac).at[0, 0].set(jnp.sum(c_1 * c_2 * mask))
+            extra = {"jac2": jac2[:, None, :], "fd": jnp.array([True, False])}
+        else:
+            jac = (x + jacobian_noise * jax.random.normal(k2, (k, p))) * mask[:, None]
+            normal = jac.T @ jac - drawn * jacobian_noise**2 * jnp.eye(p)
+            extra = {}
         gain = jnp.sum(x * x * mask[:, None], axis=0) / jnp.sum(jac * jac, axis=0)
-        aux = {"count": mask, "r": r[:, None], "jac": jac[:, None, :], "theta": fixed,
-               "normal": jac.T @ jac - drawn * jacobian_noise**2 * jnp.eye(p)}
+        aux = {"count": mask, "r": r[:, None], "jac": jac[:, None, :], "theta": fixed, "normal": normal, **extra}
         return r + (jac * gain) @ (theta - fixed), aux
 
     solver = StochasticGaussNewton(average=n_steps, burn_in=2, settle=1, search=StepCap(10.0))
@@ -409,8 +419,9 @@ def _linear_fits(jacobian_noise: float, drawn: int, replicates: int = 40, n_step
     return out, truth
 
 
-@pytest.mark.parametrize("jacobian_noise, drawn", [(0.3, 300), (1.0, 300), (3.0, 90)])
-def test_loop_estimate_and_errors_on_a_linear_model(jacobian_noise, drawn):
+@pytest.mark.parametrize("jacobian_noise, drawn, halves, n_steps", [(0.3, 300, False, 40), (1.0, 300, False, 40),
+                                                                     (3.0, 90, False, 40), (2.0, 36, True, 10)])
+def test_loop_estimate_and_errors_on_a_linear_model(jacobian_noise, drawn, halves, n_steps):
     """Over 40 replicates (fixed seeds), the pooled estimate is unbiased and its sandwich
     errors are calibrated: the mean z^2 over 40 x 2 entries (each chi^2_1 for calibrated
     errors) has standard deviation sqrt(2 / 80) = 0.16, so [0.6, 1.5] is a 2.5-sigma band; the
@@ -422,9 +433,15 @@ def test_loop_estimate_and_errors_on_a_linear_model(jacobian_noise, drawn):
     scores 1.77 times A on the diagonal, and a mean z^2 of 2.45 (rms error 0.0084 against a
     mean s.e. of 0.0052); moved along each pixel's noise-free curvature, the mean z^2 is 1.00,
     and the rms error 0.0054 against a mean s.e. of 0.0052, below the mean of the steps'
-    targets' 0.0088."""
+    targets' 0.0088. The fourth case is the photo bunny's regime: 10 averaged steps, each
+    drawing 12% of the pixels (1.2 draws a pixel), and a difference column made of two
+    independent halves (each 8 times its signal's power). Measured: with each pixel's normal
+    from pairs of distinct steps alone (the estimate before), the mean s.e. of entry 0 was 7.3
+    and its rms error 0.16, 11 times the steps' targets' 0.0144; from every pair of independent
+    halves (a step's own included), the mean z^2 is 1.07 and 0.92, the rms error 0.029 (twice the
+    targets'; the bound is 3 times) and the mean s.e. 0.037."""
     z2, errs, gaps, sq = [], [], [], []
-    fits, truth = _linear_fits(jacobian_noise, drawn)
+    fits, truth = _linear_fits(jacobian_noise, drawn, halves, n_steps=n_steps)
     for value, targets_mean, cov in fits:
         se = np.sqrt(np.diag(cov))
         z2.append(((value - truth) / se) ** 2)
@@ -434,10 +451,13 @@ def test_loop_estimate_and_errors_on_a_linear_model(jacobian_noise, drawn):
     z2 = np.array(z2)
     assert 0.6 < z2.mean() < 1.5, z2.mean(axis=0)
     assert np.all(np.abs(np.mean(errs, axis=0)) < 4.0 / np.sqrt(40))
+    rms = np.sqrt(np.mean(sq, axis=0))
     if drawn == 300:
         assert np.max(gaps) < 1.0, np.max(gaps)
-    else:  # the targets' own Jacobians' noise is no longer small: the pooled estimate is better
-        assert np.mean(sq, axis=0)[0] < np.mean(sq, axis=0)[1], np.mean(sq, axis=0)
+    elif n_steps == 40:  # the targets' own Jacobians' noise is no longer small: the pooled estimate is better
+        assert rms[0] < rms[1], rms
+    else:  # few pairs of steps: the estimate must not rest on them alone
+        assert rms[0] < 3.0 * rms[1], rms
 
 
 class _LinearPixels:
@@ -516,33 +536,37 @@ def test_a_second_fit_of_one_problem_compiles_nothing(scene_file, caplog):
     assert compiles[0] and compiles[1] == [], compiles
 
 
-def test_one_steps_pixel_normals_leave_out_the_difference_columns_noise():
-    """A pixel drawn by one step: its normal J^T J from that step's columns, with the difference
-    column (the mean of c_1, which shares its seed's noise with the forward column, and an
-    independent c_2) entered through cross products of independent parts. Over 20,000 pixels
-    of one noise-free Jacobian, the mean of each entry in the difference column's row is within
-    4 of its standard errors (the per-pixel estimates' spread over sqrt(20,000)) of the
-    noise-free J^T J, where the plain square, which holds the columns' noise, is off by more
-    than 20 of them; the other entries are the plain square's."""
+@pytest.mark.parametrize("draws", [1, 3])
+def test_pixel_normals_leave_out_the_columns_noise(draws):
+    """A pixel drawn by ``draws`` steps: its normal J^T J from those steps' columns, with the
+    difference column (in each step the mean of c_1, which shares its seed's noise with the
+    forward column, and an independent c_2) entered through products of renders that share
+    no seed. Over 20,000 pixels of one noise-free Jacobian, the mean of each entry in the
+    difference column's row is within 4 of its standard errors (the per-pixel estimates'
+    spread over sqrt(20,000)) of the noise-free J^T J, where the plain square of the steps'
+    mean Jacobian, which holds the columns' noise, is off by more than 20 of them; with one
+    draw the other entries are the plain square's."""
     rng = np.random.default_rng(11)
     k, c = 20_000, 3
     j = rng.normal(size=(c, 3))
     fd = np.array([True, False, False])
-    shared = 2.0 * rng.normal(size=(k, c))  # seed 1's noise, in c_1 and the forward column 1
-    c_1 = j[:, 0] + shared + rng.normal(size=(k, c))
-    c_2 = j[:, 0] + 2.0 * rng.normal(size=(k, c))
-    jac = np.repeat(j[None], k, axis=0)
+    jac = np.repeat(np.repeat(j[None, None], draws, axis=0), k, axis=1)  # (draws, K, C, P)
+    shared = 2.0 * rng.normal(size=(draws, k, c))  # each step's seed 1 noise, in c_1 and the forward column 1
+    c_1 = j[:, 0] + shared + rng.normal(size=(draws, k, c))
+    c_2 = j[:, 0] + 2.0 * rng.normal(size=(draws, k, c))
     jac[..., 0] = 0.5 * (c_1 + c_2)
     jac[..., 1] += 0.5 * shared
     jac2 = jac.copy()
     jac2[..., 0] = c_2
     truth = (j.T @ j)[0]
-    each = own_normals(jac, jac2, fd)
-    plain = np.einsum("kcp,kcq->kpq", jac, jac)
+    each = half_normals(np.ones((draws, k)), jac, jac2, fd)
+    mean_jac = jac.mean(axis=0)
+    plain = np.einsum("kcp,kcq->kpq", mean_jac, mean_jac)
     se = each[:, 0].std(axis=0) / np.sqrt(k)
     assert np.all(np.abs(each[:, 0].mean(axis=0) - truth) < 4.0 * se), (each[:, 0].mean(axis=0) - truth) / se
     assert np.all(np.abs(plain[:, 0, :2].mean(axis=0) - truth[:2]) > 20.0 * se[:2])
-    np.testing.assert_allclose(each[:, 1:, 1:], plain[:, 1:, 1:], rtol=1e-12, atol=1e-12)
+    if draws == 1:
+        np.testing.assert_allclose(each[:, 1:, 1:], plain[:, 1:, 1:], rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(each, np.swapaxes(each, 1, 2))
 
 

@@ -34,14 +34,11 @@ correction of a least-squares sandwich; on scene1's coverage targets the largest
 a single pixel is 0.05 to 0.54).
 
 A must be the noise-free normal matrix: a column's own squared norm holds its noise too (for
-ior's difference column about as much as its signal). Each pixel drawn by two or more steps
-contributes the mean of the cross products J_ip^T J_jp over pairs of distinct steps (each
-unbiased; the steps' renders are independent); the sum over those pixels is scaled up to
-all K (they are a random share of them). When no pixel was drawn twice (an object far larger
-than a step's draw), the steps' own normal matrices are used, their difference diagonals from
-the halves' cross products, scaled by K / M. A pixel drawn once moves its residual along its
-own J_p^T J_p with each difference column's entries from the cross products of its two halves
-(:func:`own_normals`): its plain square holds that column's noise, which lengthens the moves.
+ior's difference column about as much as its signal, on the photo bunny 25 times). Each pixel's
+P_p is the mean of its Jacobian's products over every pair of renders that share no seed: of
+distinct steps, and of a step's two independent halves of each difference column
+(:func:`half_normals`). Each is unbiased, and a pixel drawn once has one such pair, so every
+drawn pixel enters A and the leverages.
 """
 
 from __future__ import annotations
@@ -111,49 +108,65 @@ def leverage(steps: dict, a_inv: np.ndarray, normals: np.ndarray | None = None) 
 
 
 def pixel_normals(steps: dict) -> np.ndarray:
-    """(K, P, P) each pixel's noise-free J_p^T J_p over its channels: the mean over pairs of
-    distinct steps that drew it, 0 where none did. Where one step drew it: with the steps'
-    second differences (``jac2``, ``fd``: see :func:`own_normals`) the cross products of that
-    step's independent halves, else its own J_p^T J_p, noise included."""
-    normals = _distinct_pairs(steps, lambda x, y: np.einsum("...kcp,...kcq->...kpq", x, y))
+    """(K, P, P) each pixel's noise-free J_p^T J_p over its channels, 0 where no step drew it.
+
+    With the steps' second differences (``jac2``, ``fd``; :func:`half_normals`) every pair of
+    independent renders of the pixel enters, a step's own two halves included. Without them,
+    the mean over pairs of distinct steps that drew it, or where one step drew it that step's
+    own J_p^T J_p, noise included."""
     if "jac2" in steps:
-        once = steps["count"].sum(axis=0) == 1
-        normals[once] = own_normals(steps["jac"].sum(axis=0)[once], steps["jac2"].sum(axis=0)[once],
-                                    np.asarray(steps["fd"][0], bool))
-    return normals
+        return half_normals(steps["count"], steps["jac"], steps["jac2"], np.asarray(steps["fd"][0], bool))
+    return _distinct_pairs(steps, lambda x, y: np.einsum("...kcp,...kcq->...kpq", x, y))
 
 
-def own_normals(jac: np.ndarray, jac2: np.ndarray, fd: np.ndarray) -> np.ndarray:
-    """(K, P, P) J_p^T J_p from one step's render, without the noise of its difference
-    columns squared: a difference column is the mean of two differences from independent
-    seeds, c_1 (from the seed of the other columns) and c_2 (``jac2``'s column; ``jac`` (K, C,
-    P) holds (c_1 + c_2) / 2). A difference column times itself is c_1 . c_2, two difference
-    columns c_1 . c_2' and c_2 . c_1' averaged, a difference column times another column
-    c_2 . J (independent of J's noise); other pairs are J . J as they are (``fd`` (P,) names
-    the difference columns). Each entry is unbiased for the noise-free one; a difference
-    column's plain square is not, and at a step's Jacobian spp it is mostly noise (docs/fit.md,
-    section 3)."""
-    c_1 = np.where(fd, 2.0 * jac - jac2, jac)
-    second = np.where(fd, jac2, jac)
-    m = np.einsum("kcp,kcq->kpq", second, c_1)  # m[p, q] = second_p . c_1_q
+def half_normals(count: np.ndarray, jac: np.ndarray, jac2: np.ndarray, fd: np.ndarray) -> np.ndarray:
+    """(K, P, P) J_p^T J_p per pixel from all its independent renders, without any column's
+    noise squared. ``count`` (n, K), ``jac`` and ``jac2`` (n, K, C, P) as the loop keeps them
+    (0 where a step did not draw the pixel), ``fd`` (P,) the difference columns.
+
+    A step's difference column is the mean of two differences from independent seeds, c_1
+    (from the seed of the step's other columns, so its noise is correlated with theirs) and
+    c_2 (``jac2``'s column): c_1 = 2 jac - jac2. A pixel drawn by d steps has 2d independent
+    halves of each difference column and d draws of each other column. Each entry is the mean
+    of its products over the pairs whose factors share no seed: for two difference columns
+    all 2d (2d - 1) ordered pairs of distinct halves; for a difference column and another,
+    the d (2d - 1) pairs other than a step's c_1 with its own column; for two other columns
+    the d (d - 1) pairs of distinct steps (where d = 1, the step's own product: forward-mode
+    columns carry little noise). Every such product is unbiased for the noise-free one. A
+    step's own halves matter most where a step draws a small share of the pixels: at 512 of
+    the photo bunny's 4397, pairs of distinct steps met in 1436 pixels, and ior's entry from
+    those alone was a fourteenth of the steps' own (docs/fit.md, section 3)."""
+    half_1 = np.where(fd, 2.0 * jac - jac2, jac)
+    half_2 = np.where(fd, jac2, 0.0)
+    form = lambda x, y: np.einsum("...kcp,...kcq->...kpq", x, y)  # noqa: E731
+    halves, draws = (half_1 + half_2).sum(axis=0), jac.sum(axis=0)
+    d = count.sum(axis=0)[:, None, None]
+    both_fd = (form(halves, halves) - form(half_1, half_1).sum(axis=0) - form(half_2, half_2).sum(axis=0)) \
+        / np.maximum(2.0 * d * (2.0 * d - 1.0), 1.0)
+    fd_other = (form(halves, draws) - form(half_1, jac).sum(axis=0)) / np.maximum(d * (2.0 * d - 1.0), 1.0)
+    own = form(jac, jac).sum(axis=0)
+    neither = np.where(d >= 2, (form(draws, draws) - own) / np.maximum(d * (d - 1.0), 1.0), own)
     fd_p, fd_q = fd[:, None], fd[None, :]
-    mt = np.swapaxes(m, 1, 2)
-    return np.where(fd_p & ~fd_q, m, np.where(~fd_p & fd_q, mt, 0.5 * (m + mt)))
+    out = np.where(fd_p & fd_q, both_fd, np.where(fd_p, fd_other, np.where(fd_q, np.swapaxes(fd_other, 1, 2),
+                                                                           neither)))
+    return np.where(d >= 1, out, 0.0)
 
 
 def normal_matrix(steps: dict, share: float, normals: np.ndarray | None = None) -> np.ndarray:
     """(P, P) the scores' noise-free slope in theta, an estimate of J^T J over all K pixels
-    (module docstring): sum_p (share / n) d_p P_p over the pixels drawn twice or more, scaled
-    up to all draws (A itself where every step draws every pixel); the steps' own normal
-    matrices times ``share`` where no pixel was drawn twice. ``normals`` is
-    :func:`pixel_normals` of ``steps``, computed when not given."""
+    (module docstring): sum_p (share / n) d_p P_p. Without second differences (``jac2``) a
+    pixel drawn once has only its noisy own P_p, so the sum runs over the pixels drawn twice
+    or more, scaled up to all draws, or where none was, the steps' own normal matrices times
+    ``share``. ``normals`` is :func:`pixel_normals` of ``steps``, computed when not given."""
     n = steps["count"].shape[0]
     drawn = steps["count"].sum(axis=0)
+    normals = pixel_normals(steps) if normals is None else normals
+    if "jac2" in steps:
+        return np.einsum("k,kpq->pq", drawn * (share / n), normals)
     twice = drawn >= 2
     if not twice.any():
         return steps["normal"].mean(axis=0) * share
     weight = drawn[twice] * (share / n)
-    normals = pixel_normals(steps) if normals is None else normals
     return np.einsum("k,kpq->pq", weight, normals[twice]) * (drawn.sum() / drawn[twice].sum())
 
 
