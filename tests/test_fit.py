@@ -319,6 +319,52 @@ def test_global_step_without_noise_spends_the_least_spp():
     assert all(lv.spp == 32 for lv in levels)
 
 
+class _AbsorbedShiftModel(_ShiftModel):
+    """:class:`_ShiftModel`'s film seen through an absorber: entries (ior, Kt), the image
+    Kt^3 g(x), so that the profile's linearised step in sigma = -log Kt overshoots far from
+    the truth (0.9); the two renders' noise is independent (s.d. ``noise``)."""
+
+    def residual_jacobian(self, theta, select, ids, target, w, seeds, spp, jac_spp, entries=None, second=False):
+        x = ids.astype(np.float64) + 40.0 * (theta[0] - 1.5)
+        g = np.sin(2 * np.pi * x / 8) + 0.6 * np.sin(2 * np.pi * x / 64)
+        rows = []
+        for sd in (seeds[0], seeds[1]):
+            value = theta[1] ** 3 * g + self.noise * np.random.default_rng(sd).normal(size=ids.size)
+            rows.append((np.repeat(value[:, None], 3, axis=1) - target).reshape(-1) * np.repeat(w.reshape(-1), 1))
+        jac = np.zeros((rows[0].size, 2))
+        jac[:, 1] = np.repeat(3.0 * theta[1] ** 2 * g, 3)
+        return rows[0], jac, np.sum(jac * jac, axis=0), rows[1]
+
+
+def test_a_level_whose_profile_moves_the_others_far_is_rendered_again_from_there():
+    """From (ior 2.0, Kt 0.2) on a film whose brightness goes as Kt^3, the first level's
+    profiled step of Kt, linearised at 0.2, is many step scales long. That level is rendered
+    again, at the same block size, from the
+    profiled point, until its step is within the loop's ``max_step`` (or ``MAX_RELINEARISE``
+    times), each candidate linearised at its own profiled point; the scan then ends with ior
+    within 0.05 of 1.5 and Kt within 0.01 of 0.9. Noise s.d. 1e-3 per pixel: Kt's own error
+    from it is about 1e-5. Measured without the redo (``MAX_RELINEARISE = 0``): the first
+    level's best is 2.304 at a margin of 2949 times its noise, and the scan ends at (2.195,
+    0.115); with it, the redone first level's best is 1.522 and the scan ends at (1.5005,
+    0.9001)."""
+    from glasspt.inverse.basin import MAX_RELINEARISE
+
+    model = _AbsorbedShiftModel(1e-3)
+    ids = np.arange(256)
+    x = ids.astype(np.float64)
+    target = 0.9**3 * (np.sin(2 * np.pi * x / 8) + 0.6 * np.sin(2 * np.pi * x / 64))
+    data = PixelData(ids, np.repeat(target[:, None], 3, axis=1), np.ones((256, 3)))
+    coords = Coordinates(("ior", "Kt"), np.array([1.0, 0.0]), np.array([3.0, 1.0]))
+    config = FitConfig()
+    theta, levels = Scan(model, data, coords, width=256, config=config).find(np.array([2.0, 0.2]), 0, [1],
+                                                                             np.arange(256))
+    assert levels[0].moved > config.max_step, [lv.moved for lv in levels]
+    redone = [i for i in range(1, len(levels)) if levels[i - 1].moved > config.max_step]
+    assert redone and all(levels[i].block == levels[i - 1].block for i in redone)
+    assert all(lv.moved <= config.max_step for lv in levels[MAX_RELINEARISE + 1:]), [lv.moved for lv in levels]
+    assert abs(theta[0] - 1.5) <= 0.05 and abs(theta[1] - 0.9) < 0.01, (theta, [lv.best for lv in levels])
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_profile_is_not_fooled_by_a_firefly_in_the_render_its_jacobian_shares(seed):
     """Three candidates of a single-pixel level, 64 pixels, one profiled entry (sigma): the true
@@ -340,7 +386,8 @@ def test_profile_is_not_fooled_by_a_firefly_in_the_render_its_jacobian_shares(se
     mean_b[2, 7] += 40.0
     mean_j = 1.0 + 0.1 * rng.normal(size=(3, 64, 1, 1))
     mean_j[2, 7] = 80.0
-    loss, d_a, d_b, _ = scan._profile(np.array([1.5, 0.5]), [1], mean_a, mean_b, mean_j)
+    base = np.repeat(coords.to_internal(np.array([1.5, 0.5]))[None, [1]], 3, axis=0)
+    loss, d_a, d_b, _ = scan._profile(base, [1], mean_a, mean_b, mean_j)
     best = int(np.argmin(loss))
     z, _, basin = margin(loss, d_a, d_b, best)
     assert not (basin[0] and basin[2]), (loss, basin)  # the ridge parts two basins

@@ -10,18 +10,22 @@ loss's narrow one is searched.
 
 At every candidate the other entries it is given (the caller's choice: every non-ior entry,
 less the gains that :mod:`glasspt.inverse.stages` holds) are profiled: a linearised
-least-squares step of theirs (kept inside their ranges), from their Jacobian at that
-candidate, in the internal coordinates of :mod:`glasspt.inverse.coords`. (At fixed Kt the
-ior minimum moves with Kt's error.) The loss is the cross product 0.5 sum R_A . R_B of two independent renders, an
-unbiased estimate of the noise-free loss, each render moved by the same step, fitted to R_A
-alone: that is R_A (I - P) R_B with P the projection onto the Jacobian's columns, unbiased for
-the profiled loss when R_A's noise is independent of the rest. (The Jacobian comes from R_B's
-own forward-mode render, so a firefly path spikes both at one pixel. A step fitted to the mean
-of the two renders cancels that pixel's mean and splits it into about +F/2 and -F/2: a loss
-of -F^2/4 that the two renders' same-seed losses, being equal, do not count as noise, so a
-wrong candidate won a fine level at a margin of many times its noise; docs/fit_results.md.)
-Every candidate of a level is rendered with the same two seeds (common random numbers), so
-their differences carry less noise than each loss.
+least-squares step of theirs (kept inside their ranges), from their Jacobian at that candidate,
+in the internal coordinates of :mod:`glasspt.inverse.coords`. (At fixed Kt the ior minimum
+moves with Kt's error.) Each level moves the others to its best candidate's profiled step.
+Where the best candidate's step is longer than the loop's ``max_step`` (in step scales), the
+profile was linearised too far from where the others go (Kt from a start of 0.2 where the truth
+is 0.9): the level is rendered again with every candidate's others at its own profiled point,
+up to ``MAX_RELINEARISE`` times. The loss is the cross product 0.5 sum R_A . R_B of two
+independent renders, an unbiased estimate of the noise-free loss, each render moved by the same
+step, fitted to R_A alone: that is R_A (I - P) R_B with P the projection onto the Jacobian's
+columns, unbiased for the profiled loss when R_A's noise is independent of the rest. (The
+Jacobian comes from R_B's own forward-mode render, so a firefly path spikes both at one pixel.
+A step fitted to the mean of the two renders cancels that pixel's mean and splits it into about
++F/2 and -F/2: a loss of -F^2/4 that the two renders' same-seed losses, being equal, do not
+count as noise, so a wrong candidate won a fine level at a margin of many times its noise;
+docs/fit_results.md.) Every candidate of a level is rendered with the same two seeds (common
+random numbers), so their differences carry less noise than each loss.
 
 A level starts at ``scan_spp`` and doubles its samples (new seeds, averaged in) until every
 candidate of every other basin lies more than ``scan_z`` times its own margin's noise above the
@@ -63,6 +67,7 @@ MAX_POINTS = 33  # most candidates of a level after the first
 FINEST_SPACING = 0.0125  # the last level's candidates are at most this far apart in ior
 MAX_SHIFTS = 3  # re-centrings of a level whose best candidate is at an end of its window
 MAX_LEVELS = 12  # levels of one scan at most (noise that keeps two basins plausible ends here)
+MAX_RELINEARISE = 2  # times a level is rendered again, each candidate at its profiled others
 
 
 @dataclass
@@ -75,6 +80,7 @@ class Level:
     spp: int
     best: float
     margin_z: float
+    moved: float = 0.0  # the best candidate's profiled step of the others, largest entry, in step scales
 
 
 def bounded_step(jac: np.ndarray, r: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -169,12 +175,23 @@ class Scan:
         lo, hi = self.coords.lo[k] + 1e-3, self.coords.hi[k] - 1e-3
         grid = np.linspace(lo, hi, cfg.scan_points)
         levels: list[Level]
-        block, levels, shifts = cfg.scan_block, [], 0
+        block, levels, shifts, redone = cfg.scan_block, [], 0, 0
         reach = cfg.max_step * STEP_SCALE["ior"]
+        base = None
         while True:
             spacing = grid[1] - grid[0]
-            level, theta, plausible = self._level(theta, k, others, grid, block, pos, valid, len(levels))
+            level, theta, plausible, profiled = self._level(theta, k, others, grid, block, pos, valid, len(levels),
+                                                            base)
             levels.append(level)
+            base = None
+            if level.moved > cfg.max_step and redone < MAX_RELINEARISE:
+                redone += 1
+                base = profiled
+                if self.progress is not None:
+                    self.progress(f"scan {self.names[k]}: level {len(levels)} moved the others {level.moved:.1f} "
+                                  "step scales: again, each candidate linearised at its profiled point")
+                continue
+            redone = 0
             i = int(np.argmin(level.loss))
             at_end = (i == 0 and grid[0] > lo + 1e-9) or (i == grid.size - 1 and grid[-1] < hi - 1e-9)
             if at_end and len(levels) > 1 and shifts < MAX_SHIFTS:
@@ -197,7 +214,12 @@ class Scan:
             points = int(np.clip(np.ceil((b - a) / (0.5 * spacing)) + 1, FINE_POINTS, MAX_POINTS))
             grid = np.linspace(a, b, points)
 
-    def _level(self, theta, k, others, grid, block, pos, valid, index) -> tuple[Level, np.ndarray, np.ndarray]:
+    def _level(self, theta, k, others, grid, block, pos, valid, index, base=None
+               ) -> tuple[Level, np.ndarray, np.ndarray, np.ndarray]:
+        """One level over ``grid``: (its record, ``theta`` moved to the best candidate and its
+        profiled others, which candidates stay plausible (N,), each candidate's profiled others
+        (N, F) internal). Candidate j renders with the others at ``base[j]`` (internal; default
+        theta's)."""
         cfg, model, data = self.config, self.model, self.data
         c = data.target.shape[-1]
         ids, target, w = data.ids[pos], data.target[pos], data.w[pos] * valid[:, None]
@@ -209,12 +231,19 @@ class Scan:
         sum_a, sum_b = np.zeros((n, uniq.size, c)), np.zeros((n, uniq.size, c))
         sum_j = np.zeros((n, uniq.size, c, f))
         select = model.select_table(theta)
+        u0 = self.coords.to_internal(theta)
+        base = np.repeat(u0[None, others], n, axis=0) if base is None else np.asarray(base, np.float64)
+        points = []
+        for j, v in enumerate(grid):
+            u = u0.copy()
+            u[others] = base[j]
+            t = np.asarray(self.coords.to_theta(jnp.asarray(u, jnp.float32)), np.float64)
+            t[k] = v
+            points.append(t)
         total, spp, rnd = 0, model.spp_of(cfg.scan_spp), 0
         while True:
             seeds = [seed_of(cfg.seed, s, (k * 64 + index) * 64 + rnd) for s in (Stream.SCAN_A, Stream.SCAN_B)]
-            for j, v in enumerate(grid):
-                t = theta.copy()
-                t[k] = v
+            for j, t in enumerate(points):
                 if others:
                     r_a, jac, _, r_b = model.residual_jacobian(t, select, ids, target, w,
                                                                (seeds[0], seeds[1], seeds[1]), spp, spp, tuple(others))
@@ -228,7 +257,7 @@ class Scan:
                 sum_a[j] += spp * block_sums(r_a.reshape(-1, c), unit, uniq.size)
                 sum_b[j] += spp * block_sums(r_b.reshape(-1, c), unit, uniq.size)
             total += spp
-            loss, d_a, d_b, steps = self._profile(theta, others, sum_a / total, sum_b / total, sum_j / total)
+            loss, d_a, d_b, steps = self._profile(base, others, sum_a / total, sum_b / total, sum_j / total)
             best = int(np.argmin(loss))
             z, noise, basin = margin(loss, d_a, d_b, best)
             if self.progress is not None:
@@ -237,29 +266,33 @@ class Scan:
             if z >= cfg.scan_z or total * 2 > cfg.scan_max_spp:
                 break
             spp, rnd = model.spp_of(total), rnd + 1
+        profiled = base + steps
         theta = theta.copy()
         theta[k] = grid[best]
         if others:
-            u = self.coords.to_internal(theta)
-            u[others] += steps[best]
+            u = u0.copy()
+            u[others] = profiled[best]
             theta[others] = np.asarray(self.coords.to_theta(jnp.asarray(u, jnp.float32)), np.float64)[others]
         plausible = (~basin & (loss <= loss[best] + cfg.scan_z * noise))
         plausible[best] = True
-        return Level(block, grid.tolist(), loss.tolist(), total, float(grid[best]), float(z)), theta, plausible
+        moved = float(np.max(np.abs(steps[best]) / self.coords.scale[others])) if others else 0.0
+        level = Level(block, grid.tolist(), loss.tolist(), total, float(grid[best]), float(z), moved)
+        return level, theta, plausible, profiled
 
-    def _profile(self, theta, others, mean_a, mean_b, mean_j):
+    def _profile(self, base, others, mean_a, mean_b, mean_j):
         """Each candidate's profiled cross-product loss (N,), same-seed per-block losses (N, U)
-        of the two renders, and the others' step (N, F) in internal units."""
+        of the two renders, and the others' step (N, F) in internal units from each
+        candidate's linearisation point ``base`` (N, F) internal."""
         n, units = mean_a.shape[:2]
         f = len(others)
         steps = np.zeros((n, f))
-        u = self.coords.to_internal(theta)[others] if others else np.zeros(0)
-        lo_s = self.coords.u_lo[others] - u if others else None
-        hi_s = np.minimum(self.coords.u_hi[others], u + 40.0) - u if others else None
         loss, d_a, d_b = np.zeros(n), np.zeros((n, units)), np.zeros((n, units))
         for j in range(n):
             ra, rb = mean_a[j].reshape(-1), mean_b[j].reshape(-1)
             if f:
+                u = base[j]
+                lo_s = self.coords.u_lo[others] - u
+                hi_s = np.minimum(self.coords.u_hi[others], u + 40.0) - u
                 jac = mean_j[j].reshape(-1, f)
                 steps[j] = bounded_step(jac, 0.5 * (ra + rb), lo_s, hi_s)  # where the others go
                 move = jac @ bounded_step(jac, ra, lo_s, hi_s)  # what the loss sees (module docstring)
