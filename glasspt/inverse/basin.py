@@ -15,17 +15,17 @@ in the internal coordinates of :mod:`glasspt.inverse.coords`. (At fixed Kt the i
 moves with Kt's error.) Each level moves the others to its best candidate's profiled step.
 Where the best candidate's step is longer than the loop's ``max_step`` (in step scales), the
 profile was linearised too far from where the others go (Kt from a start of 0.2 where the truth
-is 0.9): the level is rendered again with every candidate's others at its own profiled point,
-up to ``MAX_RELINEARISE`` times. The loss is the cross product 0.5 sum R_A . R_B of two
-independent renders, an unbiased estimate of the noise-free loss, each render moved by the same
-step, fitted to R_A alone: that is R_A (I - P) R_B with P the projection onto the Jacobian's
-columns, unbiased for the profiled loss when R_A's noise is independent of the rest. (The
-Jacobian comes from R_B's own forward-mode render, so a firefly path spikes both at one pixel.
-A step fitted to the mean of the two renders cancels that pixel's mean and splits it into about
-+F/2 and -F/2: a loss of -F^2/4 that the two renders' same-seed losses, being equal, do not
-count as noise, so a wrong candidate won a fine level at a margin of many times its noise;
-docs/fit_results.md.) Every candidate of a level is rendered with the same two seeds (common
-random numbers), so their differences carry less noise than each loss.
+is 0.9): the level is rendered again with every candidate's others at its own profiled point
+(at most ``MAX_RELINEARISE`` levels of one scan). The loss is the cross product 0.5 sum R_A .
+R_B of two independent renders, an unbiased estimate of the noise-free loss, each render moved
+by the same step, fitted to R_A alone: that is R_A (I - P) R_B with P the projection onto the
+Jacobian's columns, unbiased for the profiled loss when R_A's noise is independent of the rest.
+(The Jacobian comes from R_B's own forward-mode render, so a firefly path spikes both at one
+pixel. A step fitted to the mean of the two renders cancels that pixel's mean and splits it
+into about +F/2 and -F/2: a loss of -F^2/4 that the two renders' same-seed losses, being equal,
+do not count as noise, so a wrong candidate won a fine level at a margin of many times its
+noise; docs/fit_results.md.) Every candidate of a level is rendered with the same two seeds
+(common random numbers), so their differences carry less noise than each loss.
 
 A level starts at ``scan_spp`` and doubles its samples (new seeds, averaged in) until every
 candidate of every other basin lies more than ``scan_z`` times its own margin's noise above the
@@ -67,7 +67,7 @@ MAX_POINTS = 33  # most candidates of a level after the first
 FINEST_SPACING = 0.0125  # the last level's candidates are at most this far apart in ior
 MAX_SHIFTS = 3  # re-centrings of a level whose best candidate is at an end of its window
 MAX_LEVELS = 12  # levels of one scan at most (noise that keeps two basins plausible ends here)
-MAX_RELINEARISE = 2  # times a level is rendered again, each candidate at its profiled others
+MAX_RELINEARISE = 2  # levels of one scan rendered again, each candidate at its profiled others
 
 
 @dataclass
@@ -191,7 +191,6 @@ class Scan:
                     self.progress(f"scan {self.names[k]}: level {len(levels)} moved the others {level.moved:.1f} "
                                   "step scales: again, each candidate linearised at its profiled point")
                 continue
-            redone = 0
             i = int(np.argmin(level.loss))
             at_end = (i == 0 and grid[0] > lo + 1e-9) or (i == grid.size - 1 and grid[-1] < hi - 1e-9)
             if at_end and len(levels) > 1 and shifts < MAX_SHIFTS:
