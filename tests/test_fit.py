@@ -363,6 +363,11 @@ def test_a_level_whose_profile_moves_the_others_far_is_rendered_again_from_there
     assert redone and all(levels[i].block == levels[i - 1].block for i in redone)
     assert all(lv.moved <= config.max_step for lv in levels[MAX_RELINEARISE + 1:]), [lv.moved for lv in levels]
     assert abs(theta[0] - 1.5) <= 0.05 and abs(theta[1] - 0.9) < 0.01, (theta, [lv.best for lv in levels])
+    # A level to be rendered again stops at its first round: with a margin no round can reach
+    # (scan_z 1e9), the first level ends at 32 spp and its redone pass rises to scan_max_spp.
+    _, levels = Scan(model, data, coords, width=256, config=FitConfig(scan_z=1e9)).find(np.array([2.0, 0.2]), 0,
+                                                                                        [1], np.arange(256))
+    assert levels[0].spp == 32 and levels[1].spp == config.scan_max_spp, [lv.spp for lv in levels]
 
 
 @pytest.mark.parametrize("seed", range(4))

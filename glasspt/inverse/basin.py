@@ -181,7 +181,7 @@ class Scan:
         while True:
             spacing = grid[1] - grid[0]
             level, theta, plausible, profiled = self._level(theta, k, others, grid, block, pos, valid, len(levels),
-                                                            base)
+                                                            base, redone < MAX_RELINEARISE)
             levels.append(level)
             base = None
             if level.moved > cfg.max_step and redone < MAX_RELINEARISE:
@@ -213,12 +213,14 @@ class Scan:
             points = int(np.clip(np.ceil((b - a) / (0.5 * spacing)) + 1, FINE_POINTS, MAX_POINTS))
             grid = np.linspace(a, b, points)
 
-    def _level(self, theta, k, others, grid, block, pos, valid, index, base=None
+    def _level(self, theta, k, others, grid, block, pos, valid, index, base=None, may_redo=False
                ) -> tuple[Level, np.ndarray, np.ndarray, np.ndarray]:
         """One level over ``grid``: (its record, ``theta`` moved to the best candidate and its
         profiled others, which candidates stay plausible (N,), each candidate's profiled others
         (N, F) internal). Candidate j renders with the others at ``base[j]`` (internal; default
-        theta's)."""
+        theta's). With ``may_redo``, a round whose best candidate's others move more than
+        ``max_step`` ends the level there: it will be rendered again, and more samples of a
+        profile linearised too far away would be spent on the wrong loss."""
         cfg, model, data = self.config, self.model, self.data
         c = data.target.shape[-1]
         ids, target, w = data.ids[pos], data.target[pos], data.w[pos] * valid[:, None]
@@ -262,7 +264,8 @@ class Scan:
             if self.progress is not None:
                 self.progress(f"scan {self.names[k]}: level {index + 1} (blocks of {block} px), {grid.size} values "
                               f"{grid[0]:.4f}..{grid[-1]:.4f} at {total} spp: best {grid[best]:.4f}, margin z {z:.1f}")
-            if z >= cfg.scan_z or total * 2 > cfg.scan_max_spp:
+            far = may_redo and others and np.max(np.abs(steps[best]) / self.coords.scale[others]) > cfg.max_step
+            if z >= cfg.scan_z or total * 2 > cfg.scan_max_spp or far:
                 break
             spp, rnd = model.spp_of(total), rnd + 1
         profiled = base + steps
