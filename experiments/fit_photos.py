@@ -33,6 +33,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from fit_recovery import STARTS
 
 import glasspt
 from glasspt.integrator.render import Renderer, enable_compilation_cache
@@ -40,7 +41,6 @@ from glasspt.integrator.render import Renderer, enable_compilation_cache
 ROOT = Path(__file__).resolve().parent.parent
 CACHE = ROOT / "experiments" / ".cache"
 MATERIALS = {"scene1": "glass_red", "scene2": "glass_pink"}
-STARTS = [(1.1, 0.2), (1.3, 0.9), (1.55, 0.57), (1.8, 0.35), (2.0, 0.95)]  # as experiments/fit_recovery.py
 GAINS = (1.7, 1.4, 0.9)
 # The side cameras (look-at, vertical fov in degrees): each sees the object before another part
 # of the room than the scene's camera does.
@@ -51,6 +51,7 @@ CAMERAS = {
                {"eye": [-0.8, 0.9, 3.1], "target": [0.0, 0.7, -0.2], "fov": 36.0}],
 }
 ROI_SPP_PER_RENDER = 4096
+PHOTONS, READ_NOISE = 10000.0, 0.002  # the camera's defaults: photons at a value of 1, read noise
 
 
 def camera_file(scene: str, k: int, cam: dict) -> Path:
@@ -134,8 +135,8 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--views", type=int, default=3)
     ap.add_argument("--starts", default="0,1,2,3,4")
-    ap.add_argument("--photons", type=float, default=10000.0, help="photons at a value of 1 (after the gain)")
-    ap.add_argument("--read-noise", type=float, default=0.002)
+    ap.add_argument("--photons", type=float, default=PHOTONS, help="photons at a value of 1 (after the gain)")
+    ap.add_argument("--read-noise", type=float, default=READ_NOISE)
     ap.add_argument("--target-spp", type=int, default=1024)
     ap.add_argument("--roi-target-spp", type=int, default=16384)
     ap.add_argument("--variants", default="gain,nogain,oneview")

@@ -27,13 +27,18 @@ sys.path.insert(0, str(ROOT))
 from glasspt.inverse import errors  # noqa: E402
 
 
+def load_steps(path) -> dict:
+    """A fit's averaged steps as :func:`glasspt.inverse.errors.pool` reads them, from a saved npz."""
+    z = np.load(path)
+    return {k: z[k] for k in ("count", "r", "jac", "theta", "normal", "jac2", "fd") if k in z}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("steps")
     ap.add_argument("--truth", help="comma-separated true values, to print errors")
     args = ap.parse_args()
-    z = dict(np.load(args.steps))
-    steps = {k: z[k] for k in ("count", "r", "jac", "theta", "normal", "jac2", "fd") if k in z}
+    steps = load_steps(args.steps)
     n, k = steps["count"].shape
     share = k / int(steps["count"][0].sum())
     drawn = steps["count"].sum(axis=0).astype(int)
@@ -51,7 +56,7 @@ def main() -> None:
     for name, a in (("as pooled", a_pool), ("steps' own", a_steps)):
         a_inv = np.linalg.pinv(a)
         value = mean - a_inv @ errors.scores(steps, share, mean, normals).sum(axis=0)
-        lev = errors.leverage(steps, a_inv)
+        lev = errors.leverage(steps, a_inv, normals)
         g = errors.scores(steps, share, value, normals) / (1.0 - lev)[:, None]
         se = np.sqrt(np.maximum(np.diag(a_inv @ (g.T @ g) @ a_inv), 0.0))
         top = np.sort((a_inv @ g.T)[0] ** 2)[::-1]

@@ -20,13 +20,14 @@ import json
 from pathlib import Path
 
 import numpy as np
+from fit_pool_diagnostics import load_steps
+from fit_recovery import STARTS
 
 from glasspt.inverse import errors
 from glasspt.inverse.bounds import ranges_for
 
 ROOT = Path(__file__).resolve().parent.parent
 CACHE = ROOT / "experiments" / ".cache"
-STARTS = [(1.1, 0.2), (1.3, 0.9), (1.55, 0.57), (1.8, 0.35), (2.0, 0.95)]  # as experiments/fit_recovery.py
 
 
 def steps_file(meta: dict, row: dict) -> Path:
@@ -50,8 +51,7 @@ def repool(meta: dict, row: dict) -> dict | None:
     path = steps_file(meta, row)
     if not path.is_file():
         return None
-    z = np.load(path)
-    steps = {k: z[k] for k in ("count", "r", "jac", "theta", "normal", "jac2", "fd") if k in z}
+    steps = load_steps(path)
     lo, hi = ranges_for(fields_of(row))
     pooled = errors.pool(steps, int(steps["count"][0].sum()), steps["theta"].mean(axis=0), lo, hi)
     se = np.sqrt(np.diag(pooled.covariance))

@@ -28,7 +28,7 @@ from glasspt.integrator.render import enable_compilation_cache
 from glasspt.inverse import stages
 from glasspt.inverse.config import FitConfig
 
-PHOTONS, READ_NOISE = 10000.0, 0.002  # fit_photos.py's defaults
+PHOTONS, READ_NOISE = fp.PHOTONS, fp.READ_NOISE
 
 
 def main() -> None:

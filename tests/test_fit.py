@@ -330,7 +330,7 @@ class _AbsorbedShiftModel(_ShiftModel):
         rows = []
         for sd in (seeds[0], seeds[1]):
             value = theta[1] ** 3 * g + self.noise * np.random.default_rng(sd).normal(size=ids.size)
-            rows.append((np.repeat(value[:, None], 3, axis=1) - target).reshape(-1) * np.repeat(w.reshape(-1), 1))
+            rows.append((np.repeat(value[:, None], 3, axis=1) - target).reshape(-1) * w.reshape(-1))
         jac = np.zeros((rows[0].size, 2))
         jac[:, 1] = np.repeat(3.0 * theta[1] ** 2 * g, 3)
         return rows[0], jac, np.sum(jac * jac, axis=0), rows[1]
@@ -339,9 +339,9 @@ class _AbsorbedShiftModel(_ShiftModel):
 def test_a_level_whose_profile_moves_the_others_far_is_rendered_again_from_there():
     """From (ior 2.0, Kt 0.2) on a film whose brightness goes as Kt^3, the first level's
     profiled step of Kt, linearised at 0.2, is many step scales long. That level is rendered
-    again, at the same block size, from the
-    profiled point, until its step is within the loop's ``max_step`` (or ``MAX_RELINEARISE``
-    times), each candidate linearised at its own profiled point; the scan then ends with ior
+    again at the same block size until its step is within the loop's ``max_step`` (or
+    ``MAX_RELINEARISE`` times), each candidate linearised at its own profiled point; the scan
+    then ends with ior
     within 0.05 of 1.5 and Kt within 0.01 of 0.9. Noise s.d. 1e-3 per pixel: Kt's own error
     from it is about 1e-5. Measured without the redo (``MAX_RELINEARISE = 0``): the first
     level's best is 2.304 at a margin of 2949 times its noise, and the scan ends at (2.195,

@@ -111,10 +111,9 @@ def test_initial_gains_are_the_least_squares_gains(small):
     r = small[2]
     model, ids, theta, target = _two_view_gains(small)
     data = PixelData(ids, target.astype(np.float32), np.ones((ids.size, 3), np.float32))
-    gains = GAINS
     none = np.zeros(ids.size, bool)
     found, from_context = _initial_gains(model, data, theta, 2, r.npix, (99, 99), 16, none)
-    np.testing.assert_allclose(found, gains.reshape(-1), rtol=1e-5)
+    np.testing.assert_allclose(found, GAINS.reshape(-1), rtol=1e-5)
     assert not from_context
 
 
@@ -126,18 +125,17 @@ def test_initial_gains_come_from_the_context_rows_where_a_view_has_enough(small)
 
     r = small[2]
     model, ids, theta, target = _two_view_gains(small)
-    gains = GAINS
     local = np.arange(ids.size) % 160
     context = local < MIN_CONTEXT + 4
     off = np.where(context, 1.0, 0.5)[:, None]
     data = PixelData(ids, (target * off).astype(np.float32), np.ones((ids.size, 3), np.float32))
     found, from_context = _initial_gains(model, data, theta, 2, r.npix, (99, 99), 16, context)
-    np.testing.assert_allclose(found, gains.reshape(-1), rtol=1e-5)
+    np.testing.assert_allclose(found, GAINS.reshape(-1), rtol=1e-5)
     assert from_context
     few = context & ((ids // r.npix == 0) | (local < MIN_CONTEXT - 1))
     found, from_context = _initial_gains(model, data, theta, 2, r.npix, (99, 99), 16, few)
-    np.testing.assert_allclose(found[:3], gains[0], rtol=1e-5)
-    assert not from_context and np.all(found[3:] < 0.9 * gains[1])
+    np.testing.assert_allclose(found[:3], GAINS[0], rtol=1e-5)
+    assert not from_context and np.all(found[3:] < 0.9 * GAINS[1])
 
 
 def test_target_noise_enters_the_weights(small):
@@ -170,7 +168,7 @@ def test_two_views_with_gains_recover_the_absorption_and_the_gains(scene_file, t
     cam_file = tmp_path / "side.toml"
     cam_file.write_text(SIDE_CAMERA)
     r = Renderer(scene)
-    gains = np.array([[1.7, 1.4, 0.9], [1.2, 1.0, 0.8]], np.float32)
+    gains = GAINS.astype(np.float32)
     t1, _ = r.render(4096, seed=12345)
     t2, _ = r.with_cameras([glasspt.scene.load_camera(cam_file, scene.film)]).render(4096, seed=777)
     out = tmp_path / "fit"

@@ -183,10 +183,9 @@ class Scan:
             level, theta, plausible, profiled = self._level(theta, k, others, grid, block, pos, valid, len(levels),
                                                             base, redone < MAX_RELINEARISE)
             levels.append(level)
-            base = None
-            if level.moved > cfg.max_step and redone < MAX_RELINEARISE:
+            base = profiled if level.moved > cfg.max_step and redone < MAX_RELINEARISE else None
+            if base is not None:
                 redone += 1
-                base = profiled
                 if self.progress is not None:
                     self.progress(f"scan {self.names[k]}: level {len(levels)} moved the others {level.moved:.1f} "
                                   "step scales: again, each candidate linearised at its profiled point")
@@ -264,8 +263,8 @@ class Scan:
             if self.progress is not None:
                 self.progress(f"scan {self.names[k]}: level {index + 1} (blocks of {block} px), {grid.size} values "
                               f"{grid[0]:.4f}..{grid[-1]:.4f} at {total} spp: best {grid[best]:.4f}, margin z {z:.1f}")
-            far = may_redo and others and np.max(np.abs(steps[best]) / self.coords.scale[others]) > cfg.max_step
-            if z >= cfg.scan_z or total * 2 > cfg.scan_max_spp or far:
+            moved = float(np.max(np.abs(steps[best]) / self.coords.scale[others])) if others else 0.0
+            if z >= cfg.scan_z or total * 2 > cfg.scan_max_spp or (may_redo and moved > cfg.max_step):
                 break
             spp, rnd = model.spp_of(total), rnd + 1
         profiled = base + steps
@@ -277,7 +276,6 @@ class Scan:
             theta[others] = np.asarray(self.coords.to_theta(jnp.asarray(u, jnp.float32)), np.float64)[others]
         plausible = (~basin & (loss <= loss[best] + cfg.scan_z * noise))
         plausible[best] = True
-        moved = float(np.max(np.abs(steps[best]) / self.coords.scale[others])) if others else 0.0
         level = Level(block, grid.tolist(), loss.tolist(), total, float(grid[best]), float(z), moved)
         return level, theta, plausible, profiled
 

@@ -160,12 +160,12 @@ def normal_matrix(steps: dict, share: float, normals: np.ndarray | None = None) 
     ``share``. ``normals`` is :func:`pixel_normals` of ``steps``, computed when not given."""
     n = steps["count"].shape[0]
     drawn = steps["count"].sum(axis=0)
+    if "jac2" not in steps and not (drawn >= 2).any():
+        return steps["normal"].mean(axis=0) * share
     normals = pixel_normals(steps) if normals is None else normals
     if "jac2" in steps:
         return np.einsum("k,kpq->pq", drawn * (share / n), normals)
     twice = drawn >= 2
-    if not twice.any():
-        return steps["normal"].mean(axis=0) * share
     weight = drawn[twice] * (share / n)
     return np.einsum("k,kpq->pq", weight, normals[twice]) * (drawn.sum() / drawn[twice].sum())
 
